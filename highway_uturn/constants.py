@@ -1,0 +1,91 @@
+"""Physical constants of the 1:4-scale U-turn scenario: the single source of truth.
+
+Every bound, size, radius, the goal and the control period used by the environment, the
+HJ shield and the planners come from here (spec §1–§2, §6). Units: metres, radians,
+seconds. States are ``[px, py, theta, v]``, controls ``[w, a]`` (yaw rate, acceleration).
+
+This module imports nothing but the standard library and numpy, so that ``shield`` and
+``planners`` can read the scenario's numbers without pulling in highway-env.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+
+class ControlBox(NamedTuple):
+    """Axis-aligned bounds of a control ``[w, a]`` (rad/s, m/s²)."""
+
+    w_min: float
+    w_max: float
+    a_min: float
+    a_max: float
+
+    @property
+    def low(self) -> np.ndarray:
+        return np.array([self.w_min, self.a_min])
+
+    @property
+    def high(self) -> np.ndarray:
+        return np.array([self.w_max, self.a_max])
+
+
+# --- time ---------------------------------------------------------------------------
+DT = 0.1  # control period (s)
+EPISODE_STEPS = 100  # 10 s episodes
+
+# --- controls and speeds ------------------------------------------------------------
+EV_CONTROL_BOX = ControlBox(-math.pi / 3, math.pi / 3, -1.0, 1.0)
+HV_CONTROL_BOX = ControlBox(-math.pi / 18, math.pi / 18, -1.0, 1.0)
+SPEED_MIN = 0.0  # ours: nobody reverses
+SPEED_MAX = 4.0  # ours: the HJ grid's speed range
+
+# --- footprints ---------------------------------------------------------------------
+VEHICLE_LENGTH = 1.0
+VEHICLE_WIDTH = 0.4
+CIRCLE_RADIUS = 0.3  # dual-circle model: two circles per vehicle ...
+CIRCLE_OFFSET = 0.25  # ... centred this far ahead of and behind the centre
+POST_RADIUS = 0.1
+
+# Paper's point model: the EV is a point, other objects' radii are inflated.
+POINT_MODEL_HV_RADIUS = 0.6
+POINT_MODEL_POST_RADIUS = 0.4
+# Footprint (dual-circle) model: centre distance between circles minus this.
+FOOTPRINT_HV_RADIUS = 2 * CIRCLE_RADIUS  # 0.6
+FOOTPRINT_POST_RADIUS = CIRCLE_RADIUS + POST_RADIUS  # 0.4
+
+# --- road ---------------------------------------------------------------------------
+LANE_WIDTH = 1.5
+Y_MIN, Y_MAX = -1.5, 1.5  # lateral road boundaries
+UPPER_LANE_Y = 0.75  # westbound (theta = pi)
+LOWER_LANE_Y = -0.75  # eastbound (theta = 0)
+ROAD_X_MIN, ROAD_X_MAX = -25.0, 20.0  # extent of the road network
+
+# Posts on the centre line y = 0 with an opening for the U-turn (ours, spec §2):
+# 10 posts west of the opening and 10 east of it, 1 m apart.
+OPENING_X_MIN, OPENING_X_MAX = 0.0, 3.0
+POST_SPACING = 1.0
+POSTS_XY = np.array(
+    [[OPENING_X_MIN - POST_SPACING * i, 0.0] for i in range(10)][::-1]
+    + [[OPENING_X_MAX + POST_SPACING * i, 0.0] for i in range(10)]
+)
+POSTS_XY.setflags(write=False)
+
+# --- task ---------------------------------------------------------------------------
+EV_INITIAL_STATE = np.array([2.0, 0.7, math.pi, 0.5])
+GOAL_STATE = np.array([2.0, -0.7, 0.0, 0.5])  # target lane-keeping state (no px penalty)
+EV_INITIAL_STATE.setflags(write=False)
+GOAL_STATE.setflags(write=False)
+
+# Success (spec §6): in the target lane-keeping state for this many consecutive steps.
+SUCCESS_LATERAL_TOL = 0.2
+SUCCESS_HEADING_TOL = math.pi / 3
+SUCCESS_MIN_SPEED = 0.2
+SUCCESS_HOLD_STEPS = 5
+
+# HV scenario draws (spec §2, ours for the positions): speeds U[0.5, 2.0] m/s.
+HV_COUNT = 2
+HV_SPEED_RANGE = (0.5, 2.0)

@@ -1,0 +1,87 @@
+"""Exact discrete-time unicycle kinematics shared by the simulator and the planners.
+
+The control ``[w, a]`` is held constant over one period ``dt`` (zero-order hold) and the
+unicycle ODE ``px' = v cos θ, py' = v sin θ, θ' = w, v' = a`` is integrated in closed form.
+Speed bounds are hard: the acceleration is reduced, for the whole period, to the value that
+brings ``v`` exactly onto the bound at the end of the period, so ``v`` stays inside
+``[SPEED_MIN, SPEED_MAX]`` at every instant and the path is still an exact solution.
+
+Every function takes an array namespace ``xp`` (``numpy`` or ``jax.numpy``), so the
+environment and the JAX planners run the very same arithmetic; the functions are
+elementwise over leading batch axes (states ``(..., 4)``, controls ``(..., 2)``) and free of
+Python branches, so they can be ``jit``-ed and ``vmap``-ed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
+
+# Below this |w| (rad/s) the closed form divides by ~0 and a Taylor expansion is used;
+# its truncation error is O(|w|^3 dt^4 v) < 1e-10 m.
+_SMALL_YAW_RATE = 1e-2
+
+
+def wrap_angle(angle: Any, xp: Any = np) -> Any:
+    """Wrap angles (rad) to [-π, π)."""
+    return (angle + xp.pi) % (2 * xp.pi) - xp.pi
+
+
+def clip_control(control: Any, box: ControlBox = EV_CONTROL_BOX, xp: Any = np) -> Any:
+    """Clip controls ``(..., 2)`` = ``[w, a]`` to ``box``."""
+    return xp.clip(control, xp.asarray(box.low), xp.asarray(box.high))
+
+
+def effective_acceleration(speed: Any, accel: Any, dt: float = DT, xp: Any = np) -> Any:
+    """Acceleration (m/s²) that keeps the speed in ``[SPEED_MIN, SPEED_MAX]`` over ``dt``."""
+    return xp.clip(accel, (SPEED_MIN - speed) / dt, (SPEED_MAX - speed) / dt)
+
+
+def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -> Any:
+    """State ``(..., 4)`` after time ``t`` (s) at constant yaw rate and acceleration.
+
+    ``accel`` must already respect the speed bounds over ``t`` (see
+    :func:`effective_acceleration`); the heading of the result is wrapped to [-π, π).
+    """
+    px, py, theta, v = (state[..., i] for i in range(4))
+    w, a = yaw_rate, accel
+    theta1 = theta + w * t
+    v1 = v + a * t
+
+    small = xp.abs(w) < _SMALL_YAW_RATE
+    w_safe = xp.where(small, 1.0, w)  # keeps gradients of the unused branch finite
+    c0, s0, c1, s1 = xp.cos(theta), xp.sin(theta), xp.cos(theta1), xp.sin(theta1)
+    dx_exact = (v1 * s1 - v * s0) / w_safe + a * (c1 - c0) / w_safe**2
+    dy_exact = (-v1 * c1 + v * c0) / w_safe + a * (s1 - s0) / w_safe**2
+    # Taylor expansion of the same integrals to second order in w.
+    m0 = v * t + a * t**2 / 2
+    m1 = v * t**2 / 2 + a * t**3 / 3
+    m2 = v * t**3 / 6 + a * t**4 / 8
+    dx_series = c0 * m0 - w * s0 * m1 - w**2 * c0 * m2
+    dy_series = s0 * m0 + w * c0 * m1 - w**2 * s0 * m2
+    dx = xp.where(small, dx_series, dx_exact)
+    dy = xp.where(small, dy_series, dy_exact)
+    return xp.stack([px + dx, py + dy, wrap_angle(theta1, xp), v1], axis=-1)
+
+
+def unicycle_step(
+    state: Any, control: Any, dt: float = DT, box: ControlBox = EV_CONTROL_BOX, xp: Any = np
+) -> Any:
+    """One control period: clip ``control`` to ``box``, enforce the speed bounds, integrate.
+
+    Args:
+        state: ``(..., 4)`` ``[px, py, θ, v]`` in m, m, rad, m/s.
+        control: ``(..., 2)`` ``[w, a]`` in rad/s, m/s².
+        dt: period (s).
+        box: control bounds (EV by default; pass ``HV_CONTROL_BOX`` for an HV).
+        xp: ``numpy`` or ``jax.numpy``.
+
+    Returns:
+        ``(..., 4)`` state after ``dt``.
+    """
+    control = clip_control(control, box, xp)
+    accel = effective_acceleration(state[..., 3], control[..., 1], dt, xp)
+    return unicycle_flow(state, control[..., 0], accel, dt, xp)
