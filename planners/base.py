@@ -1,0 +1,48 @@
+"""The interface every planner implements, and the record of one planning step.
+
+A planner reads observations of ``uturn-v0`` (a dict with ``"ego"`` ``(4,)``, ``"hvs"``
+``(M, 4)`` and ``"posts"`` ``(P, 2)``, see ``highway_uturn.env``) and returns a continuous
+action ``[w, a]`` (rad/s, m/s²) together with a :class:`PlanRecord`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PlanRecord:
+    """What one planning step produced, for drawing, metrics and diagnostics.
+
+    Attributes:
+        nominal_controls: ``(N, 2)`` planned control sequence before any shield.
+        nominal_states: ``(N + 1, 4)`` its rollout from the current EV state.
+        candidate_states: ``(K, N + 1, 4)`` rollouts of a subsample of candidates (may be empty).
+        executed_control: ``(2,)`` the control sent to the environment.
+        shield: diagnostics of the safety filter, or ``None`` when the planner has none.
+        timings: wall times (s) of the step's parts, with ``"total"`` always present.
+        info: anything else the planner reports (e.g. solver status, fallback counts).
+    """
+
+    nominal_controls: np.ndarray
+    nominal_states: np.ndarray
+    candidate_states: np.ndarray
+    executed_control: np.ndarray
+    shield: Any = None
+    timings: Mapping[str, float] = field(default_factory=dict)
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+
+class Planner(Protocol):
+    """A receding-horizon controller for ``uturn-v0``."""
+
+    name: str
+
+    def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
+        """Start a new episode from its first observation; ``seed`` fixes all randomness."""
+
+    def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
+        """Plan from ``observation`` and return the action ``(2,)`` and the step's record."""
