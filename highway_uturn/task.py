@@ -34,8 +34,8 @@ def in_target_state(state: np.ndarray) -> np.ndarray:
 def success_onset(in_target: np.ndarray, hold_steps: int = SUCCESS_HOLD_STEPS) -> int | None:
     """Index of the first step that starts ``hold_steps`` consecutive ``True`` flags, else ``None``.
 
-    ``in_target[k]`` is the flag of the state after step ``k`` (or of the initial state at
-    index 0, as the caller defines); the completion time is ``onset * DT`` in that indexing.
+    ``in_target[k]`` is the flag of the state at time ``k * DT``: index 0 is the initial
+    state, index ``k`` the state after ``k`` steps, so the completion time is ``onset * DT``.
     """
     flags = np.asarray(in_target, dtype=bool).ravel()
     if hold_steps < 1:
