@@ -1,0 +1,196 @@
+"""Benchmark planners over many trials and print the paper's Table I.
+
+``dualshield bench --planners dualshield,mbd --configs 10 --trials 10 --workers 2 --out DIR``
+runs every planner on the same configurations and trials, appends one row per finished trial
+to ``DIR/trials.csv`` (rerunning resumes and skips finished trials), and writes the table to
+``DIR/table.md``. ``dualshield bench --table-only --out DIR`` redraws it from the results alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Mapping
+
+from dualshield.metrics import format_table, table_row
+from dualshield.results import ResultsFile, read_sidecar, trial_row, write_sidecar
+from dualshield.trials import PAPER_SUITE, SUITES, WORST_CASE, Trial, parse_suite, trial_plan
+
+TABLE_FILE = "table.md"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--planners", default="dualshield,mbd", help="comma-separated planner names")
+    parser.add_argument("--configs", type=int, default=10, help="scenario configurations (HV speeds, positions)")
+    parser.add_argument("--trials", type=int, default=10, help="trials per configuration (behaviours, seeds)")
+    parser.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
+    parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
+    parser.add_argument("--seed", type=int, default=0, help="master seed of configurations and trials")
+    parser.add_argument("--grid", default="default", help="HJ grid preset (tiny, default, paper)")
+    parser.add_argument("--samples", type=int, default=None, help="override the sample count N_m (smoke tests)")
+    parser.add_argument("--table-only", action="store_true", help="redraw the table from --out and exit")
+    parser.add_argument("--figures", action="store_true", help="also draw the figures into --out")
+    parser.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.table_only:
+        print(redraw_table(args.out))
+        return 0
+    planners = [name.strip() for name in args.planners.split(",") if name.strip()]
+    planner_options: dict[str, Any] = {"grid": args.grid}
+    if args.samples is not None:
+        planner_options["num_samples"] = args.samples
+    run_benchmark(
+        planners=planners,
+        configs=args.configs,
+        trials=args.trials,
+        workers=args.workers,
+        out=args.out,
+        suite=parse_suite(args.hv_modes),
+        master_seed=args.seed,
+        planner_options=planner_options,
+    )
+    print(redraw_table(args.out))
+    if args.figures:
+        from dualshield.figures import draw_figures
+
+        for path in draw_figures(args.out):
+            print(f"wrote {path}")
+    return 0
+
+
+def run_benchmark(
+    planners: list[str],
+    configs: int,
+    trials: int,
+    workers: int,
+    out: Path,
+    suite: str = PAPER_SUITE,
+    master_seed: int = 0,
+    planner_options: Mapping[str, Any] | None = None,
+    progress: bool = True,
+) -> Path:
+    """Run (or resume) the benchmark into ``out`` and return the results file's path."""
+    from planners.registry import check_planner_names
+
+    check_planner_names(planners)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    planner_options = dict(planner_options or {})
+    out = Path(out)
+    settings = {
+        "planners": sorted(planners),
+        "configs": configs,
+        "trials": trials,
+        "suite": suite,
+        "master_seed": master_seed,
+        "planner_options": planner_options,
+    }
+    plan = trial_plan(planners, configs, trials, master_seed, suite)
+    grid_metadata = _prepare_value_functions(planners, suite, planner_options)
+    write_sidecar(out, settings, {"grid": grid_metadata})
+    results = ResultsFile(out)
+    done = results.finished_keys()
+    todo = [trial for trial in plan if trial.key not in done]
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="trials", disable=not progress)
+    if workers == 1 or len(todo) <= 1:
+        _init_worker(planner_options)
+        for trial in todo:
+            results.append(_run_trial(trial))
+            bar.update()
+    else:
+        # Spawned, not forked: JAX's threads do not survive a fork.
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(planner_options,),
+        ) as pool:
+            futures = [pool.submit(_run_trial, trial) for trial in todo]
+            for future in as_completed(futures):
+                results.append(future.result())
+                bar.update()
+    bar.close()
+    table = format_table([table_row(name, rows) for name, rows in _rows_by_planner(results.read()).items()])
+    (out / TABLE_FILE).write_text(table + "\n")
+    return results.path
+
+
+def redraw_table(out: Path, clearance: str = "paper") -> str:
+    """Table I from the results file in ``out`` alone."""
+    rows = ResultsFile(Path(out)).read()
+    if not rows:
+        raise ValueError(f"no finished trials in {Path(out)}")
+    settings = read_sidecar(Path(out))["settings"]
+    order = [name for name in settings["planners"] if any(row["planner"] == name for row in rows)]
+    by_planner = _rows_by_planner(rows)
+    table = format_table([table_row(name, by_planner[name], clearance) for name in order])
+    header = f"Table I — suite {settings['suite']!r}, clearance by the {clearance} definition"
+    return f"{header}\n\n{table}"
+
+
+def _rows_by_planner(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    grouped: dict[str, list[dict[str, Any]]] = {}
+    for row in rows:
+        grouped.setdefault(row["planner"], []).append(row)
+    return grouped
+
+
+def _prepare_value_functions(planners: list[str], suite: str, planner_options: Mapping[str, Any]) -> dict[str, Any] | None:
+    """Build (or load) the value functions once, before workers race to compute them."""
+    from planners.registry import uses_value_functions
+
+    if suite != WORST_CASE and not any(uses_value_functions(name) for name in planners):
+        return None
+    from shield.value_function import load_value_functions
+
+    vfs = load_value_functions(preset=planner_options.get("grid", "default"))
+    return {"hv": vfs.hv.metadata_dict(), "post": vfs.post.metadata_dict()}
+
+
+# --- worker side: one planner object per name and process, reused across trials ------------
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(planner_options: Mapping[str, Any]) -> None:
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    _WORKER.clear()
+    _WORKER["options"] = dict(planner_options)
+    _WORKER["planners"] = {}
+
+
+def _run_trial(trial: Trial) -> dict[str, Any]:
+    from dualshield.episode import run_episode
+    from planners.registry import make_planner
+
+    planners = _WORKER["planners"]
+    if trial.planner not in planners:
+        planners[trial.planner] = make_planner(trial.planner, **_WORKER["options"])
+    options = trial.reset_options()
+    if trial.suite == WORST_CASE:
+        options["hv_policies"] = _worst_case_policies()
+    started = time.perf_counter()
+    log = run_episode(planners[trial.planner], trial.seed, options)
+    return trial_row(trial, log.hv_modes, log.metrics(), time.perf_counter() - started)
+
+
+def _worst_case_policies() -> list[Any]:
+    if "worst_case" not in _WORKER:
+        from highway_uturn.constants import HV_COUNT
+        from shield.adversary import WorstCaseHVPolicy
+        from shield.value_function import load_value_functions
+
+        vfs = load_value_functions(preset=_WORKER["options"].get("grid", "default"), progress=False)
+        _WORKER["worst_case"] = [WorstCaseHVPolicy(vfs.hv) for _ in range(HV_COUNT)]
+    return _WORKER["worst_case"]
+
+
+

@@ -1,0 +1,156 @@
+"""The benchmark's results on disk: one CSV row per finished trial plus a JSON sidecar.
+
+Rows are appended by one writer, one whole line per ``write`` followed by ``fsync``, so an
+interrupted run loses at most the trial that was running; a torn last line is dropped when
+the file is read back. The sidecar records versions and settings; a rerun into the same
+directory with different settings is refused instead of mixing two experiments.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import platform
+import tempfile
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+from dualshield.metrics import TrialMetrics
+from dualshield.trials import Trial
+
+RESULTS_FILE = "trials.csv"
+SIDECAR_FILE = "run.json"
+TRIAL_COLUMNS = ("planner", "config", "trial", "seed", "suite", "hv_modes", "hv_speeds", "hv_x")
+METRIC_COLUMNS = tuple(TrialMetrics.__dataclass_fields__)
+COLUMNS = TRIAL_COLUMNS + METRIC_COLUMNS + ("wall_time_s",)
+_BOOLEAN = {"success", "collision"}
+_INTEGER = {"config", "trial", "seed", "steps"}
+_TEXT = {"planner", "suite", "hv_modes", "hv_speeds", "hv_x", "collided_with"}
+
+
+def package_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for name in ("dualshield-uturn", "highway-env", "gymnasium", "jax", "hj-reachability", "piqp", "casadi", "numpy"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def write_sidecar(directory: Path, settings: Mapping[str, Any], extra: Mapping[str, Any]) -> None:
+    """Write the sidecar, refusing when the directory holds a run with other settings."""
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / SIDECAR_FILE
+    if path.exists():
+        previous = json.loads(path.read_text())
+        if previous.get("settings") != json.loads(json.dumps(dict(settings))):
+            raise ValueError(
+                f"{directory} holds results of a run with other settings "
+                f"({previous.get('settings')}); use another --out or the same settings"
+            )
+    _atomic_write_text(path, json.dumps({"settings": settings, "versions": package_versions(), **extra}, indent=2))
+
+
+def read_sidecar(directory: Path) -> dict[str, Any]:
+    return json.loads((Path(directory) / SIDECAR_FILE).read_text())
+
+
+def trial_row(trial: Trial, hv_modes: Iterable[str], metrics: TrialMetrics, wall_time_s: float) -> dict[str, Any]:
+    return {
+        "planner": trial.planner,
+        "config": trial.config,
+        "trial": trial.trial,
+        "seed": trial.seed,
+        "suite": trial.suite,
+        "hv_modes": "|".join(hv_modes),
+        "hv_speeds": "|".join(f"{v:.6g}" for v in trial.hv_speeds),
+        "hv_x": "|".join(f"{x:.6g}" for x in trial.hv_x),
+        **metrics.as_dict(),
+        "wall_time_s": wall_time_s,
+    }
+
+
+class ResultsFile:
+    """Append-only CSV of finished trials in ``directory``."""
+
+    def __init__(self, directory: Path) -> None:
+        self.path = Path(directory) / RESULTS_FILE
+
+    def read(self) -> list[dict[str, Any]]:
+        """Every complete row, typed; a torn last line (an interrupted write) is dropped."""
+        if not self.path.exists():
+            return []
+        text = self.path.read_text()
+        lines = text.splitlines(keepends=True)
+        if lines and not lines[-1].endswith("\n"):
+            lines = lines[:-1]
+        reader = csv.DictReader(io.StringIO("".join(lines)))
+        if reader.fieldnames is not None and tuple(reader.fieldnames) != COLUMNS:
+            raise ValueError(f"{self.path} has columns {reader.fieldnames}, expected {list(COLUMNS)}")
+        rows = []
+        for number, raw in enumerate(reader, start=2):
+            if None in raw or any(value is None for value in raw.values()):
+                raise ValueError(f"{self.path}, line {number}: wrong number of fields")
+            rows.append({key: _parse(key, value) for key, value in raw.items()})
+        return rows
+
+    def finished_keys(self) -> set[tuple[str, int, int]]:
+        return {(row["planner"], row["config"], row["trial"]) for row in self.read()}
+
+    def append(self, row: Mapping[str, Any]) -> None:
+        self._drop_torn_tail()
+        new_file = not self.path.exists() or self.path.stat().st_size == 0
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=COLUMNS, lineterminator="\n")
+        if new_file:
+            writer.writeheader()
+        writer.writerow({key: _format(row[key]) for key in COLUMNS})
+        with open(self.path, "a", encoding="utf-8") as handle:
+            handle.write(buffer.getvalue())
+            handle.flush()
+            os.fsync(handle.fileno())
+
+    def _drop_torn_tail(self) -> None:
+        if not self.path.exists():
+            return
+        data = self.path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            _atomic_write_text(self.path, data[: data.rfind(b"\n") + 1].decode("utf-8"))
+
+
+def _format(value: Any) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def _parse(key: str, value: str) -> Any:
+    if key in _TEXT:
+        return (value or None) if key == "collided_with" else value
+    if key in _BOOLEAN:
+        if value not in ("True", "False"):
+            raise ValueError(f"column {key!r} holds {value!r}, expected True or False")
+        return value == "True"
+    if key in _INTEGER:
+        return int(value)
+    return float(value)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise

@@ -1,0 +1,85 @@
+"""The benchmark's trial plan: planners × configurations × trials, all from one master seed.
+
+A *configuration* fixes the HVs' initial speeds and positions (drawn by the environment's own
+scenario sampler from the configuration's seed, so the ranges live in one place); a *trial*
+adds a seed of its own, from which the environment draws the HV behaviours (unless a suite
+fixes them) and the planner draws its noise. Every planner sees the same configurations,
+trials and behaviours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium
+import numpy as np
+
+import highway_uturn  # noqa: F401  (registers uturn-v0)
+from highway_uturn.constants import HV_COUNT
+
+PAPER_SUITE = "paper"
+# Environment behaviours, and the caller-supplied HJ-optimal adversary of the shield package.
+ENV_MODES = ("cooperative", "oblivious", "adversarial", "random")
+WORST_CASE = "worst_case"
+SUITES = (PAPER_SUITE, *ENV_MODES, WORST_CASE)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One episode of the benchmark (the same for every planner but ``planner``)."""
+
+    planner: str
+    config: int
+    trial: int
+    seed: int
+    hv_speeds: tuple[float, ...]
+    hv_x: tuple[float, ...]
+    suite: str
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.planner, self.config, self.trial)
+
+    def reset_options(self) -> dict[str, Any]:
+        """``env.reset`` options; the worst-case policy is added by the runner (it needs the shield)."""
+        options: dict[str, Any] = {"hv_speeds": list(self.hv_speeds), "hv_x": list(self.hv_x)}
+        if self.suite in ENV_MODES:
+            options["hv_modes"] = [self.suite] * HV_COUNT
+        return options
+
+
+def parse_suite(text: str) -> str:
+    """Validate a ``--hv-modes`` value."""
+    if text not in SUITES:
+        raise ValueError(f"unknown HV-mode suite {text!r}; choose one of {', '.join(SUITES)}")
+    return text
+
+
+def configuration(seed: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """HV initial speeds and x positions that the environment draws for ``seed``."""
+    env = gymnasium.make("uturn-v0")
+    try:
+        observation, _ = env.reset(seed=seed)
+    finally:
+        env.close()
+    hvs = observation["hvs"]
+    return tuple(float(v) for v in hvs[:, 3]), tuple(float(x) for x in hvs[:, 0])
+
+
+def trial_plan(
+    planners: list[str], configs: int, trials: int, master_seed: int, suite: str = PAPER_SUITE
+) -> list[Trial]:
+    """All trials, ordered trial-major so that an early stop leaves every planner comparable."""
+    if configs < 1 or trials < 1:
+        raise ValueError(f"configs and trials must be >= 1, got {configs} and {trials}")
+    if not planners:
+        raise ValueError("no planners given")
+    suite = parse_suite(suite)
+    plan = []
+    for c, config_sequence in enumerate(np.random.SeedSequence(master_seed).spawn(configs)):
+        speeds, xs = configuration(int(config_sequence.generate_state(1)[0]))
+        trial_seeds = [int(s.generate_state(1)[0]) for s in config_sequence.spawn(trials)]
+        for t, seed in enumerate(trial_seeds):
+            plan.extend(Trial(p, c, t, seed, speeds, xs, suite) for p in planners)
+    return plan
