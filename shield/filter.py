@@ -1,0 +1,423 @@
+"""The CBVF-QP safety filter (paper §III-C, eq. ``safety_filter_qp``; spec §4) on PIQP.
+
+Given the EV state, the HV states, the post positions and the planner's nominal control
+``u_nom = [w, a]``, the filter returns the minimally modified safe control::
+
+    min_{u, ε}  ‖u − u_nom‖² + c_ε ε²
+    s.t.        L_GA V_i · u ≥ −L_f0 V_i − k_α V_i − min_{u_h ∈ U_h} L_GB V_i · u_h − ε
+                u ∈ U (EV box),  ε ≥ 0
+
+with one constraint per HV (5D value function) and one per each of the ``n_posts`` nearest
+posts (3D value function, no disturbance term). The disturbance minimum over the HV's box
+has the closed form ``g · mid − |g| · half`` with ``g = L_GB V``, ``mid``/``half`` the box's
+centre and half-widths.
+
+Time per call is split into three parts (all reported in :class:`FilterResult`):
+
+1. one jitted JAX function: relative states, the value and gradient queries of every
+   constraint, the Lie derivatives and the disturbance minimum (the 3 nearest posts are
+   chosen inside it too), packed into one ``(K, 5)`` array so that one device-to-host copy
+   suffices;
+2. a numpy build of the dense QP over ``z = [w, a, ε]``;
+3. PIQP's dense solver, set up once per constraint count and then only updated.
+
+If the (box-clipped) nominal control already satisfies every constraint with ``ε = 0`` it is
+the QP's exact minimiser, and the solver is skipped (status ``"NOMINAL_FEASIBLE"``). If PIQP
+does not report solved, or anything is non-finite, the filter falls back to a bang-bang
+control that maximises the worst-case ``V̇`` of the most critical constraint (see
+:func:`fallback_control`); it never raises and never returns NaN inside the control loop.
+Wrongly shaped or non-finite *inputs* raise ``ValueError`` at the API boundary.
+
+Units: states ``[px, py, θ, v]`` (m, m, rad, m/s), controls ``[w, a]`` (rad/s, m/s²),
+``k_α`` in 1/s, values in the value function's units (m for the footprint failure set).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import piqp
+
+from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
+from shield.relative import (
+    hv_control_jacobian,
+    hv_disturbance_jacobian,
+    hv_drift,
+    post_control_jacobian,
+    post_drift,
+    post_relative_state,
+    relative_state,
+)
+
+# k_α (1/s) of α(V) = k_α V. Reasoning in docs/shield_filter.md: with the 0.1 s zero-order
+# hold the allowed decay per step is k_α·dt = 0.2 of the current value, small enough that
+# the first-order CBVF condition is not defeated by the hold, large enough that the filter
+# does not brake for objects it is moving away from safely.
+DEFAULT_K_ALPHA = 2.0
+DEFAULT_C_EPS = 1e8  # spec §4 / paper
+DEFAULT_N_POSTS = 3  # spec §4
+
+# A constraint counts as active when its slack at the returned control, ε included, is
+# below this (in V/s); PIQP's own tolerance is 1e-8.
+ACTIVE_TOL = 1e-6
+# |u − u_nom| above this (per component) means the filter changed the control.
+MODIFIED_TOL = 1e-7
+# A Lie-derivative component smaller than this leaves that control component to the
+# nominal in the fallback: the value does not care about it.
+_FALLBACK_GRAD_TOL = 1e-9
+
+STATUS_NOMINAL = "NOMINAL_FEASIBLE"
+STATUS_NO_CONSTRAINTS = "NO_CONSTRAINTS"
+STATUS_FALLBACK = "FALLBACK"
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """What one call of the safety filter returned.
+
+    Attributes:
+        control: ``(2,)`` safe control ``[w, a]`` inside the EV box; never NaN.
+        nominal: ``(2,)`` the nominal control as given.
+        kinds: per constraint ``"hv"`` or ``"post"``, HVs first.
+        labels: per constraint ``"hv<i>"`` (row of ``hvs``) or ``"post<j>"`` (row of ``posts``).
+        values: ``(K,)`` value ``V`` at the current relative state (−inf if non-finite).
+        margins: ``(K,)`` slack of each constraint at the returned control *without* ε,
+            ``L_GA V·u + L_f0 V + k_α V + min L_GB V·u_h`` (V/s): ``≥ 0`` means it holds on its
+            own, negative means it holds only thanks to ε (or not at all, in the fallback);
+            −inf if non-finite.
+        active: ``(K,)`` whether the constraint is tight at the returned control.
+        slack: ``ε`` of the QP; in the fallback, the smallest ε that would make the returned
+            control feasible (``max(0, −min margin)``).
+        modified: whether ``control`` differs from ``nominal``.
+        status: PIQP's status name (e.g. ``"PIQP_SOLVED"``), ``"NOMINAL_FEASIBLE"``,
+            ``"NO_CONSTRAINTS"`` or ``"FALLBACK"`` when nothing was solved.
+        iterations: PIQP iterations (0 when it was not called).
+        query_time_s: time of the jitted JAX part, host copy included.
+        build_time_s: time to build the QP in numpy.
+        solve_time_s: time of PIQP's update + solve.
+        total_time_s: wall time of the whole call, validation included.
+        fallback_used: whether the bang-bang fallback produced ``control``.
+        reason: why the fallback was used ("" otherwise).
+    """
+
+    control: np.ndarray
+    nominal: np.ndarray
+    kinds: tuple[str, ...]
+    labels: tuple[str, ...]
+    values: np.ndarray
+    margins: np.ndarray
+    active: np.ndarray
+    slack: float
+    modified: bool
+    status: str
+    iterations: int
+    query_time_s: float
+    build_time_s: float
+    solve_time_s: float
+    total_time_s: float
+    fallback_used: bool
+    reason: str
+
+    @property
+    def min_value(self) -> float:
+        """Smallest value over all constraints (+inf when there are none)."""
+        return float(self.values.min()) if self.values.size else math.inf
+
+
+def disturbance_minimum(g: Any, low: Any, high: Any, xp: Any = jnp) -> Any:
+    """``min_{u_h ∈ [low, high]} g · u_h`` in closed form, over the last axis of ``g (..., 2)``."""
+    low, high = xp.asarray(low), xp.asarray(high)
+    mid, half = (low + high) / 2, (high - low) / 2
+    return xp.sum(g * mid - xp.abs(g) * half, axis=-1)
+
+
+def _constraint_terms(hv_vf: Any, post_vf: Any, ego: jax.Array, hvs: jax.Array,
+                      posts: jax.Array, n_posts: int) -> jax.Array:
+    """Per-constraint ``[V, L_GA V (2), L_f0 V + min L_GB V u_h, index]``, ``(M + n_posts, 5)``.
+
+    ``n_posts`` (static) nearest posts by centre distance; ``index`` is the row in ``hvs``
+    or ``posts`` (as float, exact for these sizes).
+    """
+    dtype = jnp.result_type(float)
+    ego = ego.astype(dtype)
+    blocks = []
+    if hvs.shape[0]:
+        x_h = relative_state(ego[None, :], hvs.astype(dtype))
+        v_h, dv_h = hv_vf.value_and_grad(x_h)
+        lga_h = jnp.einsum("md,mdk->mk", dv_h, hv_control_jacobian(x_h))
+        lf0_h = jnp.sum(dv_h * hv_drift(x_h), axis=-1)
+        lgb_h = jnp.einsum("md,mdk->mk", dv_h, hv_disturbance_jacobian(x_h))
+        dmin_h = disturbance_minimum(lgb_h, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high)
+        index_h = jnp.arange(hvs.shape[0], dtype=dtype)
+        blocks.append(jnp.column_stack([v_h, lga_h, lf0_h + dmin_h, index_h]))
+    if n_posts:
+        posts = posts.astype(dtype)
+        dist2 = jnp.sum((posts - ego[None, :2]) ** 2, axis=-1)
+        _, nearest = jax.lax.top_k(-dist2, n_posts)
+        x_p = post_relative_state(ego[None, :], posts[nearest])
+        v_p, dv_p = post_vf.value_and_grad(x_p)
+        lga_p = jnp.einsum("md,mdk->mk", dv_p, post_control_jacobian(x_p))
+        lf0_p = jnp.sum(dv_p * post_drift(x_p), axis=-1)
+        blocks.append(jnp.column_stack([v_p, lga_p, lf0_p, nearest.astype(dtype)]))
+    return jnp.concatenate(blocks, axis=0)
+
+
+def fallback_control(values: np.ndarray, rows: np.ndarray, u_nom: np.ndarray,
+                     low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, int]:
+    """Bang-bang control maximising the worst-case ``V̇`` of the most critical constraint.
+
+    The most critical constraint is the one with the lowest value among those whose value and
+    Lie derivative ``rows (K, 2)`` are finite. Each control component goes to the box's upper
+    bound where ``L_GA V`` is positive, to the lower where negative, and stays at the clipped
+    nominal where the value is insensitive to it. With no usable constraint the EV brakes
+    straight (``w = 0``, ``a = a_min``), the safest control without information.
+
+    Returns the control ``(2,)`` and the index of the constraint used (−1 for braking).
+    """
+    usable = np.isfinite(values) & np.all(np.isfinite(rows), axis=1)
+    if not usable.any():
+        return np.array([np.clip(0.0, low[0], high[0]), low[1]]), -1
+    critical = int(np.flatnonzero(usable)[np.argmin(values[usable])])
+    g = rows[critical]
+    nominal = np.clip(np.nan_to_num(u_nom), low, high)
+    control = np.where(g > _FALLBACK_GRAD_TOL, high, np.where(g < -_FALLBACK_GRAD_TOL, low, nominal))
+    return control, critical
+
+
+@dataclass(frozen=True)
+class QPSolution:
+    """PIQP's answer: ``z = [w, a, ε]`` ``(3,)``, its status name and iteration count."""
+
+    z: np.ndarray
+    status: str
+    iterations: int
+
+    @property
+    def solved(self) -> bool:
+        return self.status == "PIQP_SOLVED" and bool(np.all(np.isfinite(self.z)))
+
+
+@dataclass(frozen=True)
+class CBVFQP:
+    """``min ‖u − u_nom‖² + c_ε ε²`` s.t. ``rows · u + ε ≥ rhs``, ``u ∈ box``, ``ε ≥ 0`` on PIQP.
+
+    The QP over ``z = [w, a, ε]`` is ``½ zᵀ diag(2, 2, 2c_ε) z − 2 u_nomᵀ u``. PIQP's dense
+    solver is set up once per constraint count ``K`` (``P`` and the bounds never change) and
+    afterwards only ``c``, ``G`` and ``h_l`` are updated. ``c_ε`` is used as is: tests compare
+    the answer with an exact active-set enumeration (≤ 1e-6 on ``u``).
+    """
+
+    c_eps: float = DEFAULT_C_EPS
+    box: ControlBox = EV_CONTROL_BOX
+    max_iter: int = 250  # PIQP's default; the QPs here take 10–40
+    _solvers: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def solve(self, rows: np.ndarray, rhs: np.ndarray, u_nom: np.ndarray) -> QPSolution:
+        """Solve for constraint rows ``(K, 2)``, right-hand sides ``(K,)`` and ``u_nom (2,)``."""
+        k = rows.shape[0]
+        g = np.empty((k, 3), order="F")
+        g[:, :2] = rows
+        g[:, 2] = 1.0
+        rhs = np.ascontiguousarray(rhs, dtype=float)
+        c = np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
+        solver = self._solvers.get(k)
+        if solver is None:
+            solver = piqp.DenseSolver()
+            solver.settings.verbose = False
+            solver.settings.max_iter = self.max_iter
+            low, high = self.box.low, self.box.high
+            solver.setup(P=np.diag([2.0, 2.0, 2.0 * self.c_eps]), c=c, G=g, h_l=rhs,
+                         h_u=np.full(k, np.inf), x_l=np.array([low[0], low[1], 0.0]),
+                         x_u=np.array([high[0], high[1], np.inf]))
+            self._solvers[k] = solver
+        else:
+            solver.update(c=c, G=g, h_l=rhs)
+        status = solver.solve()
+        solution = QPSolution(np.array(solver.result.x, dtype=float),
+                              getattr(status, "name", str(status)), int(solver.result.info.iter))
+        if not solution.solved:
+            self._solvers.pop(k, None)  # start the next call from a fresh setup
+        return solution
+
+
+def _check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, array.shape)):
+        wanted = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {wanted}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array!r}")
+    return array
+
+
+@dataclass(frozen=True)
+class SafetyFilter:
+    """The CBVF-QP shield. Build with :meth:`from_value_functions`; call it every control step.
+
+    Attributes:
+        hv_vf: the EV–HV value function (5D relative state).
+        post_vf: the EV–post value function (3D relative state).
+        k_alpha: gain of ``α(V) = k_α V`` (1/s).
+        n_posts: how many nearest posts get a constraint.
+        c_eps: weight of ``ε²``.
+        max_iter: PIQP's iteration limit (beyond it: the fallback).
+
+    Control bounds are the scenario's ``EV_CONTROL_BOX``; the disturbance bounds
+    ``HV_CONTROL_BOX``.
+
+    The filter keeps one PIQP solver per constraint count (set up once, then updated, see
+    :class:`CBVFQP`); that cache is the only mutable state and does not change results.
+    """
+
+    hv_vf: Any
+    post_vf: Any
+    k_alpha: float = DEFAULT_K_ALPHA
+    n_posts: int = DEFAULT_N_POSTS
+    c_eps: float = DEFAULT_C_EPS
+    max_iter: int = 250
+    _terms: Callable[..., jax.Array] = field(default=None, repr=False, compare=False)
+    _qp: CBVFQP = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name, vf in (("hv_vf", self.hv_vf), ("post_vf", self.post_vf)):
+            if not callable(getattr(vf, "value_and_grad", None)):
+                raise ValueError(f"{name} must have a value_and_grad(x) method")
+        if not (math.isfinite(self.k_alpha) and self.k_alpha > 0):
+            raise ValueError(f"k_alpha must be a positive finite number (1/s), got {self.k_alpha}")
+        if not (math.isfinite(self.c_eps) and self.c_eps > 0):
+            raise ValueError(f"c_eps must be a positive finite number, got {self.c_eps}")
+        if int(self.n_posts) != self.n_posts or self.n_posts < 0:
+            raise ValueError(f"n_posts must be a non-negative integer, got {self.n_posts}")
+        if int(self.max_iter) != self.max_iter or self.max_iter < 1:
+            raise ValueError(f"max_iter must be a positive integer, got {self.max_iter}")
+        if self._terms is None:
+            object.__setattr__(self, "_terms",
+                               jax.jit(_constraint_terms, static_argnames=("n_posts",)))
+        if self._qp is None:
+            object.__setattr__(self, "_qp", CBVFQP(float(self.c_eps), EV_CONTROL_BOX,
+                                                   int(self.max_iter)))
+
+    @classmethod
+    def from_value_functions(cls, vfs: Any, k_alpha: float = DEFAULT_K_ALPHA,
+                             n_posts: int = DEFAULT_N_POSTS, c_eps: float = DEFAULT_C_EPS,
+                             max_iter: int = 250) -> "SafetyFilter":
+        """Filter over ``vfs``, a :class:`shield.value_function.SafetyValueFunctions`
+        (attributes ``hv`` and ``post``, each a JAX pytree with ``value_and_grad``)."""
+        if not (hasattr(vfs, "hv") and hasattr(vfs, "post")):
+            raise ValueError("vfs must have the value functions .hv and .post")
+        return cls(vfs.hv, vfs.post, float(k_alpha), int(n_posts), float(c_eps), int(max_iter))
+
+    # -- the control-loop entry point ------------------------------------------------------
+
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> FilterResult:
+        """Safe control for ``ego (4,)``, ``hvs (M, 4)``, ``posts (P, 2)`` and ``u_nom (2,)``.
+
+        Raises ValueError for wrongly shaped or non-finite inputs; never raises afterwards.
+        """
+        t0 = time.perf_counter()
+        ego = _check_array("ego", ego, (4,))
+        hvs = _check_array("hvs", hvs, (None, 4))
+        posts = _check_array("posts", posts, (None, 2))
+        u_nom = _check_array("u_nom", u_nom, (2,))
+        n_hv, n_post = hvs.shape[0], min(self.n_posts, posts.shape[0])
+        if n_hv + n_post == 0:
+            control = np.clip(u_nom, EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+            empty = np.zeros(0)
+            return FilterResult(control, u_nom, (), (), empty, empty, np.zeros(0, bool), 0.0,
+                                _modified(control, u_nom), STATUS_NO_CONSTRAINTS, 0, 0.0, 0.0,
+                                0.0, time.perf_counter() - t0, False, "")
+        try:
+            return self._filter(t0, ego, hvs, posts, u_nom, n_hv, n_post)
+        except Exception as error:  # the control loop must go on: fall back, say why
+            return self._fallback(t0, u_nom, np.full(n_hv + n_post, -np.inf),
+                                  np.full((n_hv + n_post, 2), np.nan), np.zeros(n_hv + n_post),
+                                  _kinds(n_hv, n_post), _labels(n_hv, np.arange(n_post) * -1 - 1),
+                                  f"exception: {type(error).__name__}: {error}", 0.0, 0.0, 0.0,
+                                  "FALLBACK", 0)
+
+    def _filter(self, t0: float, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray,
+                u_nom: np.ndarray, n_hv: int, n_post: int) -> FilterResult:
+        terms = np.asarray(self._terms(self.hv_vf, self.post_vf, ego, hvs, posts, n_posts=n_post),
+                           dtype=float)
+        t1 = time.perf_counter()
+        values, rows, drift = terms[:, 0], terms[:, 1:3], terms[:, 3]
+        kinds = _kinds(n_hv, n_post)
+        labels = _labels(n_hv, terms[n_hv:, 4])
+        # Constraint in the form rows · u + ε ≥ rhs.
+        offset = drift + self.k_alpha * values
+        rhs = -offset
+        low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
+        if not (np.all(np.isfinite(terms[:, :4]))):
+            return self._fallback(t0, u_nom, values, rows, offset, kinds, labels,
+                                  "non-finite value or gradient", t1 - t0, 0.0, 0.0,
+                                  STATUS_FALLBACK, 0)
+
+        clipped = np.clip(u_nom, low, high)
+        if np.all(rows @ clipped >= rhs):
+            t2 = time.perf_counter()
+            return self._result(t0, clipped, u_nom, values, rows, offset, 0.0, kinds, labels,
+                                STATUS_NOMINAL, 0, t1 - t0, t2 - t1, 0.0)
+
+        t2 = time.perf_counter()
+        solution = self._qp.solve(rows, rhs, u_nom)
+        t3 = time.perf_counter()
+        if not solution.solved:
+            why = (f"PIQP status {solution.status}" if solution.status != "PIQP_SOLVED"
+                   else "non-finite solution")
+            return self._fallback(t0, u_nom, values, rows, offset, kinds, labels, why,
+                                  t1 - t0, t2 - t1, t3 - t2, solution.status,
+                                  solution.iterations)
+        z, status_name, iterations = solution.z, solution.status, solution.iterations
+        control = np.clip(z[:2], low, high)  # PIQP honours bounds to ~1e-9; make it exact
+        return self._result(t0, control, u_nom, values, rows, offset, max(float(z[2]), 0.0),
+                            kinds, labels, status_name, iterations, t1 - t0, t2 - t1, t3 - t2)
+
+    # -- assembling results ----------------------------------------------------------------
+
+    def _result(self, t0: float, control: np.ndarray, u_nom: np.ndarray, values: np.ndarray,
+                rows: np.ndarray, offset: np.ndarray, slack: float, kinds: tuple[str, ...],
+                labels: tuple[str, ...], status: str, iterations: int, query: float,
+                build: float, solve: float, fallback: bool = False,
+                reason: str = "") -> FilterResult:
+        with np.errstate(invalid="ignore"):
+            margins = rows @ control + offset
+        margins = np.where(np.isfinite(margins), margins, -np.inf)
+        values = np.where(np.isfinite(values), values, -np.inf)
+        active = margins + slack <= ACTIVE_TOL
+        return FilterResult(control, u_nom, kinds, labels, values, margins, active, float(slack),
+                            _modified(control, u_nom), status, iterations, query, build, solve,
+                            time.perf_counter() - t0, fallback, reason)
+
+    def _fallback(self, t0: float, u_nom: np.ndarray, values: np.ndarray, rows: np.ndarray,
+                  offset: np.ndarray, kinds: tuple[str, ...], labels: tuple[str, ...],
+                  why: str, query: float, build: float, solve: float, status: str,
+                  iterations: int) -> FilterResult:
+        low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
+        control, critical = fallback_control(values, rows, u_nom, low, high)
+        used = labels[critical] if critical >= 0 else "none usable: brake straight"
+        with np.errstate(invalid="ignore"):
+            margins = rows @ control + offset
+        finite = margins[np.isfinite(margins)]
+        slack = max(0.0, -float(finite.min())) if finite.size else 0.0
+        return self._result(t0, control, u_nom, values, rows, offset, slack, kinds, labels,
+                            status, iterations, query, build, solve, True,
+                            f"{why}; bang-bang on {used}")
+
+
+def _modified(control: np.ndarray, u_nom: np.ndarray) -> bool:
+    return bool(np.any(np.abs(control - u_nom) > MODIFIED_TOL))
+
+
+def _kinds(n_hv: int, n_post: int) -> tuple[str, ...]:
+    return ("hv",) * n_hv + ("post",) * n_post
+
+
+def _labels(n_hv: int, post_index: np.ndarray) -> tuple[str, ...]:
+    posts = tuple(f"post{int(j)}" if j >= 0 else "post?" for j in post_index)
+    return tuple(f"hv{i}" for i in range(n_hv)) + posts

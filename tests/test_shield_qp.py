@@ -1,0 +1,90 @@
+"""The CBVF-QP on PIQP against an exact active-set enumeration, despite c_ε = 1e8."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _shield_helpers import best_margin, exact_qp
+from highway_uturn.constants import EV_CONTROL_BOX
+from shield.filter import CBVFQP, DEFAULT_C_EPS
+
+LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
+
+
+def test_exact_solver_hand_cases():
+    # No binding constraint: the (box-clipped) nominal, no slack.
+    z = exact_qp(np.array([0.1, 0.2]), [[1.0, 0.0]], [-5.0], LOW, HIGH, 1e8)
+    np.testing.assert_allclose(z, [0.1, 0.2, 0.0], atol=1e-12)
+    z = exact_qp(np.array([3.0, -2.0]), [[1.0, 0.0]], [-5.0], LOW, HIGH, 1e8)
+    np.testing.assert_allclose(z, [HIGH[0], LOW[1], 0.0], atol=1e-12)
+    # One binding half-plane a + ε >= 0.5: the soft constraint's trade-off, 2a = λ = 2c_ε ε,
+    # leaves ε = a / c_ε > 0 although u = [0, 0.5] would be feasible: ε ≈ λ / (2 c_ε) ≈ 5e-9.
+    z = exact_qp(np.array([0.0, 0.0]), [[0.0, 1.0]], [0.5], LOW, HIGH, 1e8)
+    a = 0.5 / (1 + 1e-8)
+    np.testing.assert_allclose(z, [0.0, a, a * 1e-8], atol=1e-15)
+    # Infeasible a >= 1.5 with a <= 1: a = 1 and ε = 0.5.
+    z = exact_qp(np.array([0.0, 0.0]), [[0.0, 1.0]], [1.5], LOW, HIGH, 1e8)
+    np.testing.assert_allclose(z, [0.0, 1.0, 0.5], atol=1e-12)
+    # Infeasible inside the box only through the nominal's pull: w >= 2 (w_max ≈ 1.047).
+    z = exact_qp(np.array([0.0, 0.3]), [[1.0, 0.0]], [2.0], LOW, HIGH, 1e8)
+    np.testing.assert_allclose(z, [HIGH[0], 0.3, 2.0 - HIGH[0]], atol=1e-12)
+
+
+def _instance(rng, k):
+    scale = rng.choice([0.05, 1.0, 5.0], size=(k, 1))
+    rows = rng.normal(size=(k, 2)) * scale
+    rhs = rng.normal(size=k) * rng.choice([0.1, 1.0, 3.0])
+    u_nom = rng.uniform(-2.0, 2.0, size=2)
+    return rows, rhs, u_nom
+
+
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_piqp_matches_exact_solver(k):
+    rng = np.random.default_rng(k)
+    qp = CBVFQP(DEFAULT_C_EPS)
+    n_infeasible = 0
+    for _ in range(150):
+        rows, rhs, u_nom = _instance(rng, k)
+        solution = qp.solve(rows, rhs, u_nom)
+        assert solution.solved, solution.status
+        z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
+        np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-6)
+        np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-7)
+        n_infeasible += z_exact[2] > 1e-6
+    # the instances exercise both regimes
+    assert 10 < n_infeasible < 140
+
+
+def test_piqp_slack_zero_iff_feasible():
+    rng = np.random.default_rng(7)
+    qp = CBVFQP(DEFAULT_C_EPS)
+    for _ in range(200):
+        rows, rhs, u_nom = _instance(rng, 4)
+        t = best_margin(rows, rhs, LOW, HIGH)
+        eps = qp.solve(rows, rhs, u_nom).z[2]
+        if t > 1e-6:
+            # feasible: only the soft constraint's ε = λ / (2 c_ε) with λ = O(1..100)
+            assert eps < 1e-6
+        elif t < -1e-6:
+            assert eps > 0.9 * (-t) / (1 + np.abs(rows).sum(axis=1).max())  # a real, not a rounding, slack
+            assert eps >= -t - 1e-7  # ε cannot undercut the best achievable violation
+
+
+def test_solver_reused_and_resized():
+    qp = CBVFQP(DEFAULT_C_EPS)
+    rng = np.random.default_rng(3)
+    for k in (2, 2, 3, 2):
+        rows, rhs, u_nom = _instance(rng, k)
+        z = qp.solve(rows, rhs, u_nom).z
+        np.testing.assert_allclose(z, exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS), atol=1e-6)
+    assert sorted(qp._solvers) == [2, 3]
+
+
+def test_iteration_limit_reports_unsolved():
+    qp = CBVFQP(DEFAULT_C_EPS, max_iter=1)
+    rows, rhs = np.array([[1.0, 1.0], [-1.0, 2.0]]), np.array([0.5, 3.0])
+    solution = qp.solve(rows, rhs, np.zeros(2))
+    assert not solution.solved
+    assert solution.status == "PIQP_MAX_ITER_REACHED"
+    assert 2 not in qp._solvers  # the next call starts afresh
