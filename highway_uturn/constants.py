@@ -89,3 +89,33 @@ SUCCESS_HOLD_STEPS = 5
 # HV scenario draws (spec §2, ours for the positions): speeds U[0.5, 2.0] m/s.
 HV_COUNT = 2
 HV_SPEED_RANGE = (0.5, 2.0)
+
+# --- HV scenario and behaviour (ours; the environment's part, see docs/environment.md) ---
+# Initial x positions (m) of the HVs in the lower lane centre (theta = 0), front HV first.
+# Drawn uniformly from these ranges so that the HVs reach the opening (x in [0, 3]) while
+# the EV turns: at U[0.5, 2] m/s the front HV arrives after 0.75-8 s. The ranges are 2 m
+# apart, so the HVs never start with overlapping footprints (centre gap >= 2 m).
+HV_X_RANGES = ((-4.0, -1.5), (-9.0, -6.0))
+# The paper's three behaviours, drawn uniformly per HV and trial; "random" (bounded uniform
+# random controls) is ours and only used when asked for.
+HV_MODES_PAPER = ("cooperative", "oblivious", "adversarial")
+HV_MODES = HV_MODES_PAPER + ("random",)
+
+# Intelligent driver model scaled to the 1:4 world (stock highway-env values are for 5 m
+# cars at highway speeds). Lengths scale by 1/4; times by sqrt(1/4) (Froude scaling, which
+# keeps accelerations); accelerations stay inside the HV box [-1, 1] m/s².
+IDM_ACC_MAX = HV_CONTROL_BOX.a_max  # 1.0 m/s² (stock 6)
+IDM_COMFORT_ACC_MAX = 0.5  # a (stock 3): half the maximum, as in stock
+IDM_COMFORT_ACC_MIN = HV_CONTROL_BOX.a_min  # -b = -1.0 m/s² (stock -5)
+IDM_DISTANCE_WANTED = VEHICLE_LENGTH + 5.0 / 4  # 2.25 m centre to centre (stock 5 + 5)
+IDM_TIME_WANTED = 0.75  # s (stock 1.5)
+IDM_DELTA = 4.0  # velocity exponent (stock 4)
+
+# HV lane keeping: heading reference -atan(K_LAT * lateral offset), yaw rate
+# K_HEADING * heading error, clipped to the HV box.
+HV_LANE_GAIN_LATERAL = 1.0  # 1/m
+HV_LANE_GAIN_HEADING = 2.0  # 1/s
+
+# Observation bounds on positions (m): anything reachable in an episode from the road
+# (<= 4 m/s for 10 s) lies well inside; gymnasium warns about infinite bounds.
+OBS_POSITION_BOUND = 100.0
