@@ -1,0 +1,401 @@
+"""The NMPC baseline's nonlinear program in CasADi, built once and re-solved with IPOPT.
+
+Transcription: **multiple shooting** on the exact zero-order-hold (ZOH) map of
+``highway_uturn.kinematics``. Decision vector ``z = [vec(X), vec(U)]`` with states
+``X (4, N+1)`` and controls ``U (2, N)``; the defects ``X[:, k+1] − F(X[:, k], U[:, k]) = 0`` are
+equality constraints. Why multiple shooting and not single shooting or collocation:
+
+- the simulator's discrete map ``F`` is known in closed form, so collocation (which would
+  approximate the ODE between samples by a polynomial) would only add variables and a model
+  mismatch; multiple shooting keeps the planner's model identical to the simulator's;
+- over 50 steps single shooting makes every late state (and every collision constraint on it)
+  a deeply nested function of all earlier controls — badly conditioned for IPOPT — while
+  multiple shooting keeps each constraint local (sparse Jacobian/Hessian) and lets the warm
+  start carry a state trajectory as well as controls.
+
+``F`` is the same closed form as :func:`highway_uturn.kinematics.unicycle_flow` written again
+over CasADi symbols (those functions index with ``state[..., i]`` and call ``xp.stack``,
+which CasADi symbols do not support). Two deliberate differences, both exact on the feasible
+set: (1) the heading is not wrapped — the NLP's ``θ`` is continuous so the dynamics stay
+smooth, and the cost's heading error is periodic instead; (2) the simulator's speed-bound
+clipping of the acceleration is replaced by the state bounds ``v_k ∈ [SPEED_MIN, SPEED_MAX]``
+— the speed is affine in time over a period, so where those bounds hold the clipping is
+inactive and both maps agree (tested against ``unicycle_step``).
+
+Cost (analogue of ``J_perf``, spec §4), with ``x_g = GOAL_STATE``::
+
+    J = Σ_{k=1..N}   w_goal (Q_x Δpx² + Q_y Δpy² + Q_θ · 2(1 − cos Δθ) + Q_v Δv²)
+                   + w_reg (γ_turn m(py) m(cos θ) + γ_b (m(py − Y_MAX)² + m(Y_MIN − py)²))
+      + Σ_{k=0..N−1} w_reg γ_spin w_k² exp(−c_v v_k²)
+
+Departures needed for IPOPT (a C² problem), each small near the optimum:
+
+- wrapped heading error squared → ``2(1 − cos Δθ)``: periodic and smooth, equal to ``Δθ²``
+  up to ``O(Δθ⁴)``; the wrapped square has a kink at ``Δθ = ±π`` — exactly the start of the
+  U-turn — where its gradient jumps from ``+2π`` to ``−2π``. (At ``±π`` the replacement is 4
+  instead of ``π²``: the heading pull far from the goal is weaker.)
+- ``max(0, x)`` → ``m(x) = (x + sqrt(x² + ε²)) / 2`` with ``ε = smooth_eps``: ``C^∞``,
+  overestimates ``max`` by at most ``ε/2`` (at ``x = 0``) and by ``ε²/(4|x|)`` away from 0.
+- state terms are summed over ``x_1..x_N`` (``x_0`` is fixed, its terms are constant) and the
+  spin term pairs ``w_k`` with the speed ``v_k`` at which it is applied.
+
+Constraints, besides the defects: ``U`` in ``EV_CONTROL_BOX`` and ``v`` in the speed range
+(simple bounds on ``z``); collision avoidance at every step ``k = 1..N`` as
+``|c − o|² − R² ≥ 0`` (squared, so smooth everywhere):
+
+- HVs (every HV, constant-velocity prediction supplied as parameters): with the default
+  footprint model, the 4 pairs of dual-circle centres, ``R = FOOTPRINT_HV_RADIUS + margin``;
+  with the paper's point model, EV centre to HV centre, ``R = POINT_MODEL_HV_RADIUS + margin``;
+- posts: ``posts_per_step`` posts per step (chosen by the caller, see ``planners.nmpc``),
+  each against both EV circles, ``R = FOOTPRINT_POST_RADIUS + margin`` (point model: EV centre,
+  ``POINT_MODEL_POST_RADIUS + margin``).
+
+Each obstacle slot carries an ``active`` flag parameter: an inactive slot's constraint reads
+``1 ≥ 0`` (no gradient), so absent HVs and missing posts cost nothing and the NLP's structure
+(and the compiled solver) never changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from highway_uturn.constants import (
+    CIRCLE_OFFSET,
+    DT,
+    EV_CONTROL_BOX,
+    FOOTPRINT_HV_RADIUS,
+    FOOTPRINT_POST_RADIUS,
+    GOAL_STATE,
+    HV_COUNT,
+    POINT_MODEL_HV_RADIUS,
+    POINT_MODEL_POST_RADIUS,
+    SPEED_MAX,
+    SPEED_MIN,
+    Y_MAX,
+    Y_MIN,
+)
+
+STATE_DIM = 4
+CONTROL_DIM = 2
+COLLISION_MODELS = ("footprint", "point")
+
+# Same switch as highway_uturn.kinematics: below this |w| the closed form divides by ~0.
+_SMALL_YAW_RATE = 1e-2
+# IPOPT's final statuses that mean "converged".
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclass(frozen=True)
+class NMPCConfig:
+    """Settings of the NMPC baseline.
+
+    Cost weights ``q_diag`` (Q of ``J_goal``), ``gamma_turn``, ``gamma_b``, ``gamma_spin``,
+    ``c_v`` are the paper's (spec §4); ``w_goal``, ``w_reg`` are the project's (the paper does
+    not give them). ``smooth_eps`` (m for ``py``, dimensionless for ``cos θ``) is the width of
+    the smooth ``max``. ``margin`` (m) inflates every collision radius. ``max_wall_time`` (s)
+    and ``max_iter`` bound one IPOPT solve.
+    """
+
+    horizon: int = 50
+    dt: float = DT
+    w_goal: float = 1.0
+    w_reg: float = 1.0
+    q_diag: tuple[float, float, float, float] = (0.0, 20.0, 5.0, 1.0)
+    gamma_turn: float = 50.0
+    gamma_b: float = 20.0
+    gamma_spin: float = 1.0
+    c_v: float = 5.0
+    smooth_eps: float = 0.05
+    collision_model: str = "footprint"
+    margin: float = 0.0
+    max_hvs: int = HV_COUNT
+    posts_per_step: int = 3
+    max_iter: int = 500
+    max_wall_time: float = 2.0
+    tol: float = 1e-6
+    constraint_tol: float = 1e-5
+    warm_multipliers: bool = True
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if not self.dt > 0:
+            raise ValueError(f"dt must be > 0 s, got {self.dt}")
+        if len(self.q_diag) != STATE_DIM or min(self.q_diag) < 0:
+            raise ValueError(f"q_diag must be 4 non-negative weights, got {self.q_diag}")
+        if min(self.w_goal, self.w_reg, self.gamma_turn, self.gamma_b, self.gamma_spin, self.c_v) < 0:
+            raise ValueError("cost weights must be non-negative")
+        if not self.smooth_eps > 0:
+            raise ValueError(f"smooth_eps must be > 0, got {self.smooth_eps}")
+        if self.collision_model not in COLLISION_MODELS:
+            raise ValueError(f"collision_model must be one of {COLLISION_MODELS}, got {self.collision_model!r}")
+        if self.margin < 0:
+            raise ValueError(f"margin must be >= 0 m, got {self.margin}")
+        if self.max_hvs < 0 or self.posts_per_step < 0:
+            raise ValueError("max_hvs and posts_per_step must be >= 0")
+        if self.max_iter < 1 or not self.max_wall_time > 0:
+            raise ValueError("max_iter must be >= 1 and max_wall_time > 0 s")
+
+    @property
+    def hv_radius(self) -> float:
+        """Collision radius (m) between the modelled shapes of EV and HV."""
+        base = FOOTPRINT_HV_RADIUS if self.collision_model == "footprint" else POINT_MODEL_HV_RADIUS
+        return base + self.margin
+
+    @property
+    def post_radius(self) -> float:
+        """Collision radius (m) between the EV's modelled shape and a post centre."""
+        base = FOOTPRINT_POST_RADIUS if self.collision_model == "footprint" else POINT_MODEL_POST_RADIUS
+        return base + self.margin
+
+    @property
+    def circles(self) -> int:
+        """Circles per vehicle in the collision model (2 dual-circle, 1 point)."""
+        return 2 if self.collision_model == "footprint" else 1
+
+
+# --- model and cost terms, generic over numpy and casadi --------------------------------
+
+
+def zoh_unicycle_step(state: Any, control: Any, dt: float = DT) -> Any:
+    """Exact ZOH unicycle step over CasADi symbols (``state (4,)``, ``control (2,)``).
+
+    Same closed form and small-``w`` Taylor branch as ``unicycle_flow``; no heading wrap and no
+    acceleration clipping (see the module docstring). Returns a ``(4, 1)`` CasADi expression.
+    """
+    px, py, theta, v = state[0], state[1], state[2], state[3]
+    w, a = control[0], control[1]
+    t = dt
+    theta1 = theta + w * t
+    v1 = v + a * t
+    small = ca.fabs(w) < _SMALL_YAW_RATE
+    w_safe = ca.if_else(small, 1.0, w)  # keeps the unused branch (and its derivatives) finite
+    c0, s0, c1, s1 = ca.cos(theta), ca.sin(theta), ca.cos(theta1), ca.sin(theta1)
+    dx_exact = (v1 * s1 - v * s0) / w_safe + a * (c1 - c0) / w_safe**2
+    dy_exact = (-v1 * c1 + v * c0) / w_safe + a * (s1 - s0) / w_safe**2
+    m0 = v * t + a * t**2 / 2
+    m1 = v * t**2 / 2 + a * t**3 / 3
+    m2 = v * t**3 / 6 + a * t**4 / 8
+    dx_series = c0 * m0 - w * s0 * m1 - w**2 * c0 * m2
+    dy_series = s0 * m0 + w * c0 * m1 - w**2 * s0 * m2
+    dx = ca.if_else(small, dx_series, dx_exact)
+    dy = ca.if_else(small, dy_series, dy_exact)
+    return ca.vertcat(px + dx, py + dy, theta1, v1)
+
+
+def smooth_max0(x: Any, eps: float, xp: Any = np) -> Any:
+    """Smooth ``max(0, x)``: ``(x + sqrt(x² + eps²)) / 2`` (``xp``: numpy or casadi)."""
+    return 0.5 * (x + xp.sqrt(x * x + eps * eps))
+
+
+def state_cost(state: Any, config: NMPCConfig, xp: Any = np) -> Any:
+    """Smooth goal + rule + boundary cost of one state ``[px, py, θ, v]`` (``xp``: numpy or casadi)."""
+    px, py, theta, v = state[0], state[1], state[2], state[3]
+    qx, qy, qth, qv = config.q_diag
+    gx, gy, gth, gv = (float(value) for value in GOAL_STATE)
+    goal = qx * (px - gx) ** 2 + qy * (py - gy) ** 2 + qth * 2.0 * (1.0 - xp.cos(theta - gth)) + qv * (v - gv) ** 2
+    eps = config.smooth_eps
+    rule = config.gamma_turn * smooth_max0(py, eps, xp) * smooth_max0(xp.cos(theta), eps, xp)
+    boundary = config.gamma_b * (smooth_max0(py - Y_MAX, eps, xp) ** 2 + smooth_max0(Y_MIN - py, eps, xp) ** 2)
+    return config.w_goal * goal + config.w_reg * (rule + boundary)
+
+
+def spin_cost(speed: Any, yaw_rate: Any, config: NMPCConfig, xp: Any = np) -> Any:
+    """``w_reg γ_spin w² exp(−c_v v²)`` (``xp``: numpy or casadi)."""
+    return config.w_reg * config.gamma_spin * yaw_rate**2 * xp.exp(-config.c_v * speed**2)
+
+
+def trajectory_cost(states: np.ndarray, controls: np.ndarray, config: NMPCConfig) -> float:
+    """The NLP's objective evaluated in numpy on ``states (N+1, 4)`` and ``controls (N, 2)``."""
+    states, controls = np.asarray(states, dtype=float), np.asarray(controls, dtype=float)
+    terms = state_cost(states[1:].T, config) if len(states) > 1 else np.zeros(0)
+    return float(np.sum(terms) + np.sum(spin_cost(states[:-1, 3], controls[:, 0], config)))
+
+
+def body_circle_centres(state: Any, circles: int, xp: Any = np) -> list[tuple[Any, Any]]:
+    """Collision-circle centres ``[(x, y), ...]`` of a state (front, rear; or the centre)."""
+    px, py, theta = state[0], state[1], state[2]
+    if circles == 1:
+        return [(px, py)]
+    c, s = xp.cos(theta), xp.sin(theta)
+    return [(px + CIRCLE_OFFSET * c, py + CIRCLE_OFFSET * s), (px - CIRCLE_OFFSET * c, py - CIRCLE_OFFSET * s)]
+
+
+# --- the NLP ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ParameterLayout:
+    """Shapes of the NLP's parameter vector ``p = [hv, posts]`` (row-major flattening).
+
+    ``hv``: ``(N, max_hvs, circles, 3)`` — predicted HV circle centre ``x, y`` (m) at step
+    ``k + 1`` and the HV's ``active`` flag (1 or 0). ``posts``: ``(N, posts_per_step, 3)`` —
+    post ``x, y`` (m) checked at step ``k + 1`` and its ``active`` flag.
+    """
+
+    horizon: int
+    max_hvs: int
+    circles: int
+    posts_per_step: int
+
+    @property
+    def hv_shape(self) -> tuple[int, int, int, int]:
+        return (self.horizon, self.max_hvs, self.circles, 3)
+
+    @property
+    def post_shape(self) -> tuple[int, int, int]:
+        return (self.horizon, self.posts_per_step, 3)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.hv_shape) + np.prod(self.post_shape))
+
+    def pack(self, hv: np.ndarray, posts: np.ndarray) -> np.ndarray:
+        """Flatten ``hv`` and ``posts`` (shapes above) into ``p``."""
+        hv, posts = np.asarray(hv, dtype=float), np.asarray(posts, dtype=float)
+        if hv.shape != self.hv_shape or posts.shape != self.post_shape:
+            raise ValueError(f"parameters must be {self.hv_shape} and {self.post_shape}, got {hv.shape} and {posts.shape}")
+        return np.concatenate([hv.ravel(), posts.ravel()])
+
+
+@dataclass(frozen=True)
+class NMPCProblem:
+    """The compiled NLP: IPOPT ``nlpsol`` s (cold and primal-dual warm start), bounds, layout.
+
+    ``z = [vec(X), vec(U)]`` (column-major: ``X[:, k]`` then ``U[:, k]`` contiguous);
+    ``g = [defects (4N), HV constraints, post constraints]`` with bounds ``lbg``/``ubg``.
+    """
+
+    config: NMPCConfig
+    layout: ParameterLayout
+    solver: Any  # IPOPT's default initialisation from a primal guess
+    warm_solver: Any  # IPOPT warm-started from a primal-dual point
+    lbg: np.ndarray
+    ubg: np.ndarray
+    n_defects: int
+    n_hv_constraints: int
+    n_post_constraints: int
+    constraint_function: Any  # ca.Function (z, p) -> g, for checks
+    objective_function: Any  # ca.Function (z, p) -> f
+
+    @classmethod
+    def build(cls, config: NMPCConfig) -> "NMPCProblem":
+        """Build the symbolic NLP (SX) and the IPOPT solver once."""
+        n = config.horizon
+        layout = ParameterLayout(n, config.max_hvs, config.circles, config.posts_per_step)
+        x_sym = ca.SX.sym("X", STATE_DIM, n + 1)
+        u_sym = ca.SX.sym("U", CONTROL_DIM, n)
+        p_sym = ca.SX.sym("p", layout.size)
+        n_hv_par = int(np.prod(layout.hv_shape))
+        hv_par = p_sym[:n_hv_par]
+        post_par = p_sym[n_hv_par:]
+
+        def hv_entry(k: int, j: int, c: int, field: int) -> Any:
+            return hv_par[((k * layout.max_hvs + j) * layout.circles + c) * 3 + field]
+
+        def post_entry(k: int, q: int, field: int) -> Any:
+            return post_par[(k * layout.posts_per_step + q) * 3 + field]
+
+        objective = 0
+        defects, hv_g, post_g = [], [], []
+        r_hv2, r_post2 = config.hv_radius**2, config.post_radius**2
+        for k in range(n):
+            xk, uk, xk1 = x_sym[:, k], u_sym[:, k], x_sym[:, k + 1]
+            defects.append(xk1 - zoh_unicycle_step(xk, uk, config.dt))
+            objective += state_cost(xk1, config, ca) + spin_cost(xk[3], uk[0], config, ca)
+            ego_circles = body_circle_centres(xk1, config.circles, ca)
+            for j in range(layout.max_hvs):
+                for c in range(layout.circles):
+                    ox, oy, active = hv_entry(k, j, c, 0), hv_entry(k, j, c, 1), hv_entry(k, j, c, 2)
+                    for ex, ey in ego_circles:
+                        gap = (ex - ox) ** 2 + (ey - oy) ** 2 - r_hv2
+                        hv_g.append(active * gap + (1 - active))
+            for q in range(layout.posts_per_step):
+                ox, oy, active = post_entry(k, q, 0), post_entry(k, q, 1), post_entry(k, q, 2)
+                for ex, ey in ego_circles:
+                    gap = (ex - ox) ** 2 + (ey - oy) ** 2 - r_post2
+                    post_g.append(active * gap + (1 - active))
+
+        z = ca.vertcat(ca.vec(x_sym), ca.vec(u_sym))
+        g = ca.vertcat(*defects, *hv_g, *post_g)
+        n_def, n_hv, n_post = STATE_DIM * n, len(hv_g), len(post_g)
+        lbg = np.concatenate([np.zeros(n_def), np.zeros(n_hv + n_post)])
+        ubg = np.concatenate([np.zeros(n_def), np.full(n_hv + n_post, np.inf)])
+        options = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",  # suppress IPOPT's banner
+            "ipopt.max_iter": config.max_iter,
+            "ipopt.max_wall_time": config.max_wall_time,
+            "ipopt.tol": config.tol,
+            "ipopt.constr_viol_tol": config.constraint_tol,
+            "ipopt.acceptable_tol": 1e-4,
+            "ipopt.acceptable_iter": 5,
+        }
+        # Primal-dual warm start: IPOPT starts from the given point and multipliers, pushed
+        # only slightly inside the bounds, with a small barrier parameter. Measured: it needs
+        # fewer iterations than a primal-only warm start once the previous multipliers exist,
+        # but from zero multipliers (the first solve) it needs more iterations than IPOPT's
+        # default initialisation (1.5–2.6× on three scenes), so the first solve of an episode
+        # uses the cold solver.
+        warm_options = dict(options)
+        warm_options.update({
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.warm_start_bound_push": 1e-6,
+            "ipopt.warm_start_mult_bound_push": 1e-6,
+            "ipopt.mu_init": 1e-2,
+        })
+        nlp = {"x": z, "p": p_sym, "f": objective, "g": g}
+        solver = ca.nlpsol("nmpc_cold", "ipopt", nlp, options)
+        warm_solver = ca.nlpsol("nmpc_warm", "ipopt", nlp, warm_options)
+        return cls(
+            config=config,
+            layout=layout,
+            solver=solver,
+            warm_solver=warm_solver,
+            lbg=lbg,
+            ubg=ubg,
+            n_defects=n_def,
+            n_hv_constraints=n_hv,
+            n_post_constraints=n_post,
+            constraint_function=ca.Function("g", [z, p_sym], [g]),
+            objective_function=ca.Function("f", [z, p_sym], [objective]),
+        )
+
+    @property
+    def n_variables(self) -> int:
+        return STATE_DIM * (self.config.horizon + 1) + CONTROL_DIM * self.config.horizon
+
+    def variable_bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Simple bounds on ``z``: ``X[:, 0] = x0``, ``v_k`` in the speed range, ``U`` in the EV box."""
+        n = self.config.horizon
+        x_lo = np.tile([-np.inf, -np.inf, -np.inf, SPEED_MIN], (n + 1, 1))
+        x_hi = np.tile([np.inf, np.inf, np.inf, SPEED_MAX], (n + 1, 1))
+        x_lo[0] = x_hi[0] = x0
+        u_lo = np.tile(EV_CONTROL_BOX.low, (n, 1))
+        u_hi = np.tile(EV_CONTROL_BOX.high, (n, 1))
+        return np.concatenate([x_lo.ravel(), u_lo.ravel()]), np.concatenate([x_hi.ravel(), u_hi.ravel()])
+
+    def pack(self, states: np.ndarray, controls: np.ndarray) -> np.ndarray:
+        """``z`` from ``states (N+1, 4)`` and ``controls (N, 2)``."""
+        return np.concatenate([np.asarray(states, float).ravel(), np.asarray(controls, float).ravel()])
+
+    def unpack(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``states (N+1, 4)``, ``controls (N, 2)`` from ``z``."""
+        z = np.asarray(z, dtype=float).ravel()
+        n = self.config.horizon
+        split = STATE_DIM * (n + 1)
+        return z[:split].reshape(n + 1, STATE_DIM), z[split:].reshape(n, CONTROL_DIM)
+
+    def constraint_violation(self, z: np.ndarray, p: np.ndarray, x0: np.ndarray) -> float:
+        """Largest violation of any constraint or bound of the NLP at ``z`` (0 when feasible)."""
+        g = np.asarray(self.constraint_function(z, p)).ravel()
+        lbx, ubx = self.variable_bounds(x0)
+        z = np.asarray(z, dtype=float).ravel()
+        worst = [np.max(self.lbg - g, initial=0.0), np.max(g - self.ubg, initial=0.0)]
+        worst += [np.max(lbx - z, initial=0.0), np.max(z - ubx, initial=0.0)]
+        return float(max(worst))
