@@ -1,0 +1,86 @@
+"""A scripted feedback U-turn controller: the stand-in planner of ``dualshield run``.
+
+It is not safe and not meant to be: it waits for a gap with a time-to-arrival rule, then
+turns left on an arc of radius ``TURN_RADIUS`` and tracks the target lane with a heading
+feedback. It implements :class:`planners.base.Planner` so it drops into the episode runner.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+
+import numpy as np
+
+from highway_uturn.constants import DT, EV_CONTROL_BOX, GOAL_STATE
+from highway_uturn.kinematics import clip_control, unicycle_step, wrap_angle
+from planners.base import PlanRecord
+
+TURN_RADIUS = 0.7  # m: the U-turn radius spec §2 assumes (crosses y = 0 near x = 1.3)
+CRUISE_SPEED = GOAL_STATE[3]  # m/s
+LATERAL_GAIN = 1.0  # 1/m: heading reference −atan(gain · lateral error)
+HEADING_GAIN = 2.0  # 1/s
+SPEED_GAIN = 2.0  # 1/s
+GAP_TIME = 5.0  # s: wait while an HV would reach the crossing point within this time
+CROSSING_X = 1.3  # m: where the arc crosses the centre line
+PREVIEW_STEPS = 30  # length of the nominal rollout drawn in videos
+
+
+class UTurnFeedbackController:
+    """Gap-waiting left U-turn with lane-keeping feedback (see the module docstring)."""
+
+    name = "scripted"
+
+    def __init__(self, preview_steps: int = PREVIEW_STEPS) -> None:
+        if preview_steps < 1:
+            raise ValueError(f"preview_steps must be >= 1, got {preview_steps}")
+        self.preview_steps = preview_steps
+        self._turning = False
+
+    def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
+        self._turning = False
+
+    def control(self, ev: np.ndarray, hvs: np.ndarray) -> np.ndarray:
+        """``[w, a]`` for EV state ``ev`` (4,) and HV states ``hvs`` (M, 4)."""
+        if not self._turning:
+            self._turning = not self._must_wait(hvs)
+        if not self._turning:  # brake to a stop on the spot, heading unchanged
+            return clip_control(np.array([0.0, -SPEED_GAIN * ev[3]]), EV_CONTROL_BOX)
+        return self._track(ev)
+
+    def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
+        started = time.perf_counter()
+        ev, hvs = np.asarray(observation["ego"], dtype=float), np.asarray(observation["hvs"], dtype=float)
+        action = self.control(ev, hvs)
+        controls, states = [action], [ev, unicycle_step(ev, action)]
+        for _ in range(self.preview_steps - 1):  # preview: the tracking law alone
+            controls.append(self._track(states[-1]))
+            states.append(unicycle_step(states[-1], controls[-1]))
+        record = PlanRecord(
+            nominal_controls=np.array(controls),
+            nominal_states=np.array(states),
+            candidate_states=np.zeros((0, len(states), 4)),
+            executed_control=action.copy(),
+            timings={"total": time.perf_counter() - started},
+            info={"turning": self._turning},
+        )
+        return action, record
+
+    @staticmethod
+    def _must_wait(hvs: np.ndarray) -> bool:
+        for px, _, _, v in hvs:
+            distance = CROSSING_X - px
+            if -1.0 < distance and distance < GAP_TIME * max(v, 1e-6):
+                return True
+        return False
+
+    @staticmethod
+    def _track(ev: np.ndarray) -> np.ndarray:
+        px, py, theta, v = ev
+        reference = -math.atan(LATERAL_GAIN * (py - GOAL_STATE[1]))
+        error = float(wrap_angle(reference - theta))  # facing west it is > 0: turn left
+        max_rate = max(v, 0.05) / TURN_RADIUS
+        w = float(np.clip(HEADING_GAIN * error, -max_rate, max_rate))
+        a = SPEED_GAIN * (CRUISE_SPEED - v)
+        return clip_control(np.array([w, a]), EV_CONTROL_BOX)
