@@ -322,6 +322,8 @@ class NMPCPlanner:
         stats = solver.stats()
         z = np.asarray(result["x"]).ravel()
         states, controls = problem.unpack(z)
+        # IPOPT relaxes bounds by ~1e-8 (bound_relax_factor); the simulator would clip anyway.
+        controls = np.clip(controls, EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
         violation = problem.constraint_violation(z, p, ego)
         status = str(stats.get("return_status", "unknown"))
         converged = status in SUCCESS_STATUSES

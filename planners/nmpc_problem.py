@@ -24,9 +24,10 @@ inactive and both maps agree (tested against ``unicycle_step``).
 
 Cost (analogue of ``J_perf``, spec §4), with ``x_g = GOAL_STATE``::
 
-    J = Σ_{k=1..N}   w_goal (Q_x Δpx² + Q_y Δpy² + Q_θ · 2(1 − cos Δθ) + Q_v Δv²)
-                   + w_reg (γ_turn m(py) m(cos θ) + γ_b (m(py − Y_MAX)² + m(Y_MIN − py)²))
-      + Σ_{k=0..N−1} w_reg γ_spin w_k² exp(−c_v v_k²)
+    J = Σ_{k=0..N−1}  w_goal (Q_x Δpx² + Q_y Δpy² + Q_θ · 2(1 − cos Δθ) + Q_v Δv²)
+                    + w_reg (γ_turn m(py) m(cos θ) + γ_b (m(py − Y_MAX)² + m(Y_MIN − py)²)
+                             + γ_spin w_k² exp(−c_v v²))
+    with the state terms evaluated at x_{k+1} = [px, py, θ, v] (the state u_k leads to)
 
 Departures needed for IPOPT (a C² problem), each small near the optimum:
 
@@ -36,8 +37,9 @@ Departures needed for IPOPT (a C² problem), each small near the optimum:
   instead of ``π²``: the heading pull far from the goal is weaker.)
 - ``max(0, x)`` → ``m(x) = (x + sqrt(x² + ε²)) / 2`` with ``ε = smooth_eps``: ``C^∞``,
   overestimates ``max`` by at most ``ε/2`` (at ``x = 0``) and by ``ε²/(4|x|)`` away from 0.
-- state terms are summed over ``x_1..x_N`` (``x_0`` is fixed, its terms are constant) and the
-  spin term pairs ``w_k`` with the speed ``v_k`` at which it is applied.
+- as in ``planners.costs`` (the diffusion planners' cost), step ``k`` pairs ``u_k`` with the
+  state it leads to, ``x_{k+1}``, where the paper writes ``x_k``: ``x_0`` is fixed (its terms
+  are constant) and the last control would otherwise go unpenalised.
 
 Constraints, besides the defects: ``U`` in ``EV_CONTROL_BOX`` and ``v`` in the speed range
 (simple bounds on ``z``); collision avoidance at every step ``k = 1..N`` as
@@ -213,7 +215,7 @@ def trajectory_cost(states: np.ndarray, controls: np.ndarray, config: NMPCConfig
     """The NLP's objective evaluated in numpy on ``states (N+1, 4)`` and ``controls (N, 2)``."""
     states, controls = np.asarray(states, dtype=float), np.asarray(controls, dtype=float)
     terms = state_cost(states[1:].T, config) if len(states) > 1 else np.zeros(0)
-    return float(np.sum(terms) + np.sum(spin_cost(states[:-1, 3], controls[:, 0], config)))
+    return float(np.sum(terms) + np.sum(spin_cost(states[1:, 3], controls[:, 0], config)))
 
 
 def body_circle_centres(state: Any, circles: int, xp: Any = np) -> list[tuple[Any, Any]]:
@@ -306,7 +308,7 @@ class NMPCProblem:
         for k in range(n):
             xk, uk, xk1 = x_sym[:, k], u_sym[:, k], x_sym[:, k + 1]
             defects.append(xk1 - zoh_unicycle_step(xk, uk, config.dt))
-            objective += state_cost(xk1, config, ca) + spin_cost(xk[3], uk[0], config, ca)
+            objective += state_cost(xk1, config, ca) + spin_cost(xk1[3], uk[0], config, ca)
             ego_circles = body_circle_centres(xk1, config.circles, ca)
             for j in range(layout.max_hvs):
                 for c in range(layout.circles):
