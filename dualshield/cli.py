@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 SUBCOMMANDS = {
     "run": "dualshield.run",
+    "precompute": "dualshield.precompute",
 }
 
 

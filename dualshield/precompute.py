@@ -1,0 +1,34 @@
+"""Precompute and cache the HJ value functions of a grid preset.
+
+``dualshield precompute --grid {tiny,default,paper}`` solves (or validates, when already
+cached) both value functions — EV–HV and EV–post — and prints where the files are.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from shield.failure import FAILURE_SETS
+    from shield.grids import PRESET_NAMES
+
+    parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="grid preset (default: default)")
+    parser.add_argument("--failure", choices=FAILURE_SETS, default="footprint", help="failure set (default: footprint)")
+    parser.add_argument("--cache-dir", default=None, help="cache directory (default: $DUALSHIELD_CACHE_DIR or ~/.cache/dualshield)")
+    parser.add_argument("--force", action="store_true", help="recompute even if a valid file is cached")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from shield.cache import load_or_compute
+
+    for game in ("hv", "post"):
+        vf = load_or_compute(
+            game, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force
+        )
+        meta = vf.metadata
+        print(f"{game}: {meta['path']}  (grid {tuple(vf.shape)}, {meta['accuracy']}, "
+              f"computed in {meta['compute_seconds']} s)")
+    return 0

@@ -1,0 +1,225 @@
+"""On-disk cache of precomputed value lattices: metadata, checksum, validation, atomic writes.
+
+Directory: the ``cache_dir`` argument, else ``$DUALSHIELD_CACHE_DIR``, else
+``$XDG_CACHE_HOME/dualshield``, else ``~/.cache/dualshield``.
+
+One ``.npz`` file per (game, preset, failure set, control boxes, …). It holds the lattice
+``values`` (float32), the ``metadata`` as JSON (format version, game, grid shape and bounds,
+periodic axes, failure set, ``T_HJ``, both control boxes, solver accuracy — the *key* — plus
+informational fields such as the compute time) and a SHA-256 ``checksum`` over both. Loading
+validates everything against the expected key; a truncated, corrupted or mismatched file
+raises :class:`CacheError` naming the file and the reason (:func:`load_or_compute` then
+recomputes it, or re-raises with ``on_corrupt="raise"``). Writes go to a temporary file in the
+same directory, are fsync-ed and renamed over the target, so an interrupted write never leaves
+a half file under the final name.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import io
+import json
+import os
+import tempfile
+import warnings
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
+from shield.failure import FAILURE_SETS
+from shield.grids import GameGrid, GridPreset
+
+FORMAT_VERSION = 1
+ENV_VAR = "DUALSHIELD_CACHE_DIR"
+# Above this size the 5D corner table packs fewer axes (docs/value_functions.md).
+TABLE_BUDGET_BYTES = 2 * 1024**3
+
+
+class CacheError(RuntimeError):
+    """A cache file that must not be used (missing, truncated, corrupted or mismatched)."""
+
+
+def cache_directory(cache_dir: str | os.PathLike | None = None) -> Path:
+    """The cache directory (argument > ``$DUALSHIELD_CACHE_DIR`` > XDG > ``~/.cache``)."""
+    if cache_dir is not None:
+        return Path(cache_dir).expanduser()
+    if os.environ.get(ENV_VAR):
+        return Path(os.environ[ENV_VAR]).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
+    return base / "dualshield"
+
+
+def cache_key(
+    game: str,
+    grid: GameGrid,
+    failure: str,
+    t_hj: float,
+    ev_box: ControlBox = EV_CONTROL_BOX,
+    hv_box: ControlBox = HV_CONTROL_BOX,
+) -> dict[str, Any]:
+    """The metadata that must match for a cached lattice to be used."""
+    if game not in ("hv", "post"):
+        raise ValueError(f"unknown game {game!r}; choose 'hv' or 'post'")
+    if failure not in FAILURE_SETS:
+        raise ValueError(f"unknown failure set {failure!r}; choose one of {FAILURE_SETS}")
+    return {
+        "format_version": FORMAT_VERSION,
+        "game": game,
+        "grid": grid.to_dict(),
+        "failure": failure,
+        "t_hj": float(t_hj),
+        "ev_box": [float(b) for b in ev_box],
+        "hv_box": [float(b) for b in hv_box] if game == "hv" else None,
+        "accuracy": grid.accuracy,
+        "dtype": "float32",
+    }
+
+
+def _canonical(data: Any) -> str:
+    return json.dumps(data, sort_keys=True, separators=(",", ":"))
+
+
+def _checksum(metadata_json: str, values: np.ndarray) -> str:
+    digest = hashlib.sha256(metadata_json.encode())
+    digest.update(np.ascontiguousarray(values).tobytes())
+    return digest.hexdigest()
+
+
+def cache_path(key: dict[str, Any], name: str, cache_dir: str | os.PathLike | None = None) -> Path:
+    """File of ``key``: ``<dir>/<game>-<name>-<failure>-<hash of key>.npz``."""
+    digest = hashlib.sha256(_canonical(key).encode()).hexdigest()[:16]
+    return cache_directory(cache_dir) / f"{key['game']}-{name}-{key['failure']}-{digest}.npz"
+
+
+def save(path: str | os.PathLike, values: np.ndarray, key: dict[str, Any], info: dict[str, Any]) -> Path:
+    """Write ``values`` with ``key`` and ``info`` metadata to ``path`` atomically."""
+    path = Path(path)
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    metadata_json = _canonical({"key": key, "info": info})
+    buffer = io.BytesIO()
+    np.savez(buffer, values=values, metadata=np.array(metadata_json), checksum=np.array(_checksum(metadata_json, values)))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(buffer.getbuffer())
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a cache is shareable
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load(path: str | os.PathLike, key: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
+    """Read and validate a cache file against ``key``; returns ``(values, metadata)``.
+
+    Raises:
+        CacheError: the file is missing, unreadable, truncated, corrupted or for other settings.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CacheError(f"cache file {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            names = set(archive.files)
+            if names != {"values", "metadata", "checksum"}:
+                raise CacheError(f"cache file {path} has entries {sorted(names)}, not values/metadata/checksum")
+            values = archive["values"]
+            metadata_json = str(archive["metadata"][()])
+            checksum = str(archive["checksum"][()])
+    except CacheError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        raise CacheError(f"cache file {path} is unreadable (truncated or corrupted?): {error}") from error
+    if _checksum(metadata_json, values) != checksum:
+        raise CacheError(f"cache file {path} fails its checksum: corrupted")
+    try:
+        metadata = json.loads(metadata_json)
+        stored_key = metadata["key"]
+    except (ValueError, KeyError, TypeError) as error:
+        raise CacheError(f"cache file {path} has malformed metadata: {error}") from error
+    if stored_key != json.loads(_canonical(key)):
+        differ = sorted(k for k in set(stored_key) | set(key) if stored_key.get(k) != json.loads(_canonical(key)).get(k))
+        raise CacheError(f"cache file {path} was computed for other settings (differ: {differ})")
+    shape = tuple(key["grid"]["shape"])
+    if values.dtype != np.float32 or values.shape != shape:
+        raise CacheError(f"cache file {path} holds {values.dtype} {values.shape}, expected float32 {shape}")
+    if not np.all(np.isfinite(values)):
+        raise CacheError(f"cache file {path} holds non-finite values")
+    return values, metadata
+
+
+def default_packed_axes(grid: GameGrid, budget_bytes: int = TABLE_BUDGET_BYTES) -> int:
+    """Most axes whose corner table (``2^k`` × lattice, float32) fits ``budget_bytes``."""
+    for k in range(grid.ndim, -1, -1):
+        if grid.size * 4 * 2**k <= budget_bytes:
+            return k
+    return 0
+
+
+def load_or_compute(
+    game: str,
+    preset: str | GridPreset = "default",
+    failure: str = "footprint",
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    ev_box: ControlBox = EV_CONTROL_BOX,
+    hv_box: ControlBox = HV_CONTROL_BOX,
+    on_corrupt: str = "recompute",
+    force: bool = False,
+    packed_axes: int | None = None,
+):
+    """The :class:`~shield.value_function.ValueFunction` of ``game`` on ``preset``.
+
+    Loaded from the cache when a valid file exists (unless ``force``); otherwise solved with
+    hj-reachability and written to the cache first. ``on_corrupt``: ``"recompute"`` (warn and
+    recompute) or ``"raise"`` (raise :class:`CacheError`).
+    """
+    from shield.precompute import T_HJ, solve
+    from shield.value_function import ValueFunction
+
+    if on_corrupt not in ("recompute", "raise"):
+        raise ValueError(f"on_corrupt must be 'recompute' or 'raise', got {on_corrupt!r}")
+    preset = GridPreset.from_name(preset) if isinstance(preset, str) else preset
+    grid = getattr(preset, game) if game in ("hv", "post") else None
+    if grid is None:
+        raise ValueError(f"unknown game {game!r}; choose 'hv' or 'post'")
+    key = cache_key(game, grid, failure, T_HJ, ev_box, hv_box)
+    path = cache_path(key, preset.name, cache_dir)
+    values = metadata = None
+    if path.exists() and not force:
+        try:
+            values, metadata = load(path, key)
+        except CacheError as error:
+            if on_corrupt == "raise":
+                raise
+            warnings.warn(f"{error}; recomputing it", RuntimeWarning, stacklevel=2)
+    if values is None:
+        result = solve(game, grid, failure, ev_box, hv_box, T_HJ, progress=progress)
+        info = _info(result.seconds, preset.name)
+        save(path, result.values, key, info)
+        values, metadata = result.values, {"key": key, "info": info}
+    k = default_packed_axes(grid) if packed_axes is None else packed_axes
+    flat = dict(metadata["key"], **metadata["info"], path=str(path))
+    return ValueFunction.from_lattice(values, grid, flat, packed_axes=k)
+
+
+def _info(seconds: float, preset_name: str) -> dict[str, Any]:
+    import hj_reachability
+    import jax
+
+    return {
+        "preset": preset_name,
+        "compute_seconds": round(float(seconds), 2),
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "hj_reachability": getattr(hj_reachability, "__version__", "unknown"),
+        "jax": jax.__version__,
+    }

@@ -1,0 +1,284 @@
+"""Query API of the HJ value functions: batched, jittable ``V`` and ``∇V`` of relative states.
+
+A :class:`ValueFunction` is the multilinear interpolant of the precomputed lattice values of
+one game (5D EV–HV ``[px_r, py_r, φ_r, v, v_h]`` or 3D EV–post ``[px_r, py_r, v]``, see
+:mod:`shield.relative`). It is a frozen dataclass registered as a JAX pytree (arrays are
+leaves, lattice parameters and metadata are static), so it can be passed to or closed over by
+``jit``/``vmap``-ed functions.
+
+Semantics of a query ``x (..., d)``:
+
+- ``φ_r`` is periodic (any real angle is accepted).
+- Speeds are clamped to the grid's ``[0, 4]`` m/s; the gradient's speed component is 0 where
+  the speed was clamped (it is the derivative of the clamped interpolant).
+- Positions outside the grid's square (``|px_r|`` or ``|py_r|`` beyond the half width) are far
+  for ``T_HJ``: the answer is the value at the nearest point of the grid's edge (position
+  clamped onto the square, same ``φ_r`` and speeds) with a zero gradient. The true value only
+  grows with distance for the speeds of this task, so this is conservative (lower), finite and
+  continuous across the edge; it needs no extra memory access. Never NaN for finite input.
+- Gradients are the exact derivative of the multilinear interpolant, computed from the same
+  ``2^d`` corners in the same pass as the value (units: value units per state unit).
+
+Speed comes from the memory layout (measured in docs/value_functions.md): the lattice is
+repacked into a table whose rows hold, contiguously, the ``2^k`` corner values of a cell of the
+last ``k`` axes (``packed_axes``); one query gathers ``2^(d−k)`` contiguous rows in one fused
+gather. ``k = d`` (one 128-byte row per 5D query) is fastest and costs ``2^d`` × the lattice's
+memory; smaller ``k`` trades speed for memory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from shield.grids import GameGrid
+from shield.relative import post_relative_state, relative_state
+
+POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
+
+
+def build_table(values: np.ndarray, periodic: tuple[bool, ...], packed_axes: int) -> np.ndarray:
+    """Repack lattice ``values`` into rows of the ``2^k`` corners of the trailing ``k`` axes.
+
+    Returns ``(n_lead_nodes · n_trailing_cells, 2^k)``: row ``lead_flat · n_tc + cell_flat``
+    holds the corners (first trailing axis most significant) of trailing cell ``cell_flat`` at
+    leading node ``lead_flat``. Periodic trailing axes wrap (their last cell spans the seam).
+    """
+    values = np.asarray(values)
+    d = values.ndim
+    if not 0 <= packed_axes <= d:
+        raise ValueError(f"packed_axes must be in [0, {d}], got {packed_axes}")
+    lead = d - packed_axes
+    padded = values
+    for axis in range(lead, d):
+        if periodic[axis]:
+            padded = np.concatenate([padded, np.take(padded, [0], axis=axis)], axis=axis)
+    cells = [padded.shape[a] - 1 for a in range(lead, d)]
+    columns = []
+    for corner in range(2**packed_axes):
+        bits = [(corner >> (packed_axes - 1 - j)) & 1 for j in range(packed_axes)]
+        index = (slice(None),) * lead + tuple(slice(b, b + m) for b, m in zip(bits, cells))
+        columns.append(padded[index].reshape(-1))
+    return np.ascontiguousarray(np.stack(columns, axis=-1))
+
+
+@partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["table", "values"],
+    meta_fields=["shape", "lo", "spacing", "periodic", "packed_axes", "metadata_json"],
+)
+@dataclass(frozen=True)
+class ValueFunction:
+    """Multilinear interpolant of one game's value lattice (see the module docstring).
+
+    Fields: ``table (rows, 2^k)`` the repacked corners, ``values (shape)`` the lattice itself
+    (float32; for inspection and plots); static: ``shape``, ``lo``, ``spacing`` (per axis),
+    ``periodic`` flags, ``packed_axes = k`` and the cache ``metadata_json``.
+    """
+
+    table: Array
+    values: Array
+    shape: tuple[int, ...]
+    lo: tuple[float, ...]
+    spacing: tuple[float, ...]
+    periodic: tuple[bool, ...]
+    packed_axes: int
+    metadata_json: str = field(default="{}")
+
+    @classmethod
+    def from_lattice(
+        cls,
+        values: np.ndarray,
+        grid: GameGrid,
+        metadata: dict[str, Any] | None = None,
+        packed_axes: int | None = None,
+    ) -> "ValueFunction":
+        """Build from lattice ``values (grid.shape)``; ``packed_axes`` defaults to all axes."""
+        values = np.asarray(values, dtype=np.float32)
+        if values.shape != grid.shape:
+            raise ValueError(f"values have shape {values.shape}, grid has {grid.shape}")
+        if not np.all(np.isfinite(values)):
+            raise ValueError("value lattice contains non-finite entries")
+        k = grid.ndim if packed_axes is None else int(packed_axes)
+        table = build_table(values, grid.periodic, k)
+        return cls(
+            table=jnp.asarray(table),
+            values=jnp.asarray(values),
+            shape=tuple(grid.shape),
+            lo=tuple(float(x) for x in grid.lo),
+            spacing=tuple(float(s) for s in grid.spacings),
+            periodic=tuple(grid.periodic),
+            packed_axes=k,
+            metadata_json=json.dumps(metadata or {}, sort_keys=True),
+        )
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        return json.loads(self.metadata_json)
+
+    @property
+    def grid(self) -> GameGrid:
+        """The lattice this interpolant lives on."""
+        hi = tuple(
+            l + s * (n if p else n - 1) for l, s, n, p in zip(self.lo, self.spacing, self.shape, self.periodic)
+        )
+        return GameGrid(self.shape, self.lo, hi, self.periodic, self.metadata.get("accuracy", "low"))
+
+    def with_packed_axes(self, packed_axes: int) -> "ValueFunction":
+        """The same function with another memory layout (see the module docstring)."""
+        table = build_table(np.asarray(self.values), self.periodic, packed_axes)
+        return ValueFunction(
+            jnp.asarray(table), self.values, self.shape, self.lo, self.spacing, self.periodic,
+            int(packed_axes), self.metadata_json,
+        )
+
+    # -- queries -----------------------------------------------------------------------
+
+    def value(self, x: Array) -> Array:
+        """``V (...)`` at relative states ``x (..., d)``."""
+        corners, fractions, _, _ = self._corners(x)
+        for f in fractions:
+            half = corners.shape[-1] // 2
+            lower = corners[..., :half]
+            corners = lower + f[..., None] * (corners[..., half:] - lower)
+        return corners[..., 0]
+
+    def value_and_grad(self, x: Array) -> tuple[Array, Array]:
+        """``(V (...), ∂V/∂x (..., d))`` at relative states ``x (..., d)``, one gather each."""
+        corners, fractions, scales, outside = self._corners(x)
+        partials: list[Array] = []  # ∂/∂fraction_i, folded over the axes seen so far
+        for f in fractions:
+            half = corners.shape[-1] // 2
+            fe = f[..., None]
+            partials = [p[..., :half] + fe * (p[..., half:] - p[..., :half]) for p in partials]
+            lower = corners[..., :half]
+            difference = corners[..., half:] - lower
+            partials.append(difference)
+            corners = lower + fe * difference
+        grad = jnp.stack([p[..., 0] for p in partials], axis=-1) * scales
+        grad = jnp.where(outside[..., None], 0.0, grad)
+        return corners[..., 0], grad
+
+    def _corners(self, x: Array) -> tuple[Array, list[Array], Array, Array]:
+        """Gather the ``2^d`` corners ``(..., 2^d)`` and the cell fractions of every axis.
+
+        Also returns, per axis, ``scale = 1/spacing`` (0 where a speed was clamped) and the
+        ``outside`` mask of positions beyond the grid.
+        """
+        x = jnp.asarray(x, dtype=self.table.dtype)
+        d = self.ndim
+        if x.shape[-1:] != (d,):
+            raise ValueError(f"relative states must have shape (..., {d}), got {x.shape}")
+        k = self.packed_axes
+        lead = d - k
+        outside = jnp.zeros(x.shape[:-1], dtype=bool)
+        fractions, scales, nodes = [], [], []
+        for i in range(d):
+            n, inv = self.shape[i], 1.0 / self.spacing[i]
+            p = (x[..., i] - self.lo[i]) * inv
+            scale = jnp.full(p.shape, inv, dtype=x.dtype)
+            if self.periodic[i]:
+                p = jnp.mod(p, n)
+                c = jnp.clip(jnp.floor(p), 0, n - 1)
+            else:
+                inside = (p >= 0) & (p <= n - 1)
+                p = jnp.clip(p, 0, n - 1)
+                c = jnp.minimum(jnp.floor(p), n - 2)
+                if i in POSITION_AXES:
+                    outside = outside | ~inside
+                else:
+                    scale = jnp.where(inside, scale, 0.0)
+            fractions.append(p - c)
+            scales.append(scale)
+            nodes.append(c.astype(jnp.int32))
+        # Row of the trailing cell (its corners are contiguous in the table).
+        trailing = jnp.zeros(x.shape[:-1], dtype=jnp.int32)
+        n_trailing_cells = 1
+        for i in range(lead, d):
+            cells = self.shape[i] if self.periodic[i] else self.shape[i] - 1
+            trailing = trailing * cells + nodes[i]
+            n_trailing_cells *= cells
+        # Rows of the 2^lead leading corners, first leading axis most significant.
+        rows = [jnp.zeros(x.shape[:-1], dtype=jnp.int32)]
+        for i in range(lead):
+            n = self.shape[i]
+            upper = jnp.mod(nodes[i] + 1, n) if self.periodic[i] else nodes[i] + 1
+            rows = [r * n + node for r in rows for node in (nodes[i], upper)]
+        rows = jnp.stack([r * n_trailing_cells + trailing for r in rows], axis=-1)
+        corners = jnp.take(self.table, rows, axis=0, mode="clip")  # (..., 2^lead, 2^k)
+        corners = corners.reshape(x.shape[:-1] + (2**d,))
+        return corners, fractions, jnp.stack(scales, axis=-1), outside
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["hv", "post"], meta_fields=[])
+@dataclass(frozen=True)
+class SafetyValueFunctions:
+    """The two value functions of the shield: ``hv`` (5D EV–HV) and ``post`` (3D EV–post)."""
+
+    hv: ValueFunction
+    post: ValueFunction
+
+
+class WorldValues(NamedTuple):
+    """Values of a world state: ``hv (..., M)``, ``post (..., P)``, ``min (...)`` over all."""
+
+    hv: Array
+    post: Array
+    min: Array
+
+
+@jax.jit
+def world_values(vfs: SafetyValueFunctions, ego: Array, hvs: Array, posts: Array) -> WorldValues:
+    """HJ values of an EV state against every HV and every post, and their minimum.
+
+    Args:
+        vfs: the value functions.
+        ego: ``(..., 4)`` EV states ``[px, py, θ, v]`` (m, m, rad, m/s).
+        hvs: ``(M, 4)`` or ``(..., M, 4)`` HV states (broadcast against ``ego``'s batch).
+        posts: ``(P, 2)`` post positions (m).
+
+    Returns:
+        :class:`WorldValues`; ``min`` is over the ``M + P`` values (needs ``M + P ≥ 1``).
+    """
+    ego, hvs, posts = jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts)
+    if ego.shape[-1:] != (4,) or hvs.shape[-1:] != (4,) or hvs.ndim < 2 or posts.ndim != 2 or posts.shape[-1] != 2:
+        raise ValueError(
+            f"world_values wants ego (..., 4), hvs (M, 4) or (..., M, 4), posts (P, 2); "
+            f"got {ego.shape}, {hvs.shape}, {posts.shape}"
+        )
+    if hvs.shape[-2] + posts.shape[0] == 0:
+        raise ValueError("world_values needs at least one HV or post")
+    v_hv = vfs.hv.value(relative_state(ego[..., None, :], hvs))
+    v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
+    batch = jnp.broadcast_shapes(v_hv.shape[:-1], v_post.shape[:-1])
+    v_hv = jnp.broadcast_to(v_hv, batch + v_hv.shape[-1:])
+    v_post = jnp.broadcast_to(v_post, batch + v_post.shape[-1:])
+    return WorldValues(v_hv, v_post, jnp.min(jnp.concatenate([v_hv, v_post], axis=-1), axis=-1))
+
+
+def load_value_functions(
+    preset: str = "default",
+    failure: str = "footprint",
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> SafetyValueFunctions:
+    """Load both value functions of ``preset`` from the cache, computing and caching them first
+    if absent (a corrupt or mismatched file is reported and recomputed, never used)."""
+    from shield.cache import load_or_compute  # lazy: pulls in hj-reachability
+
+    return SafetyValueFunctions(
+        hv=load_or_compute("hv", preset, failure, cache_dir=cache_dir, progress=progress),
+        post=load_or_compute("post", preset, failure, cache_dir=cache_dir, progress=progress),
+    )
