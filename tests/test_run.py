@@ -1,0 +1,40 @@
+"""``dualshield run`` end to end: one scripted episode written as a GIF."""
+
+from __future__ import annotations
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+
+from dualshield.cli import main
+from dualshield.run import parse_hv_modes
+from dualshield.video import write_gif
+
+
+def test_run_writes_a_gif_of_the_episode(tmp_path, capsys):
+    out = tmp_path / "episode.gif"
+    assert main(["run", "--seed", "3", "--hv-modes", "cooperative", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "cooperative, cooperative" in printed and "wrote" in printed
+    frames = iio.imread(out, index=None)
+    steps = int(printed.split(" after ")[1].split()[0])
+    assert frames.shape[0] == steps + 1 and frames.shape[-1] == 3
+    assert not np.array_equal(frames[0], frames[-1])  # things moved
+
+
+def test_hv_modes_flag_is_validated():
+    assert parse_hv_modes("adversarial") == ["adversarial", "adversarial"]
+    assert parse_hv_modes("random,oblivious") == ["random", "oblivious"]
+    with pytest.raises(Exception, match="unknown HV mode"):
+        parse_hv_modes("polite")
+    with pytest.raises(Exception, match="modes"):
+        parse_hv_modes("random,random,random")
+
+
+def test_write_gif_rejects_bad_frames(tmp_path):
+    with pytest.raises(ValueError, match="no frames"):
+        write_gif([], tmp_path / "a.gif")
+    with pytest.raises(ValueError, match="shape"):
+        write_gif([np.zeros((4, 4, 3), np.uint8), np.zeros((4, 5, 3), np.uint8)], tmp_path / "a.gif")
+    path = write_gif([np.zeros((4, 4, 3), np.uint8), np.full((4, 4, 3), 255, np.uint8)], tmp_path / "b.gif", fps=5)
+    assert iio.imread(path, index=None).shape == (2, 4, 4, 3)
