@@ -51,7 +51,7 @@ from highway_uturn.rendering import Polyline, ScalarField, UTurnRenderer
 from highway_uturn.road import LOWER_LANE_INDEX, UTurnRoad, make_network, make_posts
 from highway_uturn.spaces import UnicycleAction, UTurnObservation
 from highway_uturn.task import completion_time, in_target_state, success_onset
-from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, make_hv, plan_period
+from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, half_extent, make_hv, plan_period
 
 OPTION_KEYS = ("hv_speeds", "hv_x", "hv_modes", "hv_policies", "ev_state", "config")
 
@@ -295,8 +295,10 @@ class UTurnEnv(AbstractEnv):
         return float(sum(self._last_rewards.values()))
 
     def _off_road(self) -> bool:
-        corners_y = self.vehicle.polygon()[:-1, 1]
-        return bool(np.any(corners_y > Y_MAX) or np.any(corners_y < Y_MIN))
+        """Whether a corner of the EV's rectangle is outside ``[Y_MIN, Y_MAX]``."""
+        ev = self.vehicle
+        reach = half_extent(ev.LENGTH, ev.WIDTH, ev.heading)
+        return bool(ev.position[1] + reach > Y_MAX or ev.position[1] - reach < Y_MIN)
 
     def _is_terminated(self) -> bool:
         return self._collided_with is not None

@@ -210,7 +210,8 @@ class UTurnRenderer:
         self._draw_vehicle(surface, env.vehicle, EV_COLOR)
         if self.show_hud:
             self._draw_hud(surface, env)
-        return np.ascontiguousarray(np.transpose(pygame.surfarray.array3d(surface), (1, 0, 2)))
+        raw = pygame.image.tobytes(surface, "RGB")  # row-major H×W×3, faster than surfarray
+        return np.frombuffer(raw, dtype=np.uint8).reshape(self.camera.height, self.camera.width, 3).copy()
 
     # --- static scene ------------------------------------------------------------------
     def _draw_background(self, env: UTurnEnv) -> pygame.Surface:

@@ -133,8 +133,9 @@ class UTurnRoad(Road):
             return
         bodies = self.vehicles + self.objects
         n_vehicles = len(self.vehicles)
-        positions = np.array([body.position for body in bodies])
-        radii = np.array([body.diagonal / 2 for body in bodies])
+        object_positions, object_radii = self._static_objects()
+        positions = np.concatenate([np.array([v.position for v in self.vehicles]), object_positions])
+        radii = np.concatenate([[v.diagonal / 2 for v in self.vehicles], object_radii])
         reach = np.array([abs(v.speed) * dt for v in self.vehicles])
         distance = np.sqrt(np.sum((positions[:n_vehicles, None, :] - positions[None, :, :]) ** 2, axis=-1))
         # RoadObject._is_colliding skips a pair when distance > (d_a + d_b)/2 + speed_a dt.
@@ -142,6 +143,17 @@ class UTurnRoad(Road):
         candidate &= np.arange(len(bodies))[None, :] > np.arange(n_vehicles)[:, None]
         for i, j in zip(*np.nonzero(candidate)):
             self._check_pair(bodies[i], bodies[j], dt)
+
+    def _static_objects(self) -> tuple[np.ndarray, np.ndarray]:
+        # Road objects (posts) do not move: their positions are cached per object list.
+        key = tuple(id(o) for o in self.objects)
+        if getattr(self, "_objects_key", None) != key:
+            self._objects_key = key
+            self._objects_cache = (
+                np.array([o.position for o in self.objects]).reshape(-1, 2),
+                np.array([o.diagonal / 2 for o in self.objects]),
+            )
+        return self._objects_cache
 
     def _check_pair(self, a: RoadObject, b: RoadObject, dt: float) -> None:
         # handle_collisions only ever sets `crashed`; clear it to see whether this pair did.

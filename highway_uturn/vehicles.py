@@ -60,6 +60,12 @@ HVPolicy = Callable[[np.ndarray, np.ndarray], Any]
 _PERIOD_TOLERANCE = 1e-9
 
 
+def half_extent(length: float, width: float, angle: float) -> float:
+    """Half the extent (m) of a ``length`` × ``width`` rectangle along the axis at ``angle``
+    (rad) to its normal, i.e. how far its corners reach sideways when it is turned by ``angle``."""
+    return length / 2 * abs(math.sin(angle)) + width / 2 * abs(math.cos(angle))
+
+
 class UnicycleKinematics:
     """Mixin for highway-env vehicles: exact ZOH unicycle motion over one control period.
 
@@ -224,10 +230,10 @@ class HumanVehicle(UnicycleKinematics, IDMVehicle):
             if other is self.ego:
                 if not include_ev:
                     continue
-                laterals = (other.polygon()[:-1] - self.lane.start) @ self.lane.direction_lateral
-                if not np.any(np.abs(laterals) < half_width):
+                s_other, lateral = self.lane.local_coordinates(other.position)
+                reach = half_extent(other.LENGTH, other.WIDTH, other.heading - self.lane.heading)
+                if abs(lateral) - reach >= half_width:
                     continue
-                s_other, _ = self.lane.local_coordinates(other.position)
             else:
                 s_other, lateral = self.lane.local_coordinates(other.position)
                 if abs(lateral) >= half_width:
