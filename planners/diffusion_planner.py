@@ -1,0 +1,225 @@
+"""Receding-horizon model-based diffusion (Alg. 1): DualShield and the MBD baseline.
+
+One class, :class:`DiffusionPlanner`, parameterised by its safety term and an optional
+shield. The first plan denoises ``N_d`` steps from ``N(0, I)``; every later plan warm-starts
+from the previous nominal sequence shifted one step and noised to level ``N_ws``. The first
+nominal control goes through the shield (DualShield) or straight to the environment (MBD).
+
+- :func:`make_dualshield`: HJ-guided cost + CBVF-QP shield on the first control.
+- :func:`make_mbd`: distance-penalty cost, no shield.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from highway_uturn.kinematics import unicycle_step
+from planners.base import PlanRecord
+from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
+from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start
+
+
+def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
+    """States ``(N + 1, 4)`` from ``x0 (4,)`` under ``controls (N, 2)``: the simulator's step."""
+
+    def step(state, control):
+        nxt = unicycle_step(state, control, xp=jnp)
+        return nxt, nxt
+
+    _, states = jax.lax.scan(step, x0, controls)
+    return jnp.concatenate([x0[None], states], axis=0)
+
+
+@dataclass(frozen=True)
+class PlannerOptions:
+    """Planner settings beyond the diffusion core.
+
+    Attributes:
+        guidance_posts: how many posts, nearest to the EV now, the cost considers (ours:
+            the horizon covers a few metres; farther posts cannot be reached).
+        shield_posts: how many nearest posts the shield constrains (paper: 3).
+    """
+
+    guidance_posts: int = 6
+    shield_posts: int = 3
+
+    def __post_init__(self) -> None:
+        if self.guidance_posts < 0 or self.shield_posts < 0:
+            raise ValueError("post counts must be >= 0")
+
+
+def nearest_posts(posts: np.ndarray, position: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` posts ``(count, 2)`` nearest to ``position (2,)``, nearest first."""
+    posts = np.asarray(posts, dtype=float).reshape(-1, 2)
+    order = np.argsort(np.linalg.norm(posts - np.asarray(position)[:2], axis=1), kind="stable")
+    return posts[order[: min(count, len(posts))]]
+
+
+def _validate_observation(observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    try:
+        ego = np.asarray(observation["ego"], dtype=float)
+        hvs = np.asarray(observation["hvs"], dtype=float).reshape(-1, 4)
+        posts = np.asarray(observation["posts"], dtype=float).reshape(-1, 2)
+    except KeyError as missing:
+        raise ValueError(f"observation lacks {missing}; need 'ego', 'hvs', 'posts'") from None
+    if ego.shape != (4,):
+        raise ValueError(f"observation['ego'] must have shape (4,), got {ego.shape}")
+    return ego, hvs, posts
+
+
+class DiffusionPlanner:
+    """Receding-horizon model-based diffusion with an optional safety shield.
+
+    Args:
+        name: registry name (``"dualshield"``, ``"mbd"``).
+        config: diffusion hyperparameters.
+        weights: cost weights.
+        safety: safety term of the cost: ``"hj"``, ``"distance"`` or ``"none"``.
+        value_functions: the HJ value functions (required for ``safety="hj"``).
+        shield: ``shield(ego, hvs, posts, u_nom) -> FilterResult`` with ``.control``, or ``None``.
+        options: post counts.
+        values_fn: batched world-value query (default ``shield.value_function.world_values``).
+    """
+
+    def __init__(
+        self,
+        name: str,
+        config: DiffusionConfig = DiffusionConfig(),
+        weights: CostWeights = CostWeights(),
+        safety: str = "hj",
+        value_functions: Any = None,
+        shield: Callable[..., Any] | None = None,
+        options: PlannerOptions = PlannerOptions(),
+        values_fn: WorldValuesFn | None = None,
+    ) -> None:
+        if safety == "hj" and value_functions is None:
+            raise ValueError("safety='hj' needs value_functions")
+        self.name = name
+        self.config = config
+        self.weights = weights
+        self.safety = safety
+        self.value_functions = value_functions
+        self.shield = shield
+        self.options = options
+        self._denoise = make_denoiser(config, unicycle_rollout, make_cost(weights, safety, values_fn))
+        self._key: jax.Array | None = None
+        self._z_prev: jax.Array | None = None
+
+    def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
+        """Start an episode: forget the previous plan and seed the noise with ``seed``."""
+        _validate_observation(observation)
+        self._key = jax.random.PRNGKey(int(seed))
+        self._z_prev = None
+
+    def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
+        """The cost's view of the world: constant-velocity HVs and the nearest posts."""
+        return Scene(
+            hv_predictions=predict_constant_velocity(jnp.asarray(hvs), self.config.horizon, self.config.dt),
+            posts=jnp.asarray(nearest_posts(posts, ego, self.options.guidance_posts)),
+            value_functions=self.value_functions if self.safety == "hj" else None,
+        )
+
+    def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
+        """Plan from ``observation``; return the action ``(2,)`` and the step's record."""
+        if self._key is None:
+            raise ValueError("call reset() before act()")
+        t_start = time.perf_counter()
+        ego, hvs, posts = _validate_observation(observation)
+        self._key, k_init, k_loop = jax.random.split(self._key, 3)
+        if self._z_prev is None:
+            z_start, n_steps = cold_start(self.config, k_init), self.config.n_denoise
+        else:
+            z_start, n_steps = warm_start(self.config, self._z_prev, k_init), self.config.n_warm
+        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps)
+        result = jax.block_until_ready(result)
+        self._z_prev = result.z
+        t_plan = time.perf_counter()
+
+        nominal = np.asarray(result.controls, dtype=float)
+        diagnostics = None
+        action = nominal[0].copy()
+        if self.shield is not None:
+            shield_posts = nearest_posts(posts, ego, self.options.shield_posts)
+            diagnostics = self.shield(ego, hvs, shield_posts, action)
+            action = np.asarray(diagnostics.control, dtype=float).copy()
+        t_end = time.perf_counter()
+        record = PlanRecord(
+            nominal_controls=nominal,
+            nominal_states=np.asarray(result.states, dtype=float),
+            candidate_states=np.asarray(result.candidate_states, dtype=float),
+            executed_control=action.copy(),
+            shield=diagnostics,
+            timings={"diffusion": t_plan - t_start, "shield": t_end - t_plan, "total": t_end - t_start},
+            info={
+                "denoising_steps": n_steps,
+                "nominal_cost": float(result.cost),
+                "nominal_safety_margin": float(result.safety),
+                "step_cost": np.asarray(result.step_cost)[:n_steps],
+                "step_unsafe_share": np.asarray(result.step_unsafe_share)[:n_steps],
+            },
+        )
+        return action, record
+
+
+def _config_with(config: DiffusionConfig | None, overrides: Mapping[str, Any]) -> DiffusionConfig:
+    config = config or DiffusionConfig()
+    return replace(config, **overrides) if overrides else config
+
+
+def make_dualshield(
+    value_functions: Any = None,
+    shield: Callable[..., Any] | None = None,
+    *,
+    config: DiffusionConfig | None = None,
+    weights: CostWeights = CostWeights(),
+    options: PlannerOptions = PlannerOptions(),
+    grid: str = "default",
+    k_alpha: float | None = None,
+    values_fn: WorldValuesFn | None = None,
+    **config_overrides: Any,
+) -> DiffusionPlanner:
+    """DualShield: HJ-guided diffusion + CBVF-QP shield on the first control.
+
+    ``value_functions`` default to ``shield.value_function.load_value_functions(preset=grid)``
+    (built and cached on first use); ``shield`` defaults to
+    ``SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts)``.
+    ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``.
+    """
+    if value_functions is None:
+        from shield.value_function import load_value_functions
+
+        value_functions = load_value_functions(preset=grid)
+    if shield is None:
+        from shield.filter import SafetyFilter
+
+        kwargs = {} if k_alpha is None else {"k_alpha": k_alpha}
+        shield = SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts, **kwargs)
+    return DiffusionPlanner(
+        "dualshield",
+        _config_with(config, config_overrides),
+        weights,
+        safety="hj",
+        value_functions=value_functions,
+        shield=shield,
+        options=options,
+        values_fn=values_fn,
+    )
+
+
+def make_mbd(
+    *,
+    config: DiffusionConfig | None = None,
+    weights: CostWeights = CostWeights(),
+    options: PlannerOptions = PlannerOptions(),
+    **config_overrides: Any,
+) -> DiffusionPlanner:
+    """The paper's MBD baseline: the same diffusion and warm start, distance penalty, no shield."""
+    return DiffusionPlanner(
+        "mbd", _config_with(config, config_overrides), weights, safety="distance", options=options
+    )
