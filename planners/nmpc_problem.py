@@ -59,6 +59,7 @@ Each obstacle slot carries an ``active`` flag parameter: an inactive slot's cons
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,6 +68,7 @@ import numpy as np
 
 from highway_uturn.constants import (
     CIRCLE_OFFSET,
+    CIRCLE_RADIUS,
     DT,
     EV_CONTROL_BOX,
     FOOTPRINT_HV_RADIUS,
@@ -77,6 +79,8 @@ from highway_uturn.constants import (
     POINT_MODEL_POST_RADIUS,
     SPEED_MAX,
     SPEED_MIN,
+    VEHICLE_LENGTH,
+    VEHICLE_WIDTH,
     Y_MAX,
     Y_MIN,
 )
@@ -87,6 +91,14 @@ COLLISION_MODELS = ("footprint", "point")
 
 # Same switch as highway_uturn.kinematics: below this |w| the closed form divides by ~0.
 _SMALL_YAW_RATE = 1e-2
+# The dual-circle model misses the rectangle's corners by this much (m, ≈ 0.020): the corner
+# (L/2, W/2) lies that far outside the circle centred CIRCLE_OFFSET ahead of the centre.
+CORNER_GAP = math.hypot(VEHICLE_LENGTH / 2 - CIRCLE_OFFSET, VEHICLE_WIDTH / 2) - CIRCLE_RADIUS
+# Ours: hard constraints put the optimum exactly on the circles' boundary, where the
+# simulator (which checks rectangles, also between samples) registers a corner contact; the
+# default margin covers the corner gap plus 1 cm for the motion between two samples.
+DEFAULT_MARGIN = CORNER_GAP + 0.01
+
 # IPOPT's final statuses that mean "converged".
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -98,7 +110,8 @@ class NMPCConfig:
     Cost weights ``q_diag`` (Q of ``J_goal``), ``gamma_turn``, ``gamma_b``, ``gamma_spin``,
     ``c_v`` are the paper's (spec §4); ``w_goal``, ``w_reg`` are the project's (the paper does
     not give them). ``smooth_eps`` (m for ``py``, dimensionless for ``cos θ``) is the width of
-    the smooth ``max``. ``margin`` (m) inflates every collision radius. ``max_wall_time`` (s)
+    the smooth ``max``. ``margin`` (m) inflates every collision radius (default
+    ``DEFAULT_MARGIN`` ≈ 0.03 m, see there). ``max_wall_time`` (s)
     and ``max_iter`` bound one IPOPT solve.
     """
 
@@ -113,7 +126,7 @@ class NMPCConfig:
     c_v: float = 5.0
     smooth_eps: float = 0.05
     collision_model: str = "footprint"
-    margin: float = 0.0
+    margin: float = DEFAULT_MARGIN
     max_hvs: int = HV_COUNT
     posts_per_step: int = 3
     max_iter: int = 500

@@ -24,8 +24,15 @@ from highway_uturn.constants import (
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import unicycle_step, wrap_angle
 from planners.base import PlanRecord
-from planners.nmpc import BRAKE_CONTROL, NMPCPlanner, constant_velocity_prediction, nearest_posts, rollout
-from planners.nmpc_problem import NMPCConfig, NMPCProblem, smooth_max0, trajectory_cost, zoh_unicycle_step
+from planners.nmpc import BRAKE_CONTROL, NMPCPlanner, constant_velocity_prediction, make_nmpc, nearest_posts, rollout
+from planners.nmpc_problem import (
+    CORNER_GAP,
+    DEFAULT_MARGIN,
+    NMPCConfig,
+    smooth_max0,
+    trajectory_cost,
+    zoh_unicycle_step,
+)
 
 START = np.array([2.0, 0.7, -np.pi, 0.5])  # EV_INITIAL_STATE as the env reports it (wrapped)
 TOL = 1e-4  # m: the NLP's constraint tolerance mapped to distances, with room
@@ -108,7 +115,8 @@ def test_config_rejects_bad_values():
         NMPCPlanner(horizen=10)
     point = NMPCConfig(collision_model="point", margin=0.05)
     assert point.hv_radius == pytest.approx(POINT_MODEL_HV_RADIUS + 0.05)
-    assert NMPCConfig().hv_radius == FOOTPRINT_HV_RADIUS
+    assert NMPCConfig().hv_radius == pytest.approx(FOOTPRINT_HV_RADIUS + DEFAULT_MARGIN)
+    assert 0.02 < CORNER_GAP < 0.021  # the spec's "about 2 cm"
 
 
 def test_bad_observation_raises(planner):
@@ -166,8 +174,9 @@ def test_constraints_hold_at_the_solution(planner):
     prediction = record.info["hv_prediction"]  # (N + 1, M, 4)
     hv_clear = hv_clearance_footprint(states[1:, None, :], prediction[1:])  # (N, M)
     post_clear = post_clearance_footprint(states[1:, None, :], POSTS_XY[None])  # (N, 20)
-    assert hv_clear.min() >= -TOL and post_clear.min() >= -TOL
-    assert min(hv_clear.min(), post_clear.min()) < 0.02  # some collision constraint is active
+    margin = planner.config.margin
+    assert hv_clear.min() >= margin - TOL and post_clear.min() >= margin - TOL
+    assert min(hv_clear.min(), post_clear.min()) < margin + 0.02  # some collision constraint is active
     assert record.info["constraint_violation"] <= planner.config.constraint_tol
 
 
@@ -233,3 +242,10 @@ def test_short_closed_loop_episode_runs_to_its_end(planner):
         assert obs["ego"][1] < START[1]  # it has started its turn towards the lower lane
     finally:
         env.close()
+
+
+def test_factory_drops_only_the_shared_options():
+    planner = make_nmpc(grid="tiny", num_samples=10, horizon=5)
+    assert planner.name == "nmpc" and planner.config.horizon == 5
+    with pytest.raises(ValueError, match="unknown NMPC option"):
+        make_nmpc(temperature=0.1)
