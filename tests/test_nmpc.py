@@ -249,3 +249,11 @@ def test_factory_drops_only_the_shared_options():
     assert planner.name == "nmpc" and planner.config.horizon == 5
     with pytest.raises(ValueError, match="unknown NMPC option"):
         make_nmpc(temperature=0.1)
+
+
+def test_registered_by_name():
+    from planners.registry import make_planner, planner_names
+
+    assert "nmpc" in planner_names()
+    planner = make_planner("nmpc", horizon=5)
+    assert isinstance(planner, NMPCPlanner) and planner.config.horizon == 5
