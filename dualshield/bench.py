@@ -153,7 +153,7 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
     from shield.value_function import load_value_functions
 
     vfs = load_value_functions(preset=planner_options.get("grid", "default"))
-    return {"hv": vfs.hv.metadata_dict(), "post": vfs.post.metadata_dict()}
+    return {"hv": vfs.hv.metadata, "post": vfs.post.metadata}
 
 
 # --- worker side: one planner object per name and process, reused across trials ------------
