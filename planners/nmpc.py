@@ -16,7 +16,7 @@ once per planner) from the observation and re-solves it from a warm start:
   heading shifted by the multiple of 2π that matches the (wrapped) observed heading. The
   first solve of an episode starts from the zero-control rollout (constant speed, straight).
 - **Failures**: a solve is accepted when IPOPT converges, or when it stops early (iteration or
-  wall-time limit) at a point that satisfies every constraint within ``constraint_tol``
+  CPU-time limit) at a point that satisfies every constraint within ``constraint_tol``
   (counted as ``feasible_unconverged``). Otherwise the planner executes the next control of
   the last accepted plan (``shifted``) and, once that plan is used up, brakes
   (``w = 0``, ``a = a_min``; ``brake``). Each outcome is counted in ``PlanRecord.info``.
@@ -328,7 +328,7 @@ class NMPCPlanner:
         status = str(stats.get("return_status", "unknown"))
         converged = status in SUCCESS_STATUSES
         feasible = bool(np.all(np.isfinite(z))) and violation <= self.config.constraint_tol
-        accepted = feasible and (converged or status in ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded"))
+        accepted = feasible and (converged or status in ("Maximum_Iterations_Exceeded", "Maximum_CpuTime_Exceeded"))
         return {
             "accepted": accepted,
             "outcome": "solved" if converged else "feasible_unconverged",

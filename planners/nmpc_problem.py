@@ -22,10 +22,11 @@ clipping of the acceleration is replaced by the state bounds ``v_k ∈ [SPEED_MI
 — the speed is affine in time over a period, so where those bounds hold the clipping is
 inactive and both maps agree (tested against ``unicycle_step``).
 
-Cost (analogue of ``J_perf``, spec §4), with ``x_g = GOAL_STATE``::
+Cost (analogue of ``J_perf``, spec §4), with the weights, goal ``x_g`` and road bounds of
+``planners.costs.CostWeights`` (the diffusion planners' own)::
 
     J = Σ_{k=0..N−1}  w_goal (Q_x Δpx² + Q_y Δpy² + Q_θ · 2(1 − cos Δθ) + Q_v Δv²)
-                    + w_reg (γ_turn m(py) m(cos θ) + γ_b (m(py − Y_MAX)² + m(Y_MIN − py)²)
+                    + w_reg (γ_turn m(py) m(cos θ) + γ_b (m(py − y_max)² + m(y_min − py)²)
                              + γ_spin w_k² exp(−c_v v²))
     with the state terms evaluated at x_{k+1} = [px, py, θ, v] (the state u_k leads to)
 
@@ -73,7 +74,6 @@ from highway_uturn.constants import (
     EV_CONTROL_BOX,
     FOOTPRINT_HV_RADIUS,
     FOOTPRINT_POST_RADIUS,
-    GOAL_STATE,
     HV_COUNT,
     POINT_MODEL_HV_RADIUS,
     POINT_MODEL_POST_RADIUS,
@@ -81,9 +81,8 @@ from highway_uturn.constants import (
     SPEED_MIN,
     VEHICLE_LENGTH,
     VEHICLE_WIDTH,
-    Y_MAX,
-    Y_MIN,
 )
+from planners.costs import CostWeights
 
 STATE_DIM = 4
 CONTROL_DIM = 2
@@ -107,30 +106,26 @@ SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 class NMPCConfig:
     """Settings of the NMPC baseline.
 
-    Cost weights ``q_diag`` (Q of ``J_goal``), ``gamma_turn``, ``gamma_b``, ``gamma_spin``,
-    ``c_v`` are the paper's (spec §4); ``w_goal``, ``w_reg`` are the project's (the paper does
-    not give them). ``smooth_eps`` (m for ``py``, dimensionless for ``cos θ``) is the width of
+    ``weights``: the cost weights, goal and road boundaries, the very object the diffusion
+    planners use (``planners.costs.CostWeights``: the paper's ``Q``, ``γ_turn``, ``γ_b``,
+    ``γ_spin``, ``c_v``; the project's ``w_goal``, ``w_reg``; its safety weights are unused
+    here, collisions being constraints). ``smooth_eps`` (m for ``py``, dimensionless for ``cos θ``) is the width of
     the smooth ``max``. ``margin`` (m) inflates every collision radius (default
-    ``DEFAULT_MARGIN`` ≈ 0.03 m, see there). ``max_wall_time`` (s)
-    and ``max_iter`` bound one IPOPT solve.
+    ``DEFAULT_MARGIN`` ≈ 0.03 m, see there). ``max_cpu_time`` (s, CPU
+    time of the process, so that other processes sharing the cores do not trigger it) and
+    ``max_iter`` bound one IPOPT solve.
     """
 
     horizon: int = 50
     dt: float = DT
-    w_goal: float = 1.0
-    w_reg: float = 1.0
-    q_diag: tuple[float, float, float, float] = (0.0, 20.0, 5.0, 1.0)
-    gamma_turn: float = 50.0
-    gamma_b: float = 20.0
-    gamma_spin: float = 1.0
-    c_v: float = 5.0
+    weights: CostWeights = CostWeights()
     smooth_eps: float = 0.05
     collision_model: str = "footprint"
     margin: float = DEFAULT_MARGIN
     max_hvs: int = HV_COUNT
     posts_per_step: int = 3
     max_iter: int = 500
-    max_wall_time: float = 2.0
+    max_cpu_time: float = 2.0
     tol: float = 1e-6
     constraint_tol: float = 1e-5
     warm_multipliers: bool = True
@@ -140,9 +135,10 @@ class NMPCConfig:
             raise ValueError(f"horizon must be >= 1, got {self.horizon}")
         if not self.dt > 0:
             raise ValueError(f"dt must be > 0 s, got {self.dt}")
-        if len(self.q_diag) != STATE_DIM or min(self.q_diag) < 0:
-            raise ValueError(f"q_diag must be 4 non-negative weights, got {self.q_diag}")
-        if min(self.w_goal, self.w_reg, self.gamma_turn, self.gamma_b, self.gamma_spin, self.c_v) < 0:
+        if not isinstance(self.weights, CostWeights):
+            raise ValueError(f"weights must be a planners.costs.CostWeights, got {type(self.weights).__name__}")
+        w = self.weights
+        if min(w.gamma_turn, w.gamma_b, w.gamma_spin, w.c_v) < 0:
             raise ValueError("cost weights must be non-negative")
         if not self.smooth_eps > 0:
             raise ValueError(f"smooth_eps must be > 0, got {self.smooth_eps}")
@@ -152,8 +148,8 @@ class NMPCConfig:
             raise ValueError(f"margin must be >= 0 m, got {self.margin}")
         if self.max_hvs < 0 or self.posts_per_step < 0:
             raise ValueError("max_hvs and posts_per_step must be >= 0")
-        if self.max_iter < 1 or not self.max_wall_time > 0:
-            raise ValueError("max_iter must be >= 1 and max_wall_time > 0 s")
+        if self.max_iter < 1 or not self.max_cpu_time > 0:
+            raise ValueError("max_iter must be >= 1 and max_cpu_time > 0 s")
 
     @property
     def hv_radius(self) -> float:
@@ -210,18 +206,20 @@ def smooth_max0(x: Any, eps: float, xp: Any = np) -> Any:
 def state_cost(state: Any, config: NMPCConfig, xp: Any = np) -> Any:
     """Smooth goal + rule + boundary cost of one state ``[px, py, θ, v]`` (``xp``: numpy or casadi)."""
     px, py, theta, v = state[0], state[1], state[2], state[3]
-    qx, qy, qth, qv = config.q_diag
-    gx, gy, gth, gv = (float(value) for value in GOAL_STATE)
+    w = config.weights
+    qx, qy, qth, qv = w.q_diag
+    gx, gy, gth, gv = (float(value) for value in w.goal)
     goal = qx * (px - gx) ** 2 + qy * (py - gy) ** 2 + qth * 2.0 * (1.0 - xp.cos(theta - gth)) + qv * (v - gv) ** 2
     eps = config.smooth_eps
-    rule = config.gamma_turn * smooth_max0(py, eps, xp) * smooth_max0(xp.cos(theta), eps, xp)
-    boundary = config.gamma_b * (smooth_max0(py - Y_MAX, eps, xp) ** 2 + smooth_max0(Y_MIN - py, eps, xp) ** 2)
-    return config.w_goal * goal + config.w_reg * (rule + boundary)
+    rule = w.gamma_turn * smooth_max0(py, eps, xp) * smooth_max0(xp.cos(theta), eps, xp)
+    boundary = w.gamma_b * (smooth_max0(py - w.y_max, eps, xp) ** 2 + smooth_max0(w.y_min - py, eps, xp) ** 2)
+    return w.w_goal * goal + w.w_reg * (rule + boundary)
 
 
 def spin_cost(speed: Any, yaw_rate: Any, config: NMPCConfig, xp: Any = np) -> Any:
     """``w_reg γ_spin w² exp(−c_v v²)`` (``xp``: numpy or casadi)."""
-    return config.w_reg * config.gamma_spin * yaw_rate**2 * xp.exp(-config.c_v * speed**2)
+    w = config.weights
+    return w.w_reg * w.gamma_spin * yaw_rate**2 * xp.exp(-w.c_v * speed**2)
 
 
 def trajectory_cost(states: np.ndarray, controls: np.ndarray, config: NMPCConfig) -> float:
@@ -345,7 +343,7 @@ class NMPCProblem:
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",  # suppress IPOPT's banner
             "ipopt.max_iter": config.max_iter,
-            "ipopt.max_wall_time": config.max_wall_time,
+            "ipopt.max_cpu_time": config.max_cpu_time,
             "ipopt.tol": config.tol,
             "ipopt.constr_viol_tol": config.constraint_tol,
             "ipopt.acceptable_tol": 1e-4,
