@@ -46,7 +46,7 @@ class CostWeights:
 
     q_diag: tuple[float, float, float, float] = (0.0, 20.0, 5.0, 1.0)
     goal: tuple[float, float, float, float] = tuple(float(g) for g in GOAL_STATE)  # type: ignore[assignment]
-    w_goal: float = 1.0
+    w_goal: float = 0.1
     w_reg: float = 1.0
     gamma_turn: float = 50.0
     gamma_b: float = 20.0
