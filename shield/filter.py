@@ -45,6 +45,7 @@ import numpy as np
 import piqp
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
+from shield import small_qp
 from shield.relative import (
     hv_control_jacobian,
     hv_disturbance_jacobian,
@@ -68,9 +69,15 @@ DEFAULT_N_POSTS = 3  # spec §4
 ACTIVE_TOL = 1e-6
 # |u − u_nom| above this (per component) means the filter changed the control.
 MODIFIED_TOL = 1e-7
+# |L_GA V| entries below this are float32 noise and are zeroed (V/s per control unit).
+ROW_NOISE = 1e-6
 # A Lie-derivative component smaller than this leaves that control component to the
 # nominal in the fallback: the value does not care about it.
 _FALLBACK_GRAD_TOL = 1e-9
+
+# PIQP's answer is polished (made exact, see shield.small_qp) when its ε exceeds this: then
+# the 2 c_ε ε term dominates PIQP's relative stopping test and the control can be off.
+POLISH_ABOVE_SLACK = 1e-6
 
 STATUS_NOMINAL = "NOMINAL_FEASIBLE"
 STATUS_NO_CONSTRAINTS = "NO_CONSTRAINTS"
@@ -101,9 +108,13 @@ class FilterResult:
         query_time_s: time of the jitted JAX part, host copy included.
         build_time_s: time to build the QP in numpy.
         solve_time_s: time of PIQP's update + solve.
+        polish_time_s: time of making PIQP's answer exact (:mod:`shield.small_qp`).
         total_time_s: wall time of the whole call, validation included.
         fallback_used: whether the bang-bang fallback produced ``control``.
         reason: why the fallback was used ("" otherwise).
+        polish: how PIQP's answer was made exact: ``"none"`` (no slack: PIQP's answer is
+            accurate as is), ``"kkt"`` (the KKT system of its active set), ``"enumeration"``
+            (all active sets) or ``""`` (PIQP not used or failed).
     """
 
     control: np.ndarray
@@ -120,9 +131,11 @@ class FilterResult:
     query_time_s: float
     build_time_s: float
     solve_time_s: float
+    polish_time_s: float
     total_time_s: float
     fallback_used: bool
     reason: str
+    polish: str = ""
 
     @property
     def min_value(self) -> float:
@@ -191,12 +204,39 @@ def fallback_control(values: np.ndarray, rows: np.ndarray, u_nom: np.ndarray,
 
 
 @dataclass(frozen=True)
+class Constraints:
+    """The filter's constraints ``rows · u ≥ −offsets − ε`` at one state, HVs first.
+
+    Attributes:
+        kinds, labels: as in :class:`FilterResult`.
+        values: ``(K,)`` ``V`` at the relative states.
+        rows: ``(K, 2)`` ``L_GA V`` (V/s per unit of ``w`` and ``a``).
+        offsets: ``(K,)`` ``L_f0 V + k_α V + min_{u_h} L_GB V · u_h`` (V/s).
+    """
+
+    kinds: tuple[str, ...]
+    labels: tuple[str, ...]
+    values: np.ndarray
+    rows: np.ndarray
+    offsets: np.ndarray
+
+    def margins(self, control: np.ndarray) -> np.ndarray:
+        """``rows · u + offsets`` ``(K,)``: each constraint's slack at ``control (2,)``."""
+        return self.rows @ np.asarray(control, dtype=float) + self.offsets
+
+
+@dataclass(frozen=True)
 class QPSolution:
-    """PIQP's answer: ``z = [w, a, ε]`` ``(3,)``, its status name and iteration count."""
+    """The QP's answer: ``z = [w, a, ε]`` ``(3,)``, PIQP's status name and iteration count,
+    and how the answer was made exact (``polish``: ``"none"`` when PIQP's own answer is
+    accurate, ``"kkt"``, ``"enumeration"``, or ``""`` when PIQP failed)."""
 
     z: np.ndarray
     status: str
     iterations: int
+    polish: str = ""
+    solve_time_s: float = 0.0  # PIQP's update + solve
+    polish_time_s: float = 0.0
 
     @property
     def solved(self) -> bool:
@@ -209,13 +249,19 @@ class CBVFQP:
 
     The QP over ``z = [w, a, ε]`` is ``½ zᵀ diag(2, 2, 2c_ε) z − 2 u_nomᵀ u``. PIQP's dense
     solver is set up once per constraint count ``K`` (``P`` and the bounds never change) and
-    afterwards only ``c``, ``G`` and ``h_l`` are updated. ``c_ε`` is used as is: tests compare
-    the answer with an exact active-set enumeration (≤ 1e-6 on ``u``).
+    afterwards only ``c``, ``G`` and ``h_l`` are updated.
+
+    ``c_ε = 1e8`` defeats PIQP's relative stopping test when the QP needs slack (see
+    :mod:`shield.small_qp`): when it reports solved with ``ε > POLISH_ABOVE_SLACK``, its
+    answer is polished by solving the KKT system of the constraints that
+    are active at it and checking the KKT conditions (exact to ~1e-9); if that check fails, an
+    exhaustive active-set enumeration gives the exact minimiser. PIQP not solving is reported
+    as such (the filter then falls back).
     """
 
     c_eps: float = DEFAULT_C_EPS
     box: ControlBox = EV_CONTROL_BOX
-    max_iter: int = 250  # PIQP's default; the QPs here take 10–40
+    max_iter: int = 250  # PIQP's default; the QPs here take 10–60
     _solvers: dict = field(default_factory=dict, repr=False, compare=False)
 
     def solve(self, rows: np.ndarray, rhs: np.ndarray, u_nom: np.ndarray) -> QPSolution:
@@ -226,12 +272,13 @@ class CBVFQP:
         g[:, 2] = 1.0
         rhs = np.ascontiguousarray(rhs, dtype=float)
         c = np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
+        low, high = self.box.low, self.box.high
+        t0 = time.perf_counter()
         solver = self._solvers.get(k)
         if solver is None:
             solver = piqp.DenseSolver()
             solver.settings.verbose = False
             solver.settings.max_iter = self.max_iter
-            low, high = self.box.low, self.box.high
             solver.setup(P=np.diag([2.0, 2.0, 2.0 * self.c_eps]), c=c, G=g, h_l=rhs,
                          h_u=np.full(k, np.inf), x_l=np.array([low[0], low[1], 0.0]),
                          x_u=np.array([high[0], high[1], np.inf]))
@@ -239,12 +286,37 @@ class CBVFQP:
         else:
             solver.update(c=c, G=g, h_l=rhs)
         status = solver.solve()
-        solution = QPSolution(np.array(solver.result.x, dtype=float),
-                              getattr(status, "name", str(status)), int(solver.result.info.iter))
-        if not solution.solved:
+        z = np.array(solver.result.x, dtype=float)
+        status_name = getattr(status, "name", str(status))
+        iterations = int(solver.result.info.iter)
+        t1 = time.perf_counter()
+        if status != piqp.PIQP_SOLVED or not np.all(np.isfinite(z)):
             self._solvers.pop(k, None)  # start the next call from a fresh setup
-        return solution
+            return QPSolution(z, status_name, iterations, "", t1 - t0)
+        if z[2] <= POLISH_ABOVE_SLACK:
+            # No real slack: every term is O(1) and PIQP's 1e-8 tolerances hold (measured
+            # ≤ 3e-8 against the exact solver); polishing would only cost time.
+            return QPSolution(z, status_name, iterations, "none", t1 - t0)
+        # the same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows
+        h = np.array([2.0, 2.0, 2.0 * self.c_eps])
+        a = np.vstack([g, _BOUND_ROWS])
+        b = np.concatenate([rhs, [low[0], -high[0], low[1], -high[1], 0.0]])
+        r = solver.result
+        # PIQP's own active-set guess: multiplier larger than slack (rows, then bounds)
+        dual = np.concatenate([r.z_l, [r.z_bl[0], r.z_bu[0], r.z_bl[1], r.z_bu[1], r.z_bl[2]]])
+        slack = np.concatenate([r.s_l, [r.s_bl[0], r.s_bu[0], r.s_bl[1], r.s_bu[1], r.s_bl[2]]])
+        hint = tuple(int(i) for i in np.flatnonzero(dual > slack))
+        point = small_qp.polish(h, c, a, b, z, hint)
+        how = "kkt"
+        if point is None:
+            point, how = small_qp.solve_by_enumeration(h, c, a, b), "enumeration"
+        if point is None:  # cannot happen for a feasible QP; keep PIQP's answer, say so
+            return QPSolution(z, status_name, iterations, "", t1 - t0, time.perf_counter() - t1)
+        return QPSolution(point.z, status_name, iterations, how, t1 - t0,
+                          time.perf_counter() - t1)
 
+
+_BOUND_ROWS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
 
 def _check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
     array = np.asarray(value, dtype=float)
@@ -296,6 +368,8 @@ class SafetyFilter:
             raise ValueError(f"n_posts must be a non-negative integer, got {self.n_posts}")
         if int(self.max_iter) != self.max_iter or self.max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {self.max_iter}")
+        for name, kind in (("k_alpha", float), ("c_eps", float), ("n_posts", int), ("max_iter", int)):
+            object.__setattr__(self, name, kind(getattr(self, name)))
         if self._terms is None:
             object.__setattr__(self, "_terms",
                                jax.jit(_constraint_terms, static_argnames=("n_posts",)))
@@ -311,7 +385,7 @@ class SafetyFilter:
         (attributes ``hv`` and ``post``, each a JAX pytree with ``value_and_grad``)."""
         if not (hasattr(vfs, "hv") and hasattr(vfs, "post")):
             raise ValueError("vfs must have the value functions .hv and .post")
-        return cls(vfs.hv, vfs.post, float(k_alpha), int(n_posts), float(c_eps), int(max_iter))
+        return cls(vfs.hv, vfs.post, k_alpha, n_posts, c_eps, max_iter)
 
     # -- the control-loop entry point ------------------------------------------------------
 
@@ -331,7 +405,7 @@ class SafetyFilter:
             empty = np.zeros(0)
             return FilterResult(control, u_nom, (), (), empty, empty, np.zeros(0, bool), 0.0,
                                 _modified(control, u_nom), STATUS_NO_CONSTRAINTS, 0, 0.0, 0.0,
-                                0.0, time.perf_counter() - t0, False, "")
+                                0.0, 0.0, time.perf_counter() - t0, False, "")
         try:
             return self._filter(t0, ego, hvs, posts, u_nom, n_hv, n_post)
         except Exception as error:  # the control loop must go on: fall back, say why
@@ -341,19 +415,35 @@ class SafetyFilter:
                                   f"exception: {type(error).__name__}: {error}", 0.0, 0.0, 0.0,
                                   "FALLBACK", 0)
 
-    def _filter(self, t0: float, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray,
-                u_nom: np.ndarray, n_hv: int, n_post: int) -> FilterResult:
+    def constraints(self, ego: Any, hvs: Any, posts: Any) -> Constraints:
+        """The constraints the filter would impose at this state (validated inputs, as
+        :meth:`__call__`); for diagnostics, plots and tests."""
+        ego = _check_array("ego", ego, (4,))
+        hvs = _check_array("hvs", hvs, (None, 4))
+        posts = _check_array("posts", posts, (None, 2))
+        return self._constraints(ego, hvs, posts, hvs.shape[0], min(self.n_posts, posts.shape[0]))
+
+    def _constraints(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, n_hv: int,
+                     n_post: int) -> Constraints:
         terms = np.asarray(self._terms(self.hv_vf, self.post_vf, ego, hvs, posts, n_posts=n_post),
                            dtype=float)
+        rows = terms[:, 1:3]
+        # Lie derivatives come from float32 JAX: entries below its resolution are noise, and
+        # with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into 0.04 rad/s.
+        rows = np.where(np.abs(rows) < ROW_NOISE, 0.0, rows)
+        return Constraints(_kinds(n_hv, n_post), _labels(n_hv, terms[n_hv:, 4]), terms[:, 0],
+                           rows, terms[:, 3] + self.k_alpha * terms[:, 0])
+
+    def _filter(self, t0: float, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray,
+                u_nom: np.ndarray, n_hv: int, n_post: int) -> FilterResult:
+        cons = self._constraints(ego, hvs, posts, n_hv, n_post)
         t1 = time.perf_counter()
-        values, rows, drift = terms[:, 0], terms[:, 1:3], terms[:, 3]
-        kinds = _kinds(n_hv, n_post)
-        labels = _labels(n_hv, terms[n_hv:, 4])
-        # Constraint in the form rows · u + ε ≥ rhs.
-        offset = drift + self.k_alpha * values
-        rhs = -offset
+        kinds, labels, values, rows, offset = (cons.kinds, cons.labels, cons.values, cons.rows,
+                                               cons.offsets)
+        rhs = -offset  # constraint form: rows · u + ε ≥ rhs
         low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
-        if not (np.all(np.isfinite(terms[:, :4]))):
+        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(rows))
+                and np.all(np.isfinite(offset))):
             return self._fallback(t0, u_nom, values, rows, offset, kinds, labels,
                                   "non-finite value or gradient", t1 - t0, 0.0, 0.0,
                                   STATUS_FALLBACK, 0)
@@ -366,17 +456,18 @@ class SafetyFilter:
 
         t2 = time.perf_counter()
         solution = self._qp.solve(rows, rhs, u_nom)
-        t3 = time.perf_counter()
         if not solution.solved:
             why = (f"PIQP status {solution.status}" if solution.status != "PIQP_SOLVED"
                    else "non-finite solution")
             return self._fallback(t0, u_nom, values, rows, offset, kinds, labels, why,
-                                  t1 - t0, t2 - t1, t3 - t2, solution.status,
+                                  t1 - t0, t2 - t1, solution.solve_time_s, solution.status,
                                   solution.iterations)
-        z, status_name, iterations = solution.z, solution.status, solution.iterations
-        control = np.clip(z[:2], low, high)  # PIQP honours bounds to ~1e-9; make it exact
+        z = solution.z
+        control = np.clip(z[:2], low, high)  # exact to ~1e-9 already; make the box exact
         return self._result(t0, control, u_nom, values, rows, offset, max(float(z[2]), 0.0),
-                            kinds, labels, status_name, iterations, t1 - t0, t2 - t1, t3 - t2)
+                            kinds, labels, solution.status, solution.iterations, t1 - t0,
+                            t2 - t1, solution.solve_time_s, polish=solution.polish,
+                            polish_time=solution.polish_time_s)
 
     # -- assembling results ----------------------------------------------------------------
 
@@ -384,7 +475,7 @@ class SafetyFilter:
                 rows: np.ndarray, offset: np.ndarray, slack: float, kinds: tuple[str, ...],
                 labels: tuple[str, ...], status: str, iterations: int, query: float,
                 build: float, solve: float, fallback: bool = False,
-                reason: str = "") -> FilterResult:
+                reason: str = "", polish: str = "", polish_time: float = 0.0) -> FilterResult:
         with np.errstate(invalid="ignore"):
             margins = rows @ control + offset
         margins = np.where(np.isfinite(margins), margins, -np.inf)
@@ -392,7 +483,7 @@ class SafetyFilter:
         active = margins + slack <= ACTIVE_TOL
         return FilterResult(control, u_nom, kinds, labels, values, margins, active, float(slack),
                             _modified(control, u_nom), status, iterations, query, build, solve,
-                            time.perf_counter() - t0, fallback, reason)
+                            polish_time, time.perf_counter() - t0, fallback, reason, polish)
 
     def _fallback(self, t0: float, u_nom: np.ndarray, values: np.ndarray, rows: np.ndarray,
                   offset: np.ndarray, kinds: tuple[str, ...], labels: tuple[str, ...],

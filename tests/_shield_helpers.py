@@ -115,9 +115,12 @@ def exact_qp(u_nom, rows, rhs, low, high, c_eps, tol=1e-9):
             kkt[:3, 3:] = -a_s.T
             kkt[3:, :3] = a_s
             right = np.concatenate([-q, b[list(subset)]])
-            sol = np.linalg.solve(kkt, right)
-            for _ in range(2):
-                sol = sol + np.linalg.solve(kkt, right - kkt @ sol)
+            try:
+                sol = np.linalg.solve(kkt, right)
+                for _ in range(2):
+                    sol = sol + np.linalg.solve(kkt, right - kkt @ sol)
+            except np.linalg.LinAlgError:  # numerically dependent set: another set covers it
+                continue
             z = sol[:3]
             if np.all(b - a @ z <= tol * (1 + np.abs(b) + np.abs(a) @ np.abs(z))):
                 f = 0.5 * z @ (hess * z) + q @ z

@@ -32,9 +32,13 @@ def test_exact_solver_hand_cases():
 
 
 def _instance(rng, k):
-    scale = rng.choice([0.05, 1.0, 5.0], size=(k, 1))
+    """Random QPs, including the hard cases for PIQP: large violations (ε up to ~10, so the
+    ε term dwarfs the control's) and controls the constraints do not see (zero columns)."""
+    scale = rng.choice([0.0, 0.05, 1.0, 5.0], size=(k, 1))
     rows = rng.normal(size=(k, 2)) * scale
-    rhs = rng.normal(size=k) * rng.choice([0.1, 1.0, 3.0])
+    if rng.random() < 0.3:
+        rows[:, rng.integers(2)] = 0.0
+    rhs = rng.normal(size=k) * rng.choice([0.1, 1.0, 3.0, 10.0])
     u_nom = rng.uniform(-2.0, 2.0, size=2)
     return rows, rhs, u_nom
 
@@ -49,8 +53,10 @@ def test_piqp_matches_exact_solver(k):
         solution = qp.solve(rows, rhs, u_nom)
         assert solution.solved, solution.status
         z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
-        np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-6)
-        np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-7)
+        np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-7)
+        np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-8, rtol=1e-9)
+        assert solution.polish == ("none" if solution.z[2] <= 1e-6 else solution.polish)
+        assert solution.polish in ("none", "kkt", "enumeration")
         n_infeasible += z_exact[2] > 1e-6
     # the instances exercise both regimes
     assert 10 < n_infeasible < 140
@@ -77,8 +83,27 @@ def test_solver_reused_and_resized():
     for k in (2, 2, 3, 2):
         rows, rhs, u_nom = _instance(rng, k)
         z = qp.solve(rows, rhs, u_nom).z
-        np.testing.assert_allclose(z, exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS), atol=1e-6)
+        np.testing.assert_allclose(z, exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS), atol=1e-7)
     assert sorted(qp._solvers) == [2, 3]
+
+
+def test_raw_piqp_is_not_accurate_enough():
+    """Why the polish exists: on this instance PIQP alone stops with w off by ~0.07 rad/s."""
+    import piqp
+
+    rows, rhs, u_nom = np.array([[0.0, -0.25]] * 3), np.array([0.8, -1.2, -3.2]), np.array([1.0, 0.0])
+    solver = piqp.DenseSolver()
+    solver.settings.verbose = False
+    solver.setup(P=np.diag([2.0, 2.0, 2e8]), c=np.array([-2.0, 0.0, 0.0]),
+                 G=np.asfortranarray(np.column_stack([rows, np.ones(3)])), h_l=rhs,
+                 h_u=np.full(3, np.inf), x_l=np.array([LOW[0], LOW[1], 0.0]),
+                 x_u=np.array([HIGH[0], HIGH[1], np.inf]))
+    assert solver.solve() == piqp.PIQP_SOLVED
+    exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
+    np.testing.assert_allclose(exact, [1.0, -1.0, 0.55], atol=1e-9)
+    assert abs(solver.result.x[0] - exact[0]) > 1e-3  # raw PIQP: inaccurate
+    polished = CBVFQP(DEFAULT_C_EPS).solve(rows, rhs, u_nom)
+    np.testing.assert_allclose(polished.z, exact, atol=1e-9)
 
 
 def test_iteration_limit_reports_unsolved():
