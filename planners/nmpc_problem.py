@@ -353,7 +353,7 @@ class NMPCProblem:
         # only slightly inside the bounds, with a small barrier parameter. Measured: it needs
         # fewer iterations than a primal-only warm start once the previous multipliers exist,
         # but from zero multipliers (the first solve) it needs more iterations than IPOPT's
-        # default initialisation (1.5–2.6× on three scenes), so the first solve of an episode
+        # default initialisation (1.0–3.9× on four scenes), so the first solve of an episode
         # uses the cold solver.
         warm_options = dict(options)
         warm_options.update({

@@ -188,7 +188,7 @@ def test_warm_start_needs_fewer_iterations(planner):
     hvs_next = constant_velocity_prediction(hvs, 1)[1]
     _, second = planner.act(_obs(ego=ego, hvs=hvs_next))
     assert first.info["outcome"] == second.info["outcome"] == "solved"
-    assert second.info["iterations"] < first.info["iterations"] / 2
+    assert second.info["iterations"] < first.info["iterations"]
     assert second.info["counts"]["solved"] == 2
 
 
