@@ -60,7 +60,7 @@ from shield.relative import (
 # hold the allowed decay per step is k_α·dt = 0.2 of the current value, small enough that
 # the first-order CBVF condition is not defeated by the hold, large enough that the filter
 # does not brake for objects it is moving away from safely.
-DEFAULT_K_ALPHA = 2.0
+DEFAULT_K_ALPHA = 0.5
 DEFAULT_C_EPS = 1e8  # spec §4 / paper
 DEFAULT_N_POSTS = 3  # spec §4
 
@@ -163,9 +163,11 @@ def _constraint_terms(hv_vf: Any, post_vf: Any, ego: jax.Array, hvs: jax.Array,
     if hvs.shape[0]:
         x_h = relative_state(ego[None, :], hvs.astype(dtype))
         v_h, dv_h = hv_vf.value_and_grad(x_h)
-        lga_h = jnp.einsum("md,mdk->mk", dv_h, hv_control_jacobian(x_h))
+        # products and sums rather than einsum: XLA fuses them into one loop (dot_general
+        # would not fuse, and each unfused op costs microseconds on a CPU)
+        lga_h = jnp.sum(dv_h[:, :, None] * hv_control_jacobian(x_h), axis=1)
         lf0_h = jnp.sum(dv_h * hv_drift(x_h), axis=-1)
-        lgb_h = jnp.einsum("md,mdk->mk", dv_h, hv_disturbance_jacobian(x_h))
+        lgb_h = jnp.sum(dv_h[:, :, None] * hv_disturbance_jacobian(x_h), axis=1)
         dmin_h = disturbance_minimum(lgb_h, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high)
         index_h = jnp.arange(hvs.shape[0], dtype=dtype)
         blocks.append(jnp.column_stack([v_h, lga_h, lf0_h + dmin_h, index_h]))
@@ -175,7 +177,7 @@ def _constraint_terms(hv_vf: Any, post_vf: Any, ego: jax.Array, hvs: jax.Array,
         _, nearest = jax.lax.top_k(-dist2, n_posts)
         x_p = post_relative_state(ego[None, :], posts[nearest])
         v_p, dv_p = post_vf.value_and_grad(x_p)
-        lga_p = jnp.einsum("md,mdk->mk", dv_p, post_control_jacobian(x_p))
+        lga_p = jnp.sum(dv_p[:, :, None] * post_control_jacobian(x_p), axis=1)
         lf0_p = jnp.sum(dv_p * post_drift(x_p), axis=-1)
         blocks.append(jnp.column_stack([v_p, lga_p, lf0_p, nearest.astype(dtype)]))
     return jnp.concatenate(blocks, axis=0)

@@ -1,0 +1,119 @@
+"""Time one call of the CBVF-QP safety filter for 2 HVs and the 3 nearest posts.
+
+Usage: ``python benchmarks/bench_filter.py [--preset default] [--states 200] [--repeats 5]``.
+
+Random EV/HV states around the U-turn opening (HVs within a few metres of the EV, so that
+constraints bind) and random nominal controls are sorted by what the filter had to do:
+
+- ``nominal``: the nominal control already satisfies every constraint (no QP);
+- ``qp``: PIQP solves a QP that needs no slack (its own answer is exact);
+- ``qp+polish``: the QP needs slack; PIQP's answer is polished by the exact active-set step.
+
+For each class it prints the median and mean wall time per call, value and gradient queries
+included, and the split: JAX (relative states, values, gradients, Lie derivatives, one host
+copy), QP build (numpy), PIQP (update + solve), polish. It also times PIQP alone on the same
+QPs and the jitted JAX function alone. Timings on a shared 2-core machine are noisy: the
+medians are what a loaded machine gives, the minima what it gives when it is momentarily free.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from highway_uturn.constants import EV_CONTROL_BOX, POSTS_XY, SPEED_MAX
+from shield.filter import SafetyFilter
+from shield.value_function import load_value_functions
+
+
+def random_scenes(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, ...]]:
+    """``n`` scenes ``(ego (4,), hvs (2, 4), u_nom (2,))`` near the opening."""
+    scenes = []
+    for _ in range(n):
+        ego = np.array([rng.uniform(-1, 4), rng.uniform(-1.2, 1.2), rng.uniform(-np.pi, np.pi),
+                        rng.uniform(0, SPEED_MAX / 2)])
+        hvs = np.column_stack([ego[0] + rng.uniform(-3, 3, 2), rng.uniform(-1.2, 0, 2),
+                               rng.normal(0, 0.2, 2), rng.uniform(0.5, 2.0, 2)])
+        u_nom = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+        scenes.append((ego, hvs, u_nom))
+    return scenes
+
+
+def classify(result) -> str:
+    if result.fallback_used:
+        return "fallback"
+    if result.status == "NOMINAL_FEASIBLE":
+        return "nominal"
+    return "qp+polish" if result.polish in ("kkt", "enumeration") else "qp"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--states", type=int, default=600, help="random scenes to sort")
+    parser.add_argument("--repeats", type=int, default=5, help="timed calls per scene")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    vfs = load_value_functions(args.preset, progress=True)
+    shield = SafetyFilter.from_value_functions(vfs)
+    rng = np.random.default_rng(args.seed)
+    scenes = random_scenes(rng, args.states)
+    for ego, hvs, u_nom in scenes[:20]:  # compile every shape, build the PIQP solver
+        shield(ego, hvs, POSTS_XY, u_nom)
+
+    by_class: dict[str, list] = {}
+    for scene in scenes:
+        by_class.setdefault(classify(shield(scene[0], scene[1], POSTS_XY, scene[2])), []).append(scene)
+
+    print(f"preset {args.preset!r}, 2 HVs + 3 nearest posts, k_alpha={shield.k_alpha}, "
+          f"{args.repeats} calls per scene; times in microseconds (median / min: the min approximates "
+          f"an unloaded machine)")
+    header = f"{'class':<10} {'scenes':>6} {'total':>15} {'JAX':>13} {'build':>11} {'PIQP':>11} {'polish':>11}"
+    print(header)
+    for name in ("nominal", "qp", "qp+polish", "fallback"):
+        group = by_class.get(name, [])
+        if not group:
+            print(f"{name:<10} {0:>6}")
+            continue
+        parts = {k: [] for k in ("total", "query", "build", "solve", "polish")}
+        for ego, hvs, u_nom in group:
+            for _ in range(args.repeats):
+                started = time.perf_counter()
+                result = shield(ego, hvs, POSTS_XY, u_nom)
+                parts["total"].append(time.perf_counter() - started)
+                parts["query"].append(result.query_time_s)
+                parts["build"].append(result.build_time_s)
+                parts["solve"].append(result.solve_time_s)
+                parts["polish"].append(result.polish_time_s)
+        cells = [f"{np.median(v) * 1e6:6.1f}/{np.min(v) * 1e6:6.1f}" for v in parts.values()]
+        print(f"{name:<10} {len(group):>6} {cells[0]:>15} {cells[1]:>13} {cells[2]:>11} "
+              f"{cells[3]:>11} {cells[4]:>11}")
+
+    # The parts alone: the jitted JAX function, and PIQP on the QPs of the "qp" class.
+    ego, hvs, _ = scenes[0]
+    times = []
+    for _ in range(500):
+        started = time.perf_counter()
+        np.asarray(shield._terms(shield.hv_vf, shield.post_vf, ego, hvs, POSTS_XY, n_posts=3))
+        times.append(time.perf_counter() - started)
+    print(f"JAX constraint terms alone (5 queries + Lie derivatives + host copy): "
+          f"median {np.median(times) * 1e6:.1f} us, min {np.min(times) * 1e6:.1f} us")
+    group = by_class.get("qp", []) + by_class.get("qp+polish", [])
+    if group:
+        times, iterations = [], []
+        for ego, hvs, u_nom in group:
+            cons = shield.constraints(ego, hvs, POSTS_XY)
+            for _ in range(args.repeats):
+                solution = shield._qp.solve(cons.rows, -cons.offsets, u_nom)
+                times.append(solution.solve_time_s)
+                iterations.append(solution.iterations)
+        print(f"PIQP alone (update + solve, {len(group)} QPs): median {np.median(times) * 1e6:.1f} us, "
+              f"min {np.min(times) * 1e6:.1f} us, "
+              f"iterations median {np.median(iterations):.0f}, max {max(iterations)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,34 @@
+"""Shared pytest fixtures (one section per area; keep each fixture documented)."""
+
+from __future__ import annotations
+
+import pytest
+
+
+# --- shield: HJ value functions ------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def shield_cache_dir(tmp_path_factory: pytest.TempPathFactory):
+    """A fresh value-function cache directory for this test session."""
+    return tmp_path_factory.mktemp("dualshield-cache")
+
+
+@pytest.fixture(scope="session")
+def tiny_value_functions(shield_cache_dir):
+    """``SafetyValueFunctions`` of the ``tiny`` preset (footprint failure set), built once."""
+    from shield.value_function import load_value_functions
+
+    return load_value_functions("tiny", "footprint", cache_dir=shield_cache_dir, progress=False)
+
+
+# --- shield: safety filter (closed loop) ---------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def default_value_functions():
+    """``SafetyValueFunctions`` of the ``default`` preset from the user cache (computed there
+    on first use: about 3 minutes), for the closed-loop shield tests."""
+    from shield.value_function import load_value_functions
+
+    return load_value_functions("default", "footprint", progress=False)
