@@ -1,7 +1,7 @@
 """Planning time per step of the NMPC baseline in closed loop on ``uturn-v0`` (paper: 0.38 s).
 
     python benchmarks/bench_nmpc.py                       # 5 episodes, seeds 0..4, 100 steps
-    python benchmarks/bench_nmpc.py --episodes 2 --steps 30 --margin 0.0
+    python benchmarks/bench_nmpc.py --episodes 2 --steps 30 --hv-margin 0 --post-margin 0
 
 Each episode resets the environment and the planner with the same seed (HV speeds,
 positions and behaviours drawn by the environment) and runs until it terminates or is
@@ -24,7 +24,7 @@ import numpy as np
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
 from planners.nmpc import OUTCOMES, NMPCPlanner
-from planners.nmpc_problem import DEFAULT_MARGIN
+from planners.nmpc_problem import DEFAULT_HV_MARGIN, DEFAULT_POST_MARGIN
 
 
 def run_episode(env: gymnasium.Env, planner: NMPCPlanner, seed: int, steps: int) -> dict:
@@ -65,13 +65,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0, help="first episode seed")
     parser.add_argument("--steps", type=int, default=100, help="steps per episode at most")
-    parser.add_argument("--margin", type=float, default=DEFAULT_MARGIN, help="collision margin (m)")
+    parser.add_argument("--hv-margin", type=float, default=DEFAULT_HV_MARGIN, help="HV collision margin (m)")
+    parser.add_argument("--post-margin", type=float, default=DEFAULT_POST_MARGIN, help="post collision margin (m)")
     parser.add_argument("--collision-model", default="footprint", choices=("footprint", "point"))
     args = parser.parse_args()
 
     print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
     start = time.perf_counter()
-    planner = NMPCPlanner(margin=args.margin, collision_model=args.collision_model)
+    planner = NMPCPlanner(hv_margin=args.hv_margin, post_margin=args.post_margin, collision_model=args.collision_model)
     print(f"build NLP + IPOPT solvers: {time.perf_counter() - start:.2f} s")
     env = gymnasium.make("uturn-v0", config={"episode_steps": args.steps})
     all_times, firsts, rest, iters = [], [], [], []

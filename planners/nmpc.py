@@ -303,7 +303,7 @@ class NMPCPlanner:
         seen = np.zeros_like(clearances, dtype=bool)
         if indices.size:
             np.put_along_axis(seen, indices, True, axis=1)
-        return bool(np.any((clearances < self.config.margin - 1e-4) & ~seen))
+        return bool(np.any((clearances < self.config.post_margin - 1e-4) & ~seen))
 
     def _solve(
         self, guess: WarmStart, hv_params: np.ndarray, posts: np.ndarray, ego: np.ndarray, lbx: np.ndarray, ubx: np.ndarray

@@ -47,11 +47,11 @@ Constraints, besides the defects: ``U`` in ``EV_CONTROL_BOX`` and ``v`` in the s
 ``|c − o|² − R² ≥ 0`` (squared, so smooth everywhere):
 
 - HVs (every HV, constant-velocity prediction supplied as parameters): with the default
-  footprint model, the 4 pairs of dual-circle centres, ``R = FOOTPRINT_HV_RADIUS + margin``;
-  with the paper's point model, EV centre to HV centre, ``R = POINT_MODEL_HV_RADIUS + margin``;
+  footprint model, the 4 pairs of dual-circle centres, ``R = FOOTPRINT_HV_RADIUS + hv_margin``;
+  with the paper's point model, EV centre to HV centre, ``R = POINT_MODEL_HV_RADIUS + hv_margin``;
 - posts: ``posts_per_step`` posts per step (chosen by the caller, see ``planners.nmpc``),
-  each against both EV circles, ``R = FOOTPRINT_POST_RADIUS + margin`` (point model: EV centre,
-  ``POINT_MODEL_POST_RADIUS + margin``).
+  each against both EV circles, ``R = FOOTPRINT_POST_RADIUS + post_margin`` (point model: EV
+  centre, ``POINT_MODEL_POST_RADIUS + post_margin``).
 
 Each obstacle slot carries an ``active`` flag parameter: an inactive slot's constraint reads
 ``1 ≥ 0`` (no gradient), so absent HVs and missing posts cost nothing and the NLP's structure
@@ -94,9 +94,12 @@ _SMALL_YAW_RATE = 1e-2
 # (L/2, W/2) lies that far outside the circle centred CIRCLE_OFFSET ahead of the centre.
 CORNER_GAP = math.hypot(VEHICLE_LENGTH / 2 - CIRCLE_OFFSET, VEHICLE_WIDTH / 2) - CIRCLE_RADIUS
 # Ours: hard constraints put the optimum exactly on the circles' boundary, where the
-# simulator (which checks rectangles, also between samples) registers a corner contact; the
-# default margin covers the corner gap plus 1 cm for the motion between two samples.
-DEFAULT_MARGIN = CORNER_GAP + 0.01
+# simulator (which checks rectangles, also between samples) registers a corner contact. The
+# default margins cover the corner gaps — the EV's against a post, the EV's plus the HV's
+# between two vehicles — plus 1 cm for the motion between two samples.
+INTERSAMPLE_ALLOWANCE = 0.01
+DEFAULT_POST_MARGIN = CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.030 m
+DEFAULT_HV_MARGIN = 2 * CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.050 m
 
 # IPOPT's final statuses that mean "converged".
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -110,8 +113,8 @@ class NMPCConfig:
     planners use (``planners.costs.CostWeights``: the paper's ``Q``, ``γ_turn``, ``γ_b``,
     ``γ_spin``, ``c_v``; the project's ``w_goal``, ``w_reg``; its safety weights are unused
     here, collisions being constraints). ``smooth_eps`` (m for ``py``, dimensionless for ``cos θ``) is the width of
-    the smooth ``max``. ``margin`` (m) inflates every collision radius (default
-    ``DEFAULT_MARGIN`` ≈ 0.03 m, see there). ``max_cpu_time`` (s, CPU
+    the smooth ``max``. ``hv_margin`` and ``post_margin`` (m) inflate the collision
+    radii to HVs and posts (defaults ≈ 0.05 m and 0.03 m, see ``DEFAULT_HV_MARGIN``). ``max_cpu_time`` (s, CPU
     time of the process, so that other processes sharing the cores do not trigger it) and
     ``max_iter`` bound one IPOPT solve.
     """
@@ -121,7 +124,8 @@ class NMPCConfig:
     weights: CostWeights = CostWeights()
     smooth_eps: float = 0.05
     collision_model: str = "footprint"
-    margin: float = DEFAULT_MARGIN
+    hv_margin: float = DEFAULT_HV_MARGIN
+    post_margin: float = DEFAULT_POST_MARGIN
     max_hvs: int = HV_COUNT
     posts_per_step: int = 3
     max_iter: int = 500
@@ -144,8 +148,8 @@ class NMPCConfig:
             raise ValueError(f"smooth_eps must be > 0, got {self.smooth_eps}")
         if self.collision_model not in COLLISION_MODELS:
             raise ValueError(f"collision_model must be one of {COLLISION_MODELS}, got {self.collision_model!r}")
-        if self.margin < 0:
-            raise ValueError(f"margin must be >= 0 m, got {self.margin}")
+        if self.hv_margin < 0 or self.post_margin < 0:
+            raise ValueError(f"margins must be >= 0 m, got {self.hv_margin}, {self.post_margin}")
         if self.max_hvs < 0 or self.posts_per_step < 0:
             raise ValueError("max_hvs and posts_per_step must be >= 0")
         if self.max_iter < 1 or not self.max_cpu_time > 0:
@@ -155,13 +159,13 @@ class NMPCConfig:
     def hv_radius(self) -> float:
         """Collision radius (m) between the modelled shapes of EV and HV."""
         base = FOOTPRINT_HV_RADIUS if self.collision_model == "footprint" else POINT_MODEL_HV_RADIUS
-        return base + self.margin
+        return base + self.hv_margin
 
     @property
     def post_radius(self) -> float:
         """Collision radius (m) between the EV's modelled shape and a post centre."""
         base = FOOTPRINT_POST_RADIUS if self.collision_model == "footprint" else POINT_MODEL_POST_RADIUS
-        return base + self.margin
+        return base + self.post_margin
 
     @property
     def circles(self) -> int:

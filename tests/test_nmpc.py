@@ -12,6 +12,7 @@ from highway_uturn.constants import (
     DT,
     EV_CONTROL_BOX,
     FOOTPRINT_HV_RADIUS,
+    FOOTPRINT_POST_RADIUS,
     GOAL_STATE,
     OPENING_X_MAX,
     OPENING_X_MIN,
@@ -27,7 +28,8 @@ from planners.base import PlanRecord
 from planners.nmpc import BRAKE_CONTROL, NMPCPlanner, constant_velocity_prediction, make_nmpc, nearest_posts, rollout
 from planners.nmpc_problem import (
     CORNER_GAP,
-    DEFAULT_MARGIN,
+    DEFAULT_HV_MARGIN,
+    DEFAULT_POST_MARGIN,
     NMPCConfig,
     smooth_max0,
     trajectory_cost,
@@ -113,9 +115,10 @@ def test_config_rejects_bad_values():
         NMPCConfig(horizon=0)
     with pytest.raises(ValueError, match="unknown NMPC option"):
         NMPCPlanner(horizen=10)
-    point = NMPCConfig(collision_model="point", margin=0.05)
+    point = NMPCConfig(collision_model="point", hv_margin=0.05)
     assert point.hv_radius == pytest.approx(POINT_MODEL_HV_RADIUS + 0.05)
-    assert NMPCConfig().hv_radius == pytest.approx(FOOTPRINT_HV_RADIUS + DEFAULT_MARGIN)
+    assert NMPCConfig().hv_radius == pytest.approx(FOOTPRINT_HV_RADIUS + DEFAULT_HV_MARGIN)
+    assert NMPCConfig().post_radius == pytest.approx(FOOTPRINT_POST_RADIUS + DEFAULT_POST_MARGIN)
     assert 0.02 < CORNER_GAP < 0.021  # the spec's "about 2 cm"
 
 
@@ -174,9 +177,10 @@ def test_constraints_hold_at_the_solution(planner):
     prediction = record.info["hv_prediction"]  # (N + 1, M, 4)
     hv_clear = hv_clearance_footprint(states[1:, None, :], prediction[1:])  # (N, M)
     post_clear = post_clearance_footprint(states[1:, None, :], POSTS_XY[None])  # (N, 20)
-    margin = planner.config.margin
-    assert hv_clear.min() >= margin - TOL and post_clear.min() >= margin - TOL
-    assert min(hv_clear.min(), post_clear.min()) < margin + 0.02  # some collision constraint is active
+    hv_margin, post_margin = planner.config.hv_margin, planner.config.post_margin
+    assert hv_clear.min() >= hv_margin - TOL and post_clear.min() >= post_margin - TOL
+    # Some collision constraint is active.
+    assert min(hv_clear.min() - hv_margin, post_clear.min() - post_margin) < 0.02
     assert record.info["constraint_violation"] <= planner.config.constraint_tol
 
 
