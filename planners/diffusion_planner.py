@@ -43,10 +43,11 @@ class PlannerOptions:
     Attributes:
         guidance_posts: how many posts, nearest to the EV now, the cost considers (ours:
             the horizon covers a few metres; farther posts cannot be reached).
-        shield_posts: how many nearest posts the shield constrains (paper: 3).
+        shield_posts: how many nearest posts the shield constrains (paper: 3); passed to
+            the default filter of :func:`make_dualshield`.
     """
 
-    guidance_posts: int = 6
+    guidance_posts: int = 4
     shield_posts: int = 3
 
     def __post_init__(self) -> None:
@@ -145,8 +146,8 @@ class DiffusionPlanner:
         diagnostics = None
         action = nominal[0].copy()
         if self.shield is not None:
-            shield_posts = nearest_posts(posts, ego, self.options.shield_posts)
-            diagnostics = self.shield(ego, hvs, shield_posts, action)
+            # All posts: the filter picks its nearest ones itself and labels them by row.
+            diagnostics = self.shield(ego, hvs, posts, action)
             action = np.asarray(diagnostics.control, dtype=float).copy()
         t_end = time.perf_counter()
         record = PlanRecord(

@@ -1,0 +1,134 @@
+"""Planning time per step of DualShield (and MBD) at the paper's settings, and where it goes.
+
+Paper settings: 2 HVs, 3 shield posts, ``N_m = 2000``, ``N = 50``, ``N_ws = 5`` warm-start
+steps per control step (the first plan: ``N_d = 100``). Compile time is reported apart.
+The scene is the task's start with two HVs in the target lane; the loop advances the EV with
+the executed control and the HVs at constant velocity, so every step is a real warm start.
+
+Breakdown: the parts of one denoising step are jitted and timed on their own at the same
+batch size (rollout of ``N_m`` sequences, the batched value queries, the rest of the cost,
+the weights and weighted mean), times ``N_ws``; the shield's time comes from the planner's
+record. The parts do not add up exactly to the fused step (XLA fuses across them).
+
+Usage: ``python benchmarks/bench_planner.py [--samples 2000] [--steps 20] [--grid default]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from highway_uturn.constants import EV_INITIAL_STATE, POSTS_XY
+from highway_uturn.kinematics import unicycle_step
+from planners.costs import CostWeights, hj_margins, performance_cost, safety_penalty
+from planners.diffusion import DiffusionConfig, normalised_weights
+from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, unicycle_rollout
+
+HVS = np.array([[-4.0, -0.75, 0.0, 1.4], [-9.0, -0.75, 0.0, 0.9]])
+
+
+def _time(fn, *args, repeats: int = 5) -> float:
+    jax.block_until_ready(fn(*args))  # compile
+    start = time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(fn(*args))
+    return (time.perf_counter() - start) / repeats
+
+
+def closed_loop(planner: DiffusionPlanner, steps: int) -> dict[str, float]:
+    ego, hvs = np.array(EV_INITIAL_STATE), HVS.copy()
+    obs = {"ego": ego, "hvs": hvs, "posts": POSTS_XY}
+    planner.reset(obs, 0)
+    start = time.perf_counter()
+    _, record = planner.act(obs)  # compiles, then the cold plan
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    _, record = planner.act(obs)  # warm start: compiled already (one function for both)
+    cold_warm_compiled = time.perf_counter() - start
+    totals, shields = [], []
+    for _ in range(steps):
+        action, record = planner.act({"ego": ego, "hvs": hvs, "posts": POSTS_XY})
+        totals.append(record.timings["total"])
+        shields.append(record.timings["shield"])
+        ego = unicycle_step(ego, action)
+        hvs = hvs.copy()
+        hvs[:, 0] += planner.config.dt * hvs[:, 3]
+    # A cold plan once compiled: reset and plan again.
+    planner.reset(obs, 1)
+    start = time.perf_counter()
+    planner.act(obs)
+    cold = time.perf_counter() - start
+    return {
+        "first call (compile + cold plan)": first,
+        "cold plan (N_d steps), compiled": cold,
+        "second call": cold_warm_compiled,
+        "warm step mean": float(np.mean(totals)),
+        "warm step median": float(np.median(totals)),
+        "warm step p90": float(np.percentile(totals, 90)),
+        "shield mean": float(np.mean(shields)),
+    }
+
+
+def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
+    config, weights = planner.config, planner.weights
+    ego = np.array(EV_INITIAL_STATE)
+    scene = planner.scene(ego, HVS, POSTS_XY)
+    key = jax.random.PRNGKey(0)
+    z = jax.random.uniform(key, (config.n_samples, config.horizon, 2), minval=-1, maxval=1)
+    box = config.control_box
+    low, high = jnp.asarray(box.low), jnp.asarray(box.high)
+    controls = (high + low) / 2 + (high - low) / 2 * z
+    x0 = jnp.asarray(ego, jnp.float32)
+
+    rollout = jax.jit(jax.vmap(unicycle_rollout, in_axes=(None, 0)))
+    states = rollout(x0, controls)
+    parts = {"rollout": _time(rollout, x0, controls)}
+    if planner.safety == "hj":
+        values = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc), weights))
+        parts["value queries (HVs + posts)"] = _time(values, states, scene)
+    perf = jax.jit(lambda u, s: performance_cost(u, s, weights))
+    parts["performance cost"] = _time(perf, controls, states)
+    costs = perf(controls, states)
+
+    @jax.jit
+    def weigh(c, zz):
+        w = normalised_weights(c, config.temperature, config.std_floor)
+        return jnp.tensordot(w, zz, axes=1)
+
+    parts["weights + weighted mean"] = _time(weigh, costs, z)
+    noise = jax.jit(lambda k: jax.random.normal(k, z.shape))
+    parts["sampling noise"] = _time(noise, key)
+    return parts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=2000)
+    parser.add_argument("--steps", type=int, default=20)
+    parser.add_argument("--grid", default="default")
+    parser.add_argument("--planners", default="dualshield,mbd")
+    args = parser.parse_args()
+    config = DiffusionConfig(n_samples=args.samples)
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; N_m={config.n_samples}, N={config.horizon}, "
+          f"N_d={config.n_denoise}, N_ws={config.n_warm}, 2 HVs, {3} shield posts")
+    for name in args.planners.split(","):
+        if name == "dualshield":
+            from shield.value_function import load_value_functions
+
+            planner = make_dualshield(load_value_functions(preset=args.grid), config=config, weights=CostWeights())
+        else:
+            planner = make_mbd(config=config)
+        print(f"\n== {name} ==")
+        for label, seconds in closed_loop(planner, args.steps).items():
+            print(f"  {label:36s} {seconds * 1e3:9.1f} ms")
+        print(f"  -- one denoising step, parts timed apart (x N_ws = {config.n_warm} per control step) --")
+        for label, seconds in breakdown(planner).items():
+            print(f"  {label:36s} {seconds * 1e3:9.1f} ms   x{config.n_warm}: {seconds * config.n_warm * 1e3:7.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
