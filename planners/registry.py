@@ -16,6 +16,7 @@ from planners.base import Planner
 _FACTORIES: dict[str, str | Callable[..., Planner]] = {
     "dualshield": "planners.diffusion_planner:make_dualshield",
     "mbd": "planners.diffusion_planner:make_mbd",
+    "dualguard_mppi": "planners.dualguard_mppi:make_dualguard_mppi",
     "nmpc": "planners.nmpc:make_nmpc",
 }
 
