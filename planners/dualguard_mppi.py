@@ -8,7 +8,7 @@ One planning step, one jitted function (:func:`make_mppi_step`):
    itself (no noise), so an update never loses the current plan.
 2. **Guarded rollouts** (``lax.scan`` over time, batched over samples): at every rollout
    state ``x_t`` the minimum HJ value ``V_min(x_t)`` over the HVs (constant-velocity
-   prediction at time ``t``) and the posts is computed; where it is below ``threshold`` the
+   prediction at time ``t``) and the ``n_posts`` posts nearest to ``x_t`` is computed; where it is below ``threshold`` the
    sampled control is replaced by the HJ-optimal safe control of the most critical
    constraint, ``argmax_{u ∈ U} ∇V · G_A u`` (bang-bang on the sign of ``L_GA V``,
    :func:`safe_control`), and the rollout continues with the replaced control.
@@ -46,9 +46,7 @@ from planners.base import PlanRecord
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import (
-    PlannerOptions,
     _validate_observation,
-    nearest_posts,
     unicycle_rollout,
 )
 from shield.relative import (
@@ -80,8 +78,9 @@ class MPPIConfig:
             control switched to the safe control (value units, m).
         n_iterations: MPPI updates per planning step once warm (standard MPPI: 1).
         n_iterations_cold: MPPI updates of an episode's first step (from the zero mean).
-        n_posts: posts (nearest to the EV now) the guard and the filter consider; the
-            diffusion planners' guidance posts by default.
+        n_posts: how many posts, nearest to each rollout state (and to the current state in
+            the switching filter), the guard considers; every post of the observation is a
+            candidate.
         n_record: sampled rollouts of the last iteration returned for drawing.
         control_box: EV control bounds.
     """
@@ -95,7 +94,7 @@ class MPPIConfig:
     threshold: float = 0.2
     n_iterations: int = 1
     n_iterations_cold: int = 1
-    n_posts: int = PlannerOptions().guidance_posts
+    n_posts: int = 4
     n_record: int = 32
     control_box: ControlBox = EV_CONTROL_BOX
 
@@ -125,12 +124,24 @@ class MPPIConfig:
 # --- the HJ guard --------------------------------------------------------------------------
 
 
-def critical_constraint(vfs: Any, ego: Array, hvs: Array, posts: Array) -> tuple[Array, Array]:
+def nearest_post_positions(ego: Array, posts: Array, count: int) -> Array:
+    """The ``count`` posts ``(..., count, 2)`` nearest (centre to centre) to each ``ego (..., 4)``."""
+    if count >= posts.shape[0]:
+        return jnp.broadcast_to(posts, ego.shape[:-1] + posts.shape)
+    dist2 = jnp.sum((posts - ego[..., None, :2]) ** 2, axis=-1)  # (..., P)
+    _, nearest = jax.lax.top_k(-dist2, count)
+    return posts[nearest]
+
+
+def critical_constraint(
+    vfs: Any, ego: Array, hvs: Array, posts: Array, n_posts: int | None = None
+) -> tuple[Array, Array]:
     """The most critical constraint at EV states ``ego (..., 4)``: ``(V_min (...), L_GA V (..., 2))``.
 
     ``V_min`` is the minimum HJ value over every HV of ``hvs (M, 4)`` (5D EV–HV game) and
-    every post of ``posts (P, 2)`` (3D EV–post game); ``L_GA V = ∇V · G_A`` is that
-    constraint's sensitivity to ``[w, a]``. With no HV and no post: ``(+inf, 0)``.
+    the posts of ``posts (P, 2)`` (3D EV–post game) — all of them, or with ``n_posts`` (static)
+    the ``n_posts`` nearest to each state; ``L_GA V = ∇V · G_A`` is that constraint's
+    sensitivity to ``[w, a]``. With no HV and no post: ``(+inf, 0)``.
     """
     ego = jnp.asarray(ego)
     values, lie = [], []
@@ -139,15 +150,17 @@ def critical_constraint(vfs: Any, ego: Array, hvs: Array, posts: Array) -> tuple
         v_h, dv_h = vfs.hv.value_and_grad(x_h)
         values.append(v_h)
         lie.append(jnp.einsum("...d,...dk->...k", dv_h, hv_control_jacobian(x_h)))
-    if posts.shape[0]:
-        x_p = post_relative_state(ego[..., None, :], posts)  # (..., P, 3)
+    if posts.shape[0] and n_posts != 0:
+        near = posts if n_posts is None else nearest_post_positions(ego, posts, n_posts)
+        x_p = post_relative_state(ego[..., None, :], near)  # (..., P', 3)
         v_p, dv_p = vfs.post.value_and_grad(x_p)
         values.append(v_p)
         lie.append(jnp.einsum("...d,...dk->...k", dv_p, post_control_jacobian(x_p)))
     if not values:
         return jnp.full(ego.shape[:-1], jnp.inf, ego.dtype), jnp.zeros(ego.shape[:-1] + (2,), ego.dtype)
-    values = jnp.concatenate(values, axis=-1)
-    lie = jnp.concatenate(lie, axis=-2)
+    batch = ego.shape[:-1]
+    values = jnp.concatenate([jnp.broadcast_to(v, batch + v.shape[-1:]) for v in values], axis=-1)
+    lie = jnp.concatenate([jnp.broadcast_to(g, batch + g.shape[-2:]) for g in lie], axis=-2)
     critical = jnp.argmin(values, axis=-1)
     v_min = jnp.take_along_axis(values, critical[..., None], axis=-1)[..., 0]
     lga = jnp.take_along_axis(lie, critical[..., None, None], axis=-2)[..., 0, :]
@@ -193,19 +206,21 @@ def guarded_rollouts(
     threshold: float,
     dt: float = DT,
     box: ControlBox = EV_CONTROL_BOX,
+    n_posts: int | None = None,
 ) -> GuardedRollouts:
     """Roll ``sampled (K, N, 2)`` physical controls out from ``x0 (4,)`` under the HJ guard.
 
     ``hv_states (N, M, 4)`` are the HVs at the times ``0, dt, …, (N−1) dt`` the controls
-    start from; ``posts (P, 2)``. One ``lax.scan`` over time; every step queries all
-    ``K × (M + P)`` values at once.
+    start from; ``posts (P, 2)``, of which the ``n_posts`` nearest to each rollout state
+    count (all with ``None``). One ``lax.scan`` over time; every step queries all
+    ``K × (M + n_posts)`` values at once.
     """
     sampled = jnp.clip(sampled, jnp.asarray(box.low, sampled.dtype), jnp.asarray(box.high, sampled.dtype))
     n_samples = sampled.shape[0]
 
     def step(state: Array, inputs: tuple[Array, Array]):
         u_sampled, hvs_t = inputs  # (K, 2), (M, 4)
-        v_min, lga = critical_constraint(vfs, state, hvs_t, posts)
+        v_min, lga = critical_constraint(vfs, state, hvs_t, posts, n_posts)
         unsafe = v_min < threshold
         u = jnp.where(unsafe[:, None], safe_control(lga, u_sampled, box), u_sampled)
         nxt = unicycle_step(state, u, dt, box, xp=jnp)
@@ -290,7 +305,9 @@ def _mppi_step_impl(
         key, sub = jax.random.split(key)
         eps = sigma * jax.random.normal(sub, (n_noisy,) + z_bar.shape, dtype)
         z = jnp.clip(jnp.concatenate([z_bar[None], z_bar[None] + eps], axis=0), -1.0, 1.0)
-        roll = guarded_rollouts(vfs, x0, to_physical(z, box), hv_states, posts, config.threshold, config.dt, box)
+        roll = guarded_rollouts(
+            vfs, x0, to_physical(z, box), hv_states, posts, config.threshold, config.dt, box, config.n_posts
+        )
         total = cost(roll.controls, roll.states, scene).total
         weights = normalised_weights(total, config.temperature, config.std_floor)
         z_used = to_normalised(roll.controls, box)
@@ -302,7 +319,7 @@ def _mppi_step_impl(
 
     controls = to_physical(z_new, box)
     states = unicycle_rollout(x0, controls)
-    v_now, lga_now = critical_constraint(vfs, x0, hvs, posts)
+    v_now, lga_now = critical_constraint(vfs, x0, hvs, posts, config.n_posts)
     active = v_now < config.threshold
     executed = jnp.where(active, safe_control(lga_now, controls[0], box), controls[0])
     return MPPIStep(
@@ -398,7 +415,6 @@ class DualGuardMPPIPlanner:
         ego, hvs, posts = _validate_observation(observation)
         if not (np.all(np.isfinite(ego)) and np.all(np.isfinite(hvs)) and np.all(np.isfinite(posts))):
             raise ValueError("observation must be finite")
-        posts = nearest_posts(posts, ego, self.config.n_posts)
         self._key, key = jax.random.split(self._key)
         if self._z_prev is None:
             z_mean, n_iter = jnp.zeros((self.config.horizon, 2)), self.config.n_iterations_cold

@@ -109,11 +109,15 @@ def test_safe_control_maximises_lie_derivative_over_the_box():
     np.testing.assert_allclose(u[20:40, 1], clipped[20:40, 1], atol=1e-6)
 
 
+def _ego_samples(count, seed):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-1, 4, count), rng.uniform(-1.2, 1.2, count),
+                            rng.uniform(-np.pi, np.pi, count), rng.uniform(0, 4, count)])
+
+
 def test_critical_constraint_is_the_minimum_over_hvs_and_posts(tiny_value_functions):
     vfs = tiny_value_functions
-    rng = np.random.default_rng(1)
-    ego = np.column_stack([rng.uniform(-1, 4, 300), rng.uniform(-1.2, 1.2, 300),
-                           rng.uniform(-np.pi, np.pi, 300), rng.uniform(0, 4, 300)])
+    ego = _ego_samples(300, 1)
     posts = POSTS_XY[8:14]
     v_min, lga = jax.jit(critical_constraint)(vfs, jnp.asarray(ego), jnp.asarray(HVS_NEAR), jnp.asarray(posts))
     reference = world_values(vfs, ego, HVS_NEAR, posts)
@@ -131,6 +135,27 @@ def test_critical_constraint_is_the_minimum_over_hvs_and_posts(tiny_value_functi
     # Without HVs and posts nothing constrains the EV.
     v_none, lga_none = critical_constraint(vfs, jnp.asarray(ego), jnp.zeros((0, 4)), jnp.zeros((0, 2)))
     assert np.all(np.isinf(np.asarray(v_none))) and np.all(np.asarray(lga_none) == 0)
+
+
+def _nearest(ego, posts, count):
+    """The ``count`` posts nearest to each of ``ego (..., 4)``, by numpy: ``(..., count, 2)``."""
+    order = np.argsort(np.linalg.norm(posts - ego[..., None, :2], axis=-1), axis=-1)[..., :count]
+    return posts[order]
+
+
+# V_min over HVs and the given per-state posts, vmapped over the states' batch axes.
+_values_per_state = jax.jit(
+    lambda vfs, ego, hvs, posts: jax.vmap(lambda e, p: world_values(vfs, e, hvs, p).min)(ego, posts)
+)
+
+
+def test_critical_constraint_selects_the_nearest_posts_of_each_state(tiny_value_functions):
+    ego = _ego_samples(200, 2)
+    posts = np.asarray(POSTS_XY)
+    v_min, _ = jax.jit(critical_constraint, static_argnums=4)(
+        tiny_value_functions, jnp.asarray(ego), jnp.asarray(HVS_NEAR), jnp.asarray(posts), 4)
+    expected = _values_per_state(tiny_value_functions, ego, HVS_NEAR, _nearest(ego, posts, 4))
+    np.testing.assert_allclose(np.asarray(v_min), np.asarray(expected), atol=1e-5)
 
 
 # --- the planner ---------------------------------------------------------------------------
@@ -163,12 +188,14 @@ def test_rollouts_never_keep_a_sampled_control_below_the_threshold(planner, tiny
     k, n = roll.values.shape
     assert (k, n) == (SMALL["n_samples"], SMALL["horizon"])
 
-    # The returned values are V_min at the state each control starts from, HVs at that time;
-    # recomputed with the shield's own query (world_values), all time steps in one call.
-    posts = jnp.asarray(planner.last_posts)
+    # The returned values are V_min at the state each control starts from, HVs at that time
+    # and the posts nearest to it; recomputed with the shield's own query (world_values).
+    posts = np.asarray(planner.last_posts)
     hv_t = hv_states_over_horizon(jnp.asarray(HVS_NEAR), n)  # (n, M, 4)
-    starts = jnp.swapaxes(jnp.asarray(roll.states[:, :-1]), 0, 1)  # (n, K, 4)
-    recomputed = np.asarray(world_values(tiny_value_functions, starts, hv_t[:, None], posts).min).T
+    starts = np.swapaxes(roll.states[:, :-1], 0, 1)  # (n, K, 4)
+    near = _nearest(starts, posts, planner.config.n_posts)  # (n, K, n_posts, 2)
+    recomputed = np.stack([np.asarray(_values_per_state(tiny_value_functions, starts[t], hv_t[t], near[t]))
+                           for t in range(n)], axis=1)
     np.testing.assert_allclose(roll.values, recomputed, atol=1e-4)
 
     below = roll.values < threshold
@@ -177,8 +204,8 @@ def test_rollouts_never_keep_a_sampled_control_below_the_threshold(planner, tiny
     # Above the threshold the sampled control is kept exactly ...
     np.testing.assert_array_equal(roll.controls[~below], roll.sampled[~below])
     # ... below it, the control is the safe control of the critical constraint at that state.
-    lga = jax.jit(jax.vmap(critical_constraint, in_axes=(None, 0, 0, None)))(
-        tiny_value_functions, starts, hv_t, posts)[1]
+    lga = jax.jit(jax.vmap(critical_constraint, in_axes=(None, 0, 0, None, None)), static_argnums=4)(
+        tiny_value_functions, jnp.asarray(starts), hv_t, jnp.asarray(posts), planner.config.n_posts)[1]
     expected = np.swapaxes(np.asarray(safe_control(lga, jnp.swapaxes(jnp.asarray(roll.sampled), 0, 1))), 0, 1)
     np.testing.assert_allclose(roll.controls[below], expected[below], atol=1e-6)
     assert np.any(np.abs(roll.controls[below] - roll.sampled[below]) > 1e-3)
@@ -207,7 +234,8 @@ def test_switching_filter_executes_the_safe_control_below_the_threshold(planner,
     action, record = planner.act(obs)
     assert record.info["filter_active"] and record.info["value_now"] < planner.config.threshold
     posts = np.asarray(planner.last_posts)
-    _, lga = jax.jit(critical_constraint)(tiny_value_functions, jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts))
+    _, lga = jax.jit(critical_constraint, static_argnums=4)(
+        tiny_value_functions, jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts), planner.config.n_posts)
     expected = np.asarray(safe_control(lga, jnp.asarray(record.nominal_controls[0])))
     np.testing.assert_allclose(action, expected, atol=1e-6)
     np.testing.assert_allclose(record.executed_control, action)
