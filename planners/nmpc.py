@@ -9,8 +9,8 @@ once per planner) from the observation and re-solves it from a warm start:
   nearest to the warm start's position at step ``k``. After the solve every post is checked
   against the solution; if one left out is violated, the posts are re-selected around the
   solution and the NLP is solved once more (counted as ``n_post_reselects``). 3 per step
-  suffice because the posts are 1 m apart and the EV's circles reach 0.55 m from its centre:
-  only the 2 posts either side of the EV can touch it.
+  suffice: a post constrains the EV only within 0.55 + 0.4 + post_margin ≈ 0.98 m of its
+  centre, and the posts are 1 m apart, so at most 2 posts can matter at a step.
 - **Warm start**: the previous solution shifted by one step (the last control repeated, the
   last state propagated), its bound and constraint multipliers shifted the same way, the
   heading shifted by the multiple of 2π that matches the (wrapped) observed heading. The
