@@ -5,6 +5,12 @@ solver, the shield and the tests share one definition. Avoidance with ``V ≥ 0`
 (control) maximises, the HV (disturbance) minimises. The post game has no disturbance; hj
 needs a disturbance space, so it gets a one-dimensional box ``{0}``.
 
+Speeds live on ``[SPEED_MIN, SPEED_MAX]`` and nobody reverses (the simulator's unicycle clips
+the acceleration at the bounds): at a speed bound the acceleration that would leave it is not
+available, so the optimal control and disturbance are taken over the box restricted there
+(``a ≥ 0`` at ``v = SPEED_MIN``, ``a ≤ 0`` at ``v = SPEED_MAX``). Without this the solver lets a
+stopped EV "brake" into negative speeds and overestimates its safety.
+
 Instances compare and hash by their control boxes, so hj's jit cache (which takes the
 dynamics as a static argument) is reused across equal instances.
 """
@@ -15,12 +21,25 @@ import hj_reachability as hj
 import jax.numpy as jnp
 from jax import Array
 
-from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
+from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
 from shield import relative
 
 
 def _box(box: ControlBox) -> "hj.sets.Box":
     return hj.sets.Box(jnp.array(box.low, dtype=jnp.float32), jnp.array(box.high, dtype=jnp.float32))
+
+
+def _extreme_point(lo: Array, hi: Array, direction: Array) -> Array:
+    """The box corner maximising ``direction · u`` (hj's convention: ``hi`` on ties)."""
+    return jnp.where(direction < 0, lo, hi)
+
+
+def _speed_limited(box: "hj.sets.Box", speed: Array) -> tuple[Array, Array]:
+    """Bounds of ``[w, a]`` at ``speed``: no acceleration out of ``[SPEED_MIN, SPEED_MAX]``."""
+    lo, hi = box.lo, box.hi
+    lo = lo.at[1].set(jnp.where(speed <= SPEED_MIN, jnp.maximum(lo[1], 0.0), lo[1]))
+    hi = hi.at[1].set(jnp.where(speed >= SPEED_MAX, jnp.minimum(hi[1], 0.0), hi[1]))
+    return lo, hi
 
 
 class HvGameDynamics(hj.ControlAndDisturbanceAffineDynamics):
@@ -39,6 +58,14 @@ class HvGameDynamics(hj.ControlAndDisturbanceAffineDynamics):
 
     def disturbance_jacobian(self, state: Array, time: Array) -> Array:
         return relative.hv_disturbance_jacobian(state)
+
+    def optimal_control_and_disturbance(self, state: Array, time: Array, grad_value: Array):
+        """EV: ``argmax_u ∇V·G_A u``; HV: ``argmin_{u_h} ∇V·G_B u_h``, speed-limited boxes."""
+        u_lo, u_hi = _speed_limited(self.control_space, state[3])
+        d_lo, d_hi = _speed_limited(self.disturbance_space, state[4])
+        control = _extreme_point(u_lo, u_hi, grad_value @ self.control_jacobian(state, time))
+        disturbance = _extreme_point(d_lo, d_hi, -(grad_value @ self.disturbance_jacobian(state, time)))
+        return control, disturbance
 
     def _key(self) -> tuple:
         return (type(self).__name__, tuple(self.ev_box), tuple(self.hv_box))
@@ -66,6 +93,12 @@ class PostGameDynamics(hj.ControlAndDisturbanceAffineDynamics):
 
     def disturbance_jacobian(self, state: Array, time: Array) -> Array:
         return jnp.zeros(state.shape[:-1] + (relative.POST_STATE_DIM, 1), dtype=state.dtype)
+
+    def optimal_control_and_disturbance(self, state: Array, time: Array, grad_value: Array):
+        """EV: ``argmax_u ∇V·G_A u`` over the speed-limited box; the disturbance is 0."""
+        u_lo, u_hi = _speed_limited(self.control_space, state[2])
+        control = _extreme_point(u_lo, u_hi, grad_value @ self.control_jacobian(state, time))
+        return control, jnp.zeros(1, dtype=state.dtype)
 
     def _key(self) -> tuple:
         return (type(self).__name__, tuple(self.ev_box))

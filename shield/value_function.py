@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from shield.grids import GameGrid
+from shield.grids import GameGrid, GridPreset
 from shield.relative import post_relative_state, relative_state
 
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
@@ -269,13 +269,14 @@ def world_values(vfs: SafetyValueFunctions, ego: Array, hvs: Array, posts: Array
 
 
 def load_value_functions(
-    preset: str = "default",
+    preset: "str | GridPreset" = "default",
     failure: str = "footprint",
     cache_dir: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> SafetyValueFunctions:
-    """Load both value functions of ``preset`` from the cache, computing and caching them first
-    if absent (a corrupt or mismatched file is reported and recomputed, never used)."""
+    """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
+    computing and caching them first if absent (a corrupt or mismatched file is reported with a
+    warning and recomputed, never used). ``failure``: ``"footprint"`` or ``"point"``."""
     from shield.cache import load_or_compute  # lazy: pulls in hj-reachability
 
     return SafetyValueFunctions(

@@ -1,0 +1,156 @@
+"""shield.cache: directory resolution, metadata + checksum validation, corruption, atomic writes."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shield import cache, precompute
+from shield.grids import GameGrid, GridPreset
+
+GRID = GameGrid.hv(5, 4, 3, 2.0, "low")
+
+
+def _key(**changes):
+    key = cache.cache_key("hv", GRID, "footprint", precompute.T_HJ)
+    key.update(changes)
+    return key
+
+
+def _values(seed=0):
+    return np.random.default_rng(seed).normal(size=GRID.shape).astype(np.float32)
+
+
+def test_cache_directory_resolution(monkeypatch, tmp_path):
+    monkeypatch.delenv(cache.ENV_VAR, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache.cache_directory() == tmp_path / "xdg" / "dualshield"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    assert cache.cache_directory() == Path.home() / ".cache" / "dualshield"
+    monkeypatch.setenv(cache.ENV_VAR, str(tmp_path / "env"))
+    assert cache.cache_directory() == tmp_path / "env"
+    assert cache.cache_directory(tmp_path / "arg") == tmp_path / "arg"
+
+
+def test_round_trip_and_distinct_files_per_setting(tmp_path):
+    key = _key()
+    path = cache.cache_path(key, "unit", tmp_path)
+    values = _values()
+    cache.save(path, values, key, {"compute_seconds": 1.0})
+    loaded, metadata = cache.load(path, key)
+    np.testing.assert_array_equal(loaded, values)
+    assert metadata["key"]["grid"]["shape"] == list(GRID.shape) and metadata["info"]["compute_seconds"] == 1.0
+    assert cache.cache_path(_key(failure="point"), "unit", tmp_path) != path
+    assert cache.cache_path(_key(hv_box=[0.0, 0.0, 0.0, 0.0]), "unit", tmp_path) != path
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"t_hj": 2.0}, {"accuracy": "high"}, {"failure": "point"}, {"ev_box": [0.0, 0.0, 0.0, 0.0]}, {"format_version": 0}],
+)
+def test_mismatched_metadata_is_refused(tmp_path, change):
+    path = tmp_path / "f.npz"
+    cache.save(path, _values(), _key(), {})
+    with pytest.raises(cache.CacheError, match="other settings"):
+        cache.load(path, _key(**change))
+
+
+def test_truncated_and_corrupted_files_are_refused(tmp_path):
+    key = _key()
+    path = tmp_path / "f.npz"
+    cache.save(path, _values(), key, {})
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(cache.CacheError, match="unreadable"):
+        cache.load(path, key)
+    corrupted = bytearray(data)
+    corrupted[len(data) // 2] ^= 0xFF  # inside the values array
+    path.write_bytes(bytes(corrupted))
+    with pytest.raises(cache.CacheError):
+        cache.load(path, key)
+    # A well-formed file whose values were altered after writing fails the checksum.
+    import io
+
+    buffer = io.BytesIO(data)
+    with np.load(buffer) as archive:
+        entries = {name: archive[name] for name in archive.files}
+    entries["values"] = entries["values"] + 1.0
+    np.savez(path, **entries)
+    with pytest.raises(cache.CacheError, match="checksum"):
+        cache.load(path, key)
+    with pytest.raises(cache.CacheError, match="does not exist"):
+        cache.load(tmp_path / "missing.npz", key)
+
+
+def test_non_finite_and_wrong_shape_are_refused(tmp_path):
+    key = _key()
+    bad = _values()
+    bad[0, 0, 0, 0, 0] = np.nan
+    cache.save(tmp_path / "nan.npz", bad, key, {})
+    with pytest.raises(cache.CacheError, match="non-finite"):
+        cache.load(tmp_path / "nan.npz", key)
+    cache.save(tmp_path / "shape.npz", np.zeros((2, 2), np.float32), key, {})
+    with pytest.raises(cache.CacheError, match="expected float32"):
+        cache.load(tmp_path / "shape.npz", key)
+
+
+def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
+    path = tmp_path / "f.npz"
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        cache.save(path, _values(), _key(), {})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupted_precompute_writes_nothing(tmp_path, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(precompute, "solve", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_load_or_compute_uses_valid_files_and_recomputes_corrupt_ones(tiny_value_functions, tmp_path, monkeypatch):
+    source = Path(tiny_value_functions.post.metadata["path"])
+    target = tmp_path / source.name
+    target.write_bytes(source.read_bytes())
+    calls = []
+
+    def fake_solve(game, grid, *args, **kwargs):
+        calls.append(game)
+        return precompute.SolveResult(np.zeros(grid.shape, np.float32), 0.0)
+
+    monkeypatch.setattr(precompute, "solve", fake_solve)
+    vf = cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False)
+    assert calls == [] and np.array_equal(vf.values, tiny_value_functions.post.values)
+    target.write_bytes(target.read_bytes()[:-100])
+    with pytest.raises(cache.CacheError):
+        cache.load_or_compute("post", "tiny", cache_dir=tmp_path, on_corrupt="raise")
+    with pytest.warns(RuntimeWarning, match="recomputing"):
+        vf = cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False)
+    assert calls == ["post"] and np.all(np.asarray(vf.values) == 0.0)
+    cache.load(target, cache.cache_key("post", GridPreset.tiny().post, "footprint", precompute.T_HJ))
+
+
+def test_cli_precompute_reports_paths(tiny_value_functions, shield_cache_dir, capsys):
+    from dualshield.cli import main
+
+    assert main(["precompute", "--grid", "tiny", "--cache-dir", str(shield_cache_dir), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert tiny_value_functions.hv.metadata["path"] in out and tiny_value_functions.post.metadata["path"] in out
+
+
+def test_default_packed_axes_respects_the_budget():
+    paper = GridPreset.paper().hv
+    assert cache.default_packed_axes(GridPreset.default().hv) == 5
+    k = cache.default_packed_axes(paper)
+    assert paper.size * 4 * 2**k <= cache.TABLE_BUDGET_BYTES < paper.size * 4 * 2 ** (k + 1)
