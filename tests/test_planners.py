@@ -1,0 +1,195 @@
+"""The receding-horizon diffusion planners (DualShield, MBD) and the planner registry."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from highway_uturn.constants import DT, EV_INITIAL_STATE, POSTS_XY
+from highway_uturn.kinematics import unicycle_step
+from planners.base import PlanRecord
+from planners.costs import CostWeights, make_cost
+from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start_shift
+from planners.diffusion_planner import (
+    DiffusionPlanner,
+    make_dualshield,
+    make_mbd,
+    nearest_posts,
+    unicycle_rollout,
+)
+from planners.registry import make_planner, planner_names, register
+
+# Small settings shared by the tests (one compilation per cost kind).
+SMALL = DiffusionConfig(n_samples=128, n_denoise=30, n_warm=3, n_record=6)
+HVS = np.array([[-4.0, -0.75, 0.0, 1.0], [-9.0, -0.75, 0.0, 1.5]])
+
+
+def observation(ego=EV_INITIAL_STATE, hvs=HVS):
+    return {"ego": np.array(ego, dtype=float), "hvs": np.array(hvs, dtype=float), "posts": POSTS_XY.copy()}
+
+
+def test_unicycle_rollout_is_the_simulator_step():
+    rng = np.random.default_rng(0)
+    controls = rng.uniform(-1, 1, size=(12, 2))
+    states = np.asarray(unicycle_rollout(jnp.asarray(EV_INITIAL_STATE, jnp.float32), jnp.asarray(controls, jnp.float32)))
+    x = np.array(EV_INITIAL_STATE)
+    for k, u in enumerate(controls):
+        x = unicycle_step(x, u)
+        np.testing.assert_allclose(states[k + 1], x, atol=2e-5)
+
+
+def test_nearest_posts():
+    got = nearest_posts(POSTS_XY, np.array([2.0, 0.7]), 3)
+    np.testing.assert_allclose(got[0], [3.0, 0.0])
+    assert got.shape == (3, 2) and {tuple(p) for p in got[1:]} == {(0.0, 0.0), (4.0, 0.0)}
+
+
+def test_registry():
+    assert {"dualshield", "mbd"} <= set(planner_names())
+    planner = make_planner("mbd", config=SMALL)
+    assert isinstance(planner, DiffusionPlanner) and planner.name == "mbd" and planner.shield is None
+    with pytest.raises(ValueError):
+        make_planner("no-such-planner")
+    with pytest.raises(ValueError):
+        register("mbd", make_mbd)
+
+
+def test_act_returns_a_record_and_warm_starts_from_the_previous_plan():
+    planner = make_mbd(config=SMALL)
+    obs = observation()
+    with pytest.raises(ValueError):
+        planner.act(obs)  # no reset
+    planner.reset(obs, 0)
+    action, record = planner.act(obs)
+    assert isinstance(record, PlanRecord)
+    assert action.shape == (2,) and np.all(np.isfinite(action))
+    np.testing.assert_array_equal(action, record.executed_control)
+    np.testing.assert_allclose(action, record.nominal_controls[0])
+    assert record.nominal_controls.shape == (50, 2) and record.nominal_states.shape == (51, 4)
+    assert record.candidate_states.shape == (6, 51, 4)
+    assert record.info["denoising_steps"] == SMALL.n_denoise
+    assert {"total", "diffusion", "shield"} <= set(record.timings)
+    first = record.nominal_controls
+
+    ego = unicycle_step(obs["ego"], action)
+    _, second = planner.act(observation(ego=ego, hvs=HVS + [DT * 1.0, 0, 0, 0]))
+    assert second.info["denoising_steps"] == SMALL.n_warm
+    # The warm start refines the shifted previous plan: it stays close to it.
+    shifted = np.concatenate([first[1:], first[-1:]])
+    scale = np.array([1.047, 1.0])
+    assert np.abs((second.nominal_controls - shifted) / scale).mean() < 0.15
+
+
+def test_same_seed_same_plan_other_seed_other_plan():
+    planner = make_mbd(config=SMALL)
+    plans = []
+    for seed in (7, 7, 8):
+        planner.reset(observation(), seed)
+        plans.append(planner.act(observation())[1].nominal_controls)
+    np.testing.assert_array_equal(plans[0], plans[1])
+    assert not np.array_equal(plans[0], plans[2])
+
+
+def test_bad_observation_raises():
+    planner = make_mbd(config=SMALL)
+    with pytest.raises(ValueError):
+        planner.reset({"ego": np.zeros(4)}, 0)
+    with pytest.raises(ValueError):
+        planner.reset({"ego": np.zeros(3), "hvs": HVS, "posts": POSTS_XY}, 0)
+    with pytest.raises(ValueError):
+        DiffusionPlanner("x", SMALL, safety="hj", value_functions=None)
+
+
+@dataclass(frozen=True)
+class _FakeResult:
+    control: np.ndarray
+
+
+class _RecordingShield:
+    """Stand-in for shield.filter.SafetyFilter: brakes, and remembers its inputs."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, ego, hvs, posts, u_nom):
+        self.calls.append((ego, hvs, posts, u_nom))
+        return _FakeResult(np.array([0.0, -1.0]))
+
+
+def test_dualshield_executes_the_shields_control(tiny_value_functions):
+    shield = _RecordingShield()
+    planner = make_dualshield(tiny_value_functions, shield, config=SMALL)
+    planner.reset(observation(), 0)
+    action, record = planner.act(observation())
+    np.testing.assert_array_equal(action, [0.0, -1.0])
+    assert record.shield is not None and len(shield.calls) == 1
+    ego, hvs, posts, u_nom = shield.calls[0]
+    np.testing.assert_allclose(u_nom, record.nominal_controls[0])
+    assert posts.shape == (20, 2) and hvs.shape == (2, 4)
+
+
+def test_dualshield_with_the_real_filter(tiny_value_functions):
+    planner = make_dualshield(tiny_value_functions, config=SMALL)
+    planner.reset(observation(), 0)
+    action, record = planner.act(observation())
+    np.testing.assert_allclose(action, record.shield.control)
+    assert np.all(np.isfinite(action))
+
+
+def test_hj_guidance_lowers_the_share_of_candidates_entering_unsafe_states(tiny_value_functions):
+    """An HV comes up the target lane as the EV turns: without the HJ term (λ_s = 0) more of
+    the denoising candidates enter V < 0, and the nominal plan enters it far deeper."""
+    config = DiffusionConfig(n_samples=256, n_denoise=30)
+    hvs = np.array([[0.0, -0.75, 0.0, 0.8]])
+    planner = make_dualshield(tiny_value_functions, _RecordingShield(), config=config)
+    scene = planner.scene(np.array(EV_INITIAL_STATE), hvs, POSTS_XY)
+    x0 = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
+    shares, nominal = {}, {}
+    for lam in (0.0, 1.0):
+        denoise = make_denoiser(config, unicycle_rollout, make_cost(CostWeights(lambda_s=lam), "hj"))
+        per_seed, margins = [], []
+        for seed in range(3):
+            k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+            result = denoise(cold_start(config, k1), x0, scene, k2, config.n_denoise)
+            per_seed.append(np.asarray(result.step_unsafe_share).mean())
+            margins.append(float(result.safety))
+        shares[lam], nominal[lam] = float(np.mean(per_seed)), float(np.mean(margins))
+    assert shares[0.0] > 0.5 and nominal[0.0] < -0.2  # the scene is dangerous: the test could fail
+    assert shares[1.0] < shares[0.0] - 0.08
+    assert nominal[1.0] > nominal[0.0] + 0.2
+
+
+def _closed_loop(planner, seed):
+    import gymnasium
+
+    import highway_uturn  # noqa: F401
+    from dualshield.episode import run_episode
+
+    env = gymnasium.make("uturn-v0")
+    try:
+        return run_episode(planner, seed=seed, options={"hv_modes": ["cooperative", "cooperative"]}, env=env)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_closed_loop_dualshield_completes_the_uturn_against_cooperative_hvs():
+    """Needs the ``default`` grid (cached after its first build, ~5 min here): the ``tiny``
+    grid's ±5 m, 0.42 m lattice is so conservative that the shield steers the EV away."""
+    from shield.value_function import load_value_functions
+
+    planner = make_dualshield(load_value_functions("default", progress=False), config=DiffusionConfig(n_samples=500))
+    log = _closed_loop(planner, seed=0)
+    metrics = log.metrics()
+    assert not log.collision
+    assert metrics.success
+    assert metrics.min_clearance_footprint > 0
+
+
+def test_closed_loop_mbd_completes_the_uturn_against_cooperative_hvs():
+    log = _closed_loop(make_mbd(config=DiffusionConfig(n_samples=256)), seed=1)
+    assert not log.collision and log.metrics().success
