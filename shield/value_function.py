@@ -147,7 +147,14 @@ class ValueFunction:
     # -- queries -----------------------------------------------------------------------
 
     def value(self, x: Array) -> Array:
-        """``V (...)`` at relative states ``x (..., d)``."""
+        """``V (...)`` at relative states ``x (..., d)`` (jitted; inlines into callers' jit)."""
+        return _value(self, x)
+
+    def value_and_grad(self, x: Array) -> tuple[Array, Array]:
+        """``(V (...), ∂V/∂x (..., d))`` at relative states ``x (..., d)``, one gather each."""
+        return _value_and_grad(self, x)
+
+    def _value(self, x: Array) -> Array:
         corners, fractions, _, _ = self._corners(x)
         for f in fractions:
             half = corners.shape[-1] // 2
@@ -155,8 +162,7 @@ class ValueFunction:
             corners = lower + f[..., None] * (corners[..., half:] - lower)
         return corners[..., 0]
 
-    def value_and_grad(self, x: Array) -> tuple[Array, Array]:
-        """``(V (...), ∂V/∂x (..., d))`` at relative states ``x (..., d)``, one gather each."""
+    def _value_and_grad(self, x: Array) -> tuple[Array, Array]:
         corners, fractions, scales, outside = self._corners(x)
         partials: list[Array] = []  # ∂/∂fraction_i, folded over the axes seen so far
         for f in fractions:
@@ -220,6 +226,16 @@ class ValueFunction:
         corners = jnp.take(self.table, rows, axis=0, mode="clip")  # (..., 2^lead, 2^k)
         corners = corners.reshape(x.shape[:-1] + (2**d,))
         return corners, fractions, jnp.stack(scales, axis=-1), outside
+
+
+@jax.jit
+def _value(vf: ValueFunction, x: Array) -> Array:
+    return vf._value(x)
+
+
+@jax.jit
+def _value_and_grad(vf: ValueFunction, x: Array) -> tuple[Array, Array]:
+    return vf._value_and_grad(x)
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["hv", "post"], meta_fields=[])

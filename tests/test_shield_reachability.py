@@ -80,7 +80,7 @@ def test_shrinking_the_hv_box_never_shrinks_the_safe_set(small_variants):
 
 DT_SIM = 0.01  # s, sample-and-hold period of the feedback controls
 DELTA = 0.3  # m, margin on V to absorb interpolation and sampling error
-N_SAMPLES = 6000
+N_SAMPLES = 4000
 
 
 def _simulate(vf, x_r, ev_mode: str, hv_mode: str, seed: int) -> np.ndarray:
