@@ -12,9 +12,10 @@ One planning step, one jitted function (:func:`make_mppi_step`):
    sampled control is replaced by the HJ-optimal safe control of the most critical
    constraint, ``argmax_{u ∈ U} ∇V · G_A u`` (bang-bang on the sign of ``L_GA V``,
    :func:`safe_control`), and the rollout continues with the replaced control.
-3. **Update**: the costs ``J_perf`` of :mod:`planners.costs` of the guarded rollouts (with
-   the *replaced* controls) give softmax weights (z-scored costs over a temperature, as the
-   diffusion planners' :func:`planners.diffusion.normalised_weights`), and the new mean is
+3. **Update**: the costs of the guarded rollouts (with the *replaced* controls) — ``J_perf``
+   of :mod:`planners.costs` plus, by default, MBD's failure-set (clearance) penalty, the
+   analogue of the reference's obstacle cost — give softmax weights (z-scored costs over a
+   temperature, as :func:`planners.diffusion.normalised_weights`), and the new mean is
    the weighted mean of the replaced controls, ``z̄ ← z̄ + Σ_k w_k (z_k^used − z̄)``.
 4. **Switching filter** (least restrictive): the executed control is the safe control at
    the current state when ``V_min(x_0) < threshold``, the first control of the new mean
@@ -59,7 +60,7 @@ from shield.relative import (
 # |L_GA V| below this (value units per control unit per s) means the value does not depend
 # on that control component: the safe control keeps the sampled component there (least
 # restrictive), as shield.filter.fallback_control does.
-GRAD_TOL = 1e-9
+GRAD_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -367,10 +368,12 @@ class DualGuardMPPIPlanner:
     Args:
         value_functions: :class:`shield.value_function.SafetyValueFunctions`.
         config: MPPI hyperparameters.
-        weights: cost weights (the diffusion planners' ``J_perf``).
-        safety: extra safety term of the cost, ``"none"`` (default: ``J_perf`` only, as the
-            reference uses the value function only in the guard and the filter), ``"hj"`` or
-            ``"distance"`` (ablations; see :func:`planners.costs.make_cost`).
+        weights: cost weights (the diffusion planners' ``J_perf`` and penalty weights).
+        safety: safety term added to ``J_perf`` (see :func:`planners.costs.make_cost`):
+            ``"distance"`` (default: MBD's failure-set penalty on the dual-circle clearance,
+            the analogue of the reference's obstacle cost; the value function is used only in
+            the guard and the filter, as in the reference), ``"none"`` (``J_perf`` only) or
+            ``"hj"`` (DualShield's HJ guidance; an ablation).
         values_fn: batched world-value query for ``safety="hj"`` (tests pass stand-ins).
 
     After :meth:`act`, :attr:`last_step` holds the device-side :class:`MPPIStep` (all
@@ -384,7 +387,7 @@ class DualGuardMPPIPlanner:
         value_functions: Any,
         config: MPPIConfig = MPPIConfig(),
         weights: CostWeights = CostWeights(),
-        safety: str = "none",
+        safety: str = "distance",
         values_fn: WorldValuesFn | None = None,
     ) -> None:
         if not (hasattr(value_functions, "hv") and hasattr(value_functions, "post")):
@@ -455,7 +458,7 @@ def make_dualguard_mppi(
     *,
     config: MPPIConfig | None = None,
     weights: CostWeights = CostWeights(),
-    safety: str = "none",
+    safety: str = "distance",
     grid: str = "default",
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
