@@ -26,7 +26,7 @@ import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
-from planners.costs import CostWeights, make_cost
+from planners.costs import Scene, make_cost, predict_constant_velocity
 from planners.diffusion_planner import unicycle_rollout
 from planners.dualguard_mppi import (
     DualGuardMPPIPlanner,
@@ -85,11 +85,13 @@ def breakdown(planner: DualGuardMPPIPlanner) -> dict[str, float]:
     )
     plain = jax.jit(jax.vmap(unicycle_rollout, in_axes=(None, 0)))
     states = plain(x0, controls)
-    cost = jax.jit(lambda u, x: make_cost(planner.weights, planner.safety)(u, x, None).total)
+    scene = Scene(predict_constant_velocity(jnp.asarray(HVS, jnp.float32), config.horizon, config.dt), posts,
+                  planner.value_functions if planner.safety == "hj" else None)
+    cost = jax.jit(lambda u, x: make_cost(planner.weights, planner.safety)(u, x, scene).total)
     return {
         "guarded rollouts": _time(guarded, planner.value_functions, controls),
         "plain rollouts": _time(plain, x0, controls),
-        "cost J_perf": _time(cost, controls, states),
+        f"cost ({planner.safety})": _time(cost, controls, states),
     }
 
 
