@@ -45,7 +45,7 @@ def main(args: argparse.Namespace) -> int:
     planners = [name.strip() for name in args.planners.split(",") if name.strip()]
     planner_options: dict[str, Any] = {"grid": args.grid}
     if args.samples is not None:
-        planner_options["num_samples"] = args.samples
+        planner_options["n_samples"] = args.samples
     run_benchmark(
         planners=planners,
         configs=args.configs,
@@ -174,23 +174,7 @@ def _run_trial(trial: Trial) -> dict[str, Any]:
     planners = _WORKER["planners"]
     if trial.planner not in planners:
         planners[trial.planner] = make_planner(trial.planner, **_WORKER["options"])
-    options = trial.reset_options()
-    if trial.suite == WORST_CASE:
-        options["hv_policies"] = _worst_case_policies()
+    options = trial.reset_options(_WORKER["options"].get("grid") or "default")
     started = time.perf_counter()
     log = run_episode(planners[trial.planner], trial.seed, options)
     return trial_row(trial, log.hv_modes, log.metrics(), time.perf_counter() - started)
-
-
-def _worst_case_policies() -> list[Any]:
-    if "worst_case" not in _WORKER:
-        from highway_uturn.constants import HV_COUNT
-        from shield.adversary import WorstCaseHVPolicy
-        from shield.value_function import load_value_functions
-
-        vfs = load_value_functions(preset=_WORKER["options"].get("grid", "default"), progress=False)
-        _WORKER["worst_case"] = [WorstCaseHVPolicy(vfs.hv) for _ in range(HV_COUNT)]
-    return _WORKER["worst_case"]
-
-
-

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 SUBCOMMANDS = {
     "run": "dualshield.run",
     "precompute": "dualshield.precompute",
+    "bench": "dualshield.bench",
 }
 
 

@@ -1,7 +1,9 @@
-"""Drive one closed-loop episode of uturn-v0 and write a rendered GIF.
+"""Drive one closed-loop episode of uturn-v0 with a planner and write a rendered GIF.
 
-For now the EV is driven by the scripted feedback U-turn controller
-(:mod:`dualshield.scripted`); the planners plug in here through the same episode runner.
+The default is the main job: DualShield (HJ-guided diffusion + CBVF-QP shield) on seed 0 with
+the ``default`` HJ grid, which is built and cached on first use (a few minutes, with a
+progress bar). The GIF shows the scene with the planned trajectory (white) and a subsample of
+the candidates (cyan) drawn over it; the episode's metrics are printed.
 """
 
 from __future__ import annotations
@@ -10,6 +12,9 @@ import argparse
 import math
 
 from highway_uturn.constants import HV_COUNT, HV_MODES
+
+WORST_CASE = "worst_case"  # the shield's HJ-optimal adversary (see dualshield.trials)
+RUN_HV_MODES = HV_MODES + (WORST_CASE,)
 
 
 def parse_hv_modes(text: str | None) -> list[str] | None:
@@ -22,19 +27,25 @@ def parse_hv_modes(text: str | None) -> list[str] | None:
     if len(modes) != HV_COUNT:
         raise argparse.ArgumentTypeError(f"--hv-modes needs 1 or {HV_COUNT} modes, got {len(modes)}")
     for mode in modes:
-        if mode not in HV_MODES:
-            raise argparse.ArgumentTypeError(f"unknown HV mode {mode!r}; choose from {', '.join(HV_MODES)}")
+        if mode not in RUN_HV_MODES:
+            raise argparse.ArgumentTypeError(f"unknown HV mode {mode!r}; choose from {', '.join(RUN_HV_MODES)}")
     return modes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from planners.registry import planner_names
+
+    parser.add_argument("--planner", default="dualshield", choices=planner_names(), help="planner (default dualshield)")
     parser.add_argument("--seed", type=int, default=0, help="scenario and trial seed (default 0)")
     parser.add_argument(
         "--hv-modes",
         type=parse_hv_modes,
         default=None,
-        help=f"comma list of {HV_COUNT} HV modes (or one for all) from {', '.join(HV_MODES)}; default drawn",
+        help=f"comma list of {HV_COUNT} HV modes (or one for all) from {', '.join(RUN_HV_MODES)}; "
+        "default: drawn from the paper's three",
     )
+    parser.add_argument("--grid", default="default", help="HJ grid preset: tiny, default or paper (default default)")
+    parser.add_argument("--samples", type=int, default=None, help="override the sample count N_m")
     parser.add_argument("--out", default="uturn_run.gif", help="GIF to write (default uturn_run.gif)")
     parser.add_argument("--fps", type=float, default=10.0, help="GIF frame rate (default 10, real time)")
     parser.set_defaults(func=main)
@@ -45,23 +56,26 @@ def main(args: argparse.Namespace) -> int:
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.episode import run_episode
-    from dualshield.scripted import UTurnFeedbackController
+    from dualshield.trials import scenario_options
     from dualshield.video import FrameRecorder, write_gif
+    from planners.registry import make_planner
 
-    options = {"hv_modes": args.hv_modes} if args.hv_modes else {}
+    planner = make_planner(args.planner, grid=args.grid, n_samples=args.samples)
+    options = scenario_options(args.hv_modes, args.grid)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder()
     try:
-        log = run_episode(UTurnFeedbackController(), seed=args.seed, options=options, env=env, on_step=recorder)
+        log = run_episode(planner, seed=args.seed, options=options, env=env, on_step=recorder)
     finally:
         env.close()
     path = write_gif(recorder.frames, args.out, fps=args.fps)
     metrics = log.metrics()
     steps = len(log.actions)
     outcome = f"collision with {log.collided_with}" if log.collision else ("success" if metrics.success else "no success")
-    print(f"seed {args.seed}, HVs {', '.join(log.hv_modes)}: {outcome} after {steps} steps")
+    print(f"{args.planner}, seed {args.seed}, HVs {', '.join(log.hv_modes)}: {outcome} after {steps} steps")
     completion = metrics.completion_time
     print(f"completion time {completion:.1f} s" if not math.isnan(completion) else "completion time -")
     print(f"min clearance paper {metrics.min_clearance_paper:.3f} m, footprint {metrics.min_clearance_footprint:.3f} m")
+    print(f"jerk {metrics.jerk:.2f} m/s^3, mean planning time {metrics.planning_time_mean * 1e3:.1f} ms per step")
     print(f"wrote {len(recorder.frames)} frames to {path}")
     return 0

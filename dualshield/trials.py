@@ -9,6 +9,7 @@ trials and behaviours.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,12 +42,42 @@ class Trial:
     def key(self) -> tuple[str, int, int]:
         return (self.planner, self.config, self.trial)
 
-    def reset_options(self) -> dict[str, Any]:
-        """``env.reset`` options; the worst-case policy is added by the runner (it needs the shield)."""
-        options: dict[str, Any] = {"hv_speeds": list(self.hv_speeds), "hv_x": list(self.hv_x)}
-        if self.suite in ENV_MODES:
-            options["hv_modes"] = [self.suite] * HV_COUNT
-        return options
+    def reset_options(self, grid: str = "default") -> dict[str, Any]:
+        """``env.reset`` options of this trial (the worst-case adversary plays on ``grid``)."""
+        modes = None if self.suite == PAPER_SUITE else [self.suite] * HV_COUNT
+        return {"hv_speeds": list(self.hv_speeds), "hv_x": list(self.hv_x), **scenario_options(modes, grid)}
+
+
+def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[str, Any]:
+    """``env.reset`` options for one mode per HV, ``"worst_case"`` included.
+
+    A worst-case HV is the shield's HJ-optimal adversary (``shield.adversary``), handed to
+    the environment as a caller-supplied policy; the environment itself stays shield-free.
+    """
+    if hv_modes is None:
+        return {}
+    if len(hv_modes) != HV_COUNT:
+        raise ValueError(f"need {HV_COUNT} HV modes, got {list(hv_modes)}")
+    unknown = [mode for mode in hv_modes if mode not in (*ENV_MODES, WORST_CASE)]
+    if unknown:
+        raise ValueError(f"unknown HV mode(s) {unknown}; choose from {', '.join((*ENV_MODES, WORST_CASE))}")
+    options: dict[str, Any] = {"hv_modes": [mode if mode != WORST_CASE else "oblivious" for mode in hv_modes]}
+    if WORST_CASE in hv_modes:
+        policy = worst_case_policy(grid)
+        options["hv_policies"] = [policy if mode == WORST_CASE else None for mode in hv_modes]
+    return options
+
+
+@functools.lru_cache(maxsize=None)
+def worst_case_policy(grid: str = "default") -> Any:
+    """The HJ-optimal adversary on the value functions of ``grid`` (built and cached on first use).
+
+    Memoised per process: a benchmark worker loads the grid once, not once per trial.
+    """
+    from shield.adversary import WorstCaseHVPolicy
+    from shield.value_function import load_value_functions
+
+    return WorstCaseHVPolicy(load_value_functions(preset=grid).hv)
 
 
 def parse_suite(text: str) -> str:

@@ -345,16 +345,10 @@ class NMPCPlanner:
         }
 
 
-# Options `dualshield bench` passes to every planner that mean nothing to the NMPC (the HJ
-# grid preset, the sampling planners' sample count).
-SHARED_OPTIONS_UNUSED = ("grid", "num_samples")
-
-
 def make_nmpc(**options: Any) -> NMPCPlanner:
     """Factory for ``planners.registry``: ``NMPCConfig`` fields as keyword options.
 
-    The shared options in ``SHARED_OPTIONS_UNUSED`` are dropped; any other unknown option
-    raises ``ValueError``.
+    An unknown option raises ``ValueError``.
     """
-    return NMPCPlanner(**{key: value for key, value in options.items() if key not in SHARED_OPTIONS_UNUSED})
+    return NMPCPlanner(**options)
 

@@ -1,53 +1,87 @@
-"""Planners by name: ``make_planner("dualshield", n_samples=200)``.
+"""Planners by name: ``make_planner("dualshield", grid="default", n_samples=200)``.
 
-Each entry maps a name to a factory ``(**options) -> Planner``. Factories import their
-dependencies lazily so that listing or building one planner does not load the others'.
-Other modules add theirs with :func:`register`.
+Each entry names a factory ``(**options) -> Planner`` and what the planner is made of, so
+that callers (``dualshield run``, ``dualshield bench``) can pass the options every planner
+shares without knowing each planner:
+
+- ``grid``: the HJ grid preset, forwarded only to planners that use the value functions;
+- ``n_samples``: the sample count ``N_m``, forwarded only to sampling-based planners.
+
+Every other option goes to the factory as is (an unknown one raises ``ValueError`` there).
+Factories are ``"module:function"`` paths imported on first use, so building one planner
+does not load the others' dependencies (CasADi, the value functions).
 """
 
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable
 
 from planners.base import Planner
 
-# name -> "module:function"; resolved on first use.
-_FACTORIES: dict[str, str | Callable[..., Planner]] = {
-    "dualshield": "planners.diffusion_planner:make_dualshield",
-    "mbd": "planners.diffusion_planner:make_mbd",
-    "dualguard_mppi": "planners.dualguard_mppi:make_dualguard_mppi",
-    "nmpc": "planners.nmpc:make_nmpc",
+
+@dataclass(frozen=True)
+class PlannerEntry:
+    """How to build a planner and which shared options apply to it."""
+
+    factory: str | Callable[..., Planner]
+    uses_value_functions: bool = False
+    samples: bool = False
+
+
+_REGISTRY: dict[str, PlannerEntry] = {
+    "dualshield": PlannerEntry("planners.diffusion_planner:make_dualshield", uses_value_functions=True, samples=True),
+    "mbd": PlannerEntry("planners.diffusion_planner:make_mbd", samples=True),
+    "dualguard_mppi": PlannerEntry(
+        "planners.dualguard_mppi:make_dualguard_mppi", uses_value_functions=True, samples=True
+    ),
+    "nmpc": PlannerEntry("planners.nmpc:make_nmpc"),
+    "scripted": PlannerEntry("planners.scripted:UTurnFeedbackController"),
 }
 
 
-def register(name: str, factory: str | Callable[..., Planner]) -> None:
-    """Add a planner: ``factory`` is a callable or a ``"module:function"`` path."""
+def register(name: str, entry: PlannerEntry) -> None:
+    """Add a planner under ``name``."""
     if not name or not isinstance(name, str):
         raise ValueError(f"planner name must be a non-empty string, got {name!r}")
-    if name in _FACTORIES:
+    if name in _REGISTRY:
         raise ValueError(f"planner {name!r} is already registered")
-    _FACTORIES[name] = factory
+    _REGISTRY[name] = entry
 
 
 def planner_names() -> list[str]:
     """Registered planner names, sorted."""
-    return sorted(_FACTORIES)
+    return sorted(_REGISTRY)
 
 
-def _resolve(factory: str | Callable[..., Planner]) -> Callable[..., Planner]:
-    if callable(factory):
-        return factory
-    module_name, _, attr = factory.partition(":")
-    return getattr(importlib.import_module(module_name), attr)
+def check_planner_names(names: Iterable[str]) -> None:
+    """Raise ``ValueError`` naming every unknown planner in ``names``."""
+    unknown = [name for name in names if name not in _REGISTRY]
+    if unknown:
+        raise ValueError(f"unknown planner(s) {', '.join(map(repr, unknown))}; known: {', '.join(planner_names())}")
 
 
-def make_planner(name: str, **options: Any) -> Planner:
-    """Build the planner ``name`` with ``options`` passed to its factory.
+def uses_value_functions(name: str) -> bool:
+    """Whether planner ``name`` reads the HJ value functions (so they must be built first)."""
+    check_planner_names([name])
+    return _REGISTRY[name].uses_value_functions
+
+
+def make_planner(name: str, *, grid: str | None = None, n_samples: int | None = None, **options: Any) -> Planner:
+    """Build planner ``name``; ``grid`` and ``n_samples`` go where they apply (module docstring).
 
     Raises:
-        ValueError: ``name`` is not registered.
+        ValueError: ``name`` is not registered, or the factory refuses an option.
     """
-    if name not in _FACTORIES:
-        raise ValueError(f"unknown planner {name!r}; known: {', '.join(planner_names())}")
-    return _resolve(_FACTORIES[name])(**options)
+    check_planner_names([name])
+    entry = _REGISTRY[name]
+    if grid is not None and entry.uses_value_functions:
+        options["grid"] = grid
+    if n_samples is not None and entry.samples:
+        options["n_samples"] = n_samples
+    factory = entry.factory
+    if not callable(factory):
+        module_name, _, attribute = factory.partition(":")
+        factory = getattr(importlib.import_module(module_name), attribute)
+    return factory(**options)

@@ -1,4 +1,4 @@
-"""A scripted feedback U-turn controller: the stand-in planner of ``dualshield run``.
+"""A scripted feedback U-turn controller: a rule-based reference for ``dualshield run --planner scripted``.
 
 It is not safe and not meant to be: it waits for a gap with a time-to-arrival rule, then
 turns left on an arc of radius ``TURN_RADIUS`` and tracks the target lane with a heading

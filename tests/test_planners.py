@@ -21,7 +21,7 @@ from planners.diffusion_planner import (
     nearest_posts,
     unicycle_rollout,
 )
-from planners.registry import make_planner, planner_names, register
+from planners.registry import PlannerEntry, make_planner, planner_names, register, uses_value_functions
 
 # Small settings shared by the tests (one compilation per cost kind).
 SMALL = DiffusionConfig(n_samples=128, n_denoise=30, n_warm=3, n_record=6)
@@ -52,10 +52,13 @@ def test_registry():
     assert {"dualshield", "mbd"} <= set(planner_names())
     planner = make_planner("mbd", config=SMALL)
     assert isinstance(planner, DiffusionPlanner) and planner.name == "mbd" and planner.shield is None
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="no-such-planner"):
         make_planner("no-such-planner")
-    with pytest.raises(ValueError):
-        register("mbd", make_mbd)
+    with pytest.raises(ValueError, match="already registered"):
+        register("mbd", PlannerEntry(make_mbd, samples=True))
+    # Shared options go only where they apply: MBD takes a sample count but no grid.
+    assert make_planner("mbd", grid="tiny", n_samples=8, config=SMALL).config.n_samples == 8
+    assert uses_value_functions("dualshield") and not uses_value_functions("mbd")
 
 
 def test_act_returns_a_record_and_warm_starts_from_the_previous_plan():

@@ -1,4 +1,4 @@
-"""``dualshield run`` end to end: one scripted episode written as a GIF."""
+"""``dualshield run`` end to end: one episode written as a GIF."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from dualshield.video import write_gif
 
 def test_run_writes_a_gif_of_the_episode(tmp_path, capsys):
     out = tmp_path / "episode.gif"
-    assert main(["run", "--seed", "3", "--hv-modes", "cooperative", "--out", str(out)]) == 0
+    assert main(["run", "--planner", "scripted", "--seed", "3", "--hv-modes", "cooperative", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "cooperative, cooperative" in printed and "wrote" in printed
     frames = iio.imread(out, index=None)
@@ -25,6 +25,7 @@ def test_run_writes_a_gif_of_the_episode(tmp_path, capsys):
 def test_hv_modes_flag_is_validated():
     assert parse_hv_modes("adversarial") == ["adversarial", "adversarial"]
     assert parse_hv_modes("random,oblivious") == ["random", "oblivious"]
+    assert parse_hv_modes("worst_case,random") == ["worst_case", "random"]
     with pytest.raises(Exception, match="unknown HV mode"):
         parse_hv_modes("polite")
     with pytest.raises(Exception, match="modes"):
@@ -38,3 +39,12 @@ def test_write_gif_rejects_bad_frames(tmp_path):
         write_gif([np.zeros((4, 4, 3), np.uint8), np.zeros((4, 5, 3), np.uint8)], tmp_path / "a.gif")
     path = write_gif([np.zeros((4, 4, 3), np.uint8), np.full((4, 4, 3), 255, np.uint8)], tmp_path / "b.gif", fps=5)
     assert iio.imread(path, index=None).shape == (2, 4, 4, 3)
+
+
+def test_run_with_a_diffusion_planner_prints_the_episode_metrics(tmp_path, capsys):
+    out = tmp_path / "mbd.gif"
+    argv = ["run", "--planner", "mbd", "--samples", "64", "--hv-modes", "cooperative", "--out", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("mbd, seed 0") and "jerk" in printed and "mean planning time" in printed
+    assert out.exists()
