@@ -56,7 +56,7 @@ def main(args: argparse.Namespace) -> int:
         master_seed=args.seed,
         planner_options=planner_options,
     )
-    print(redraw_table(args.out))
+    print((args.out / TABLE_FILE).read_text(), end="")
     if args.figures:
         from dualshield.figures import draw_figures
 
@@ -119,8 +119,7 @@ def run_benchmark(
                 results.append(future.result())
                 bar.update()
     bar.close()
-    table = format_table([table_row(name, rows) for name, rows in _rows_by_planner(results.read()).items()])
-    (out / TABLE_FILE).write_text(table + "\n")
+    (out / TABLE_FILE).write_text(redraw_table(out) + "\n")
     return results.path
 
 
