@@ -118,10 +118,11 @@ def _simulate(vf, x_r, ev_mode: str, hv_mode: str, seed: int) -> np.ndarray:
     return np.asarray(clearance)
 
 
-def _samples(vf, seed: int):
+def _samples(vf, seed: int, half_width: float = 3.0):
     rng = np.random.default_rng(seed)
+    w = half_width
     x = np.column_stack(
-        [rng.uniform(-3, 3, N_SAMPLES), rng.uniform(-3, 3, N_SAMPLES), rng.uniform(0, 2 * np.pi, N_SAMPLES),
+        [rng.uniform(-w, w, N_SAMPLES), rng.uniform(-w, w, N_SAMPLES), rng.uniform(0, 2 * np.pi, N_SAMPLES),
          rng.uniform(0, 3, N_SAMPLES), rng.uniform(0, 3, N_SAMPLES)]
     ).astype(np.float32)
     x = jnp.asarray(x)
@@ -131,7 +132,7 @@ def _samples(vf, seed: int):
 def test_monte_carlo_unsafe_states_are_unsafe(tiny_value_functions):
     """From V < −δ (and l > 0) the worst-case HV collides against random EV controls."""
     vf = tiny_value_functions.hv
-    x, values, l = _samples(vf, seed=11)
+    x, values, l = _samples(vf, seed=11, half_width=2.0)  # closer: more unsafe states
     unsafe = (values < -DELTA) & (l > 0)
     assert unsafe.sum() >= 5
     clearance = _simulate(vf, x[unsafe], "random", "worst", seed=1)
