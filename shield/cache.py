@@ -158,11 +158,10 @@ def load(path: str | os.PathLike, key: dict[str, Any]) -> tuple[np.ndarray, dict
 
 
 def default_packed_axes(grid: GameGrid, budget_bytes: int = TABLE_BUDGET_BYTES) -> int:
-    """Most axes whose corner table (``2^k`` × lattice, float32) fits ``budget_bytes``."""
-    for k in range(grid.ndim, -1, -1):
-        if grid.size * 4 * 2**k <= budget_bytes:
-            return k
-    return 0
+    """``grid.ndim`` (one row of all corners per query) if that table (``2^d`` × the lattice,
+    float32) fits ``budget_bytes``, else 0 (the lattice itself, one fused gather): partial
+    packings measured slower than both (docs/value_functions.md)."""
+    return grid.ndim if grid.size * 4 * 2**grid.ndim <= budget_bytes else 0
 
 
 def load_or_compute(

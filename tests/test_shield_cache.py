@@ -152,5 +152,5 @@ def test_cli_precompute_reports_paths(tiny_value_functions, shield_cache_dir, ca
 def test_default_packed_axes_respects_the_budget():
     paper = GridPreset.paper().hv
     assert cache.default_packed_axes(GridPreset.default().hv) == 5
-    k = cache.default_packed_axes(paper)
-    assert paper.size * 4 * 2**k <= cache.TABLE_BUDGET_BYTES < paper.size * 4 * 2 ** (k + 1)
+    assert paper.size * 4 * 2**5 > cache.TABLE_BUDGET_BYTES and cache.default_packed_axes(paper) == 0
+    assert cache.default_packed_axes(paper, budget_bytes=10 * 1024**3) == 5
