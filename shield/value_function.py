@@ -13,9 +13,10 @@ Semantics of a query ``x (..., d)``:
   the speed was clamped (it is the derivative of the clamped interpolant).
 - Positions outside the grid's square (``|px_r|`` or ``|py_r|`` beyond the half width) are far
   for ``T_HJ``: the answer is the value at the nearest point of the grid's edge (position
-  clamped onto the square, same ``φ_r`` and speeds) with a zero gradient. The true value only
-  grows with distance for the speeds of this task, so this is conservative (lower), finite and
-  continuous across the edge; it needs no extra memory access. Never NaN for finite input.
+  clamped onto the square, same ``φ_r`` and speeds) with a zero gradient: finite, continuous
+  across the edge, no extra memory access, and lower than the true value wherever moving the
+  other vehicle away makes it safer (a heuristic lower bound: near 4 m/s head-on even the ±8 m
+  edge is not safe for 1 s, and its values say so). Never NaN for finite input.
 - Gradients are the exact derivative of the multilinear interpolant, computed from the same
   ``2^d`` corners in the same pass as the value (units: value units per state unit).
 

@@ -54,3 +54,17 @@ def test_game_grid_lattice_matches_hj_reachability():
         GameGrid.hv(5, 8, 3, 2.0, "ultra")
     with pytest.raises(ValueError, match="lo < hi"):
         GameGrid((3,), (1.0,), (0.0,), (False,), "low")
+
+
+def test_point_failure_on_a_grid_is_the_papers_quadratic():
+    from shield.precompute import failure_values
+
+    grid = GameGrid.hv(5, 4, 2, 2.0, "low")
+    states = np.stack(np.meshgrid(*grid.coordinates(), indexing="ij"), axis=-1)
+    expected = states[..., 0] ** 2 + states[..., 1] ** 2 - 0.6**2
+    np.testing.assert_allclose(failure_values("hv", grid, "point"), expected, atol=1e-5)
+    post = GameGrid.post(5, 2, 2.0, "low")
+    states = np.stack(np.meshgrid(*post.coordinates(), indexing="ij"), axis=-1)
+    np.testing.assert_allclose(failure_values("post", post, "point"), states[..., 0] ** 2 + states[..., 1] ** 2 - 0.4**2, atol=1e-5)
+    with pytest.raises(ValueError, match="unknown game"):
+        failure_values("bike", post, "point")
