@@ -33,7 +33,7 @@ from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
 from shield.failure import FAILURE_SETS
 from shield.grids import GameGrid, GridPreset
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # bump whenever the file layout or the solve itself changes (2: speed-limited games)
 ENV_VAR = "DUALSHIELD_CACHE_DIR"
 # Above this size the 5D corner table packs fewer axes (docs/value_functions.md).
 TABLE_BUDGET_BYTES = 2 * 1024**3
