@@ -82,7 +82,7 @@ def bench_queries(preset: str, batch: int, cache_dir: str | None) -> None:
     vf = vfs.hv
     x = random_states(vf, batch)
     print(f"query throughput, {preset} HV grid {vf.shape}, batch {batch}, value + gradient, float32:")
-    naive = jax.jit(naive_value_and_grad)  # noqa: the reference the issue asks to beat
+    naive = jax.jit(naive_value_and_grad)  # the reference the issue asks to beat
     t_naive = time_call(naive, vf, x, repeats=5)
     print(f"  naive (one gather per corner, autodiff)  {t_naive * 1e3:8.2f} ms  {batch / t_naive:10.3g} /s")
     fused = jax.jit(lambda v, s: v.value_and_grad(s))
