@@ -248,8 +248,8 @@ def test_short_closed_loop_episode_runs_to_its_end(planner):
         env.close()
 
 
-def test_factory_drops_only_the_shared_options():
-    planner = make_nmpc(grid="tiny", num_samples=10, horizon=5)
+def test_factory_rejects_unknown_options():
+    planner = make_nmpc(horizon=5)
     assert planner.name == "nmpc" and planner.config.horizon == 5
     with pytest.raises(ValueError, match="unknown NMPC option"):
         make_nmpc(temperature=0.1)
@@ -259,5 +259,6 @@ def test_registered_by_name():
     from planners.registry import make_planner, planner_names
 
     assert "nmpc" in planner_names()
-    planner = make_planner("nmpc", horizon=5)
+    # The registry's shared options (grid, sample count) do not apply to the NMPC.
+    planner = make_planner("nmpc", grid="tiny", n_samples=10, horizon=5)
     assert isinstance(planner, NMPCPlanner) and planner.config.horizon == 5
