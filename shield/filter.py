@@ -61,6 +61,17 @@ from shield.relative import (
 # the first-order CBVF condition is not defeated by the hold, large enough that the filter
 # does not brake for objects it is moving away from safely.
 DEFAULT_K_ALPHA = 0.5
+DEFAULT_VALUE_MARGIN = 0.0
+# α(h) = k_α h + k_cubic h³ (ours). The cubic term releases the filter far from the boundary:
+# V is a clearance in metres, and with a linear α = 0.5 h an HV passing in the other lane at
+# V ≈ 3.6 m and a closing speed of 2.5 m/s already activates it, so DualShield stalled and
+# drifted past the opening (2 of 6 closed-loop successes). With k_cubic = 1 it succeeded 6 of
+# 6 with clearance ≥ 0.30 m; near V = 0 the filter is still the linear one. The price: a
+# deliberately reckless nominal that stops in the lane in front of a worst-case HV is no longer
+# saved, because the T_hj = 1 s value function is myopic; CONSERVATIVE_K_CUBIC saves it
+# (and stalls the task). Measurements in docs/shield_filter.md.
+DEFAULT_K_CUBIC = 1.0
+CONSERVATIVE_K_CUBIC = 0.1
 DEFAULT_C_EPS = 1e8  # spec §4 / paper
 DEFAULT_N_POSTS = 3  # spec §4
 
@@ -337,7 +348,9 @@ class SafetyFilter:
     Attributes:
         hv_vf: the EV–HV value function (5D relative state).
         post_vf: the EV–post value function (3D relative state).
-        k_alpha: gain of ``α(V) = k_α V`` (1/s).
+        k_alpha: gain of ``α(h) = k_α h`` (1/s).
+        value_margin: ``δ`` (units of V): the filter keeps ``h = V − δ ≥ 0`` invariant, since
+            coarse-grid HJ solutions overrate safety (docs/value_functions.md).
         n_posts: how many nearest posts get a constraint.
         c_eps: weight of ``ε²``.
         max_iter: PIQP's iteration limit (beyond it: the fallback).
@@ -352,6 +365,8 @@ class SafetyFilter:
     hv_vf: Any
     post_vf: Any
     k_alpha: float = DEFAULT_K_ALPHA
+    value_margin: float = DEFAULT_VALUE_MARGIN
+    k_cubic: float = DEFAULT_K_CUBIC
     n_posts: int = DEFAULT_N_POSTS
     c_eps: float = DEFAULT_C_EPS
     max_iter: int = 250
@@ -370,7 +385,12 @@ class SafetyFilter:
             raise ValueError(f"n_posts must be a non-negative integer, got {self.n_posts}")
         if int(self.max_iter) != self.max_iter or self.max_iter < 1:
             raise ValueError(f"max_iter must be a positive integer, got {self.max_iter}")
-        for name, kind in (("k_alpha", float), ("c_eps", float), ("n_posts", int), ("max_iter", int)):
+        if not (math.isfinite(self.value_margin) and self.value_margin >= 0):
+            raise ValueError(f"value_margin must be a finite number >= 0, got {self.value_margin}")
+        if not (math.isfinite(self.k_cubic) and self.k_cubic >= 0):
+            raise ValueError(f"k_cubic must be a finite number >= 0 (1/(s·V²)), got {self.k_cubic}")
+        for name, kind in (("k_alpha", float), ("value_margin", float), ("k_cubic", float), ("c_eps", float),
+                           ("n_posts", int), ("max_iter", int)):
             object.__setattr__(self, name, kind(getattr(self, name)))
         if self._terms is None:
             object.__setattr__(self, "_terms",
@@ -382,12 +402,14 @@ class SafetyFilter:
     @classmethod
     def from_value_functions(cls, vfs: Any, k_alpha: float = DEFAULT_K_ALPHA,
                              n_posts: int = DEFAULT_N_POSTS, c_eps: float = DEFAULT_C_EPS,
-                             max_iter: int = 250) -> "SafetyFilter":
+                             max_iter: int = 250,
+                             value_margin: float = DEFAULT_VALUE_MARGIN,
+                             k_cubic: float = DEFAULT_K_CUBIC) -> "SafetyFilter":
         """Filter over ``vfs``, a :class:`shield.value_function.SafetyValueFunctions`
         (attributes ``hv`` and ``post``, each a JAX pytree with ``value_and_grad``)."""
         if not (hasattr(vfs, "hv") and hasattr(vfs, "post")):
             raise ValueError("vfs must have the value functions .hv and .post")
-        return cls(vfs.hv, vfs.post, k_alpha, n_posts, c_eps, max_iter)
+        return cls(vfs.hv, vfs.post, k_alpha, value_margin, k_cubic, n_posts, c_eps, max_iter)
 
     # -- the control-loop entry point ------------------------------------------------------
 
@@ -417,6 +439,10 @@ class SafetyFilter:
                                   f"exception: {type(error).__name__}: {error}", 0.0, 0.0, 0.0,
                                   "FALLBACK", 0)
 
+    def alpha(self, h: np.ndarray) -> np.ndarray:
+        """The extended class-K function ``α(h) = k_α h + k_cubic h³`` (units of V per s)."""
+        return self.k_alpha * h + self.k_cubic * h**3
+
     def constraints(self, ego: Any, hvs: Any, posts: Any) -> Constraints:
         """The constraints the filter would impose at this state (validated inputs, as
         :meth:`__call__`); for diagnostics, plots and tests."""
@@ -434,7 +460,7 @@ class SafetyFilter:
         # with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into 0.04 rad/s.
         rows = np.where(np.abs(rows) < ROW_NOISE, 0.0, rows)
         return Constraints(_kinds(n_hv, n_post), _labels(n_hv, terms[n_hv:, 4]), terms[:, 0],
-                           rows, terms[:, 3] + self.k_alpha * terms[:, 0])
+                           rows, terms[:, 3] + self.alpha(terms[:, 0] - self.value_margin))
 
     def _filter(self, t0: float, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray,
                 u_nom: np.ndarray, n_hv: int, n_post: int) -> FilterResult:

@@ -1,6 +1,12 @@
 """Closed loop in ``uturn-v0`` with the default grid: reckless nominal controllers that crash
 on their own, made safe by the CBVF-QP shield alone, against adversarial and worst-case HVs.
 
+The default filter (``α(h) = 0.5 h + h³``, tuned so that DualShield completes the task) saves
+the post and adversarial-HV scenarios; stopping in the lane in front of a *worst-case* HV
+needs the conservative ``α`` (``k_cubic = CONSERVATIVE_K_CUBIC``), which saves all four. The
+test below records that the default does not save the worst-case ones: the price of the
+1 s value function's myopia (docs/shield_filter.md).
+
 Slow (the default value functions and ~10 episodes): ``pytest -m slow tests/test_shield_closed_loop.py``.
 """
 
@@ -14,7 +20,7 @@ import pytest
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
 from shield.adversary import WorstCaseHVPolicy
-from shield.filter import SafetyFilter
+from shield.filter import CONSERVATIVE_K_CUBIC, SafetyFilter
 
 pytestmark = pytest.mark.slow
 
@@ -73,6 +79,15 @@ def shield(default_value_functions):
     return SafetyFilter.from_value_functions(default_value_functions)
 
 
+@pytest.fixture(scope="module")
+def conservative_shield(default_value_functions):
+    return SafetyFilter.from_value_functions(default_value_functions, k_cubic=CONSERVATIVE_K_CUBIC)
+
+
+WORST_CASE_SCENARIOS = [s for s in SCENARIOS if s[5] == "worst_case"]
+OTHER_SCENARIOS = [s for s in SCENARIOS if s[5] != "worst_case"]
+
+
 @pytest.mark.parametrize("scenario", SCENARIOS, ids=[s[0] for s in SCENARIOS])
 def test_reckless_nominal_crashes_without_shield(default_value_functions, scenario):
     _, *args = scenario
@@ -80,12 +95,29 @@ def test_reckless_nominal_crashes_without_shield(default_value_functions, scenar
     assert log["collision"], log  # the scenario is really dangerous
 
 
-@pytest.mark.parametrize("scenario", SCENARIOS, ids=[s[0] for s in SCENARIOS])
-def test_shield_alone_prevents_collision(default_value_functions, shield, scenario):
-    _, *args = scenario
-    log = run_episode(default_value_functions, *args, shield=shield)
+def _assert_saved(log, behaviour):
     assert not log["collision"], log
     assert log["min_hv"] > 0 and log["min_post"] > 0, log
     assert log["modified"] > 0 and log["fallback"] == 0, log
-    if args[-2] == "worst_case":
+    if behaviour == "worst_case":
         assert log["modes"] == ("worst_case", "worst_case")
+
+
+@pytest.mark.parametrize("scenario", OTHER_SCENARIOS, ids=[s[0] for s in OTHER_SCENARIOS])
+def test_default_shield_alone_prevents_collision(default_value_functions, shield, scenario):
+    _, *args = scenario
+    _assert_saved(run_episode(default_value_functions, *args, shield=shield), args[-2])
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS, ids=[s[0] for s in SCENARIOS])
+def test_conservative_shield_alone_prevents_collision(default_value_functions, conservative_shield, scenario):
+    _, *args = scenario
+    _assert_saved(run_episode(default_value_functions, *args, shield=conservative_shield), args[-2])
+
+
+@pytest.mark.parametrize("scenario", WORST_CASE_SCENARIOS, ids=[s[0] for s in WORST_CASE_SCENARIOS])
+def test_default_shield_does_not_save_a_stop_in_front_of_a_worst_case_hv(default_value_functions, shield, scenario):
+    """Documents the trade-off of the default α; if this starts passing, retune the default."""
+    _, *args = scenario
+    assert run_episode(default_value_functions, *args, shield=shield)["collision"]
+

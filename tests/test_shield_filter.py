@@ -38,11 +38,17 @@ LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 HV_VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)
 POST_VF = DiskValue(3, 0.4, c_v=-0.25)
 K_ALPHA = 2.0
+K_CUBIC = 0.3  # exercise the cubic term of α(h) = k_α h + k_cubic h³
+VALUE_MARGIN = 0.05
 
 
 @pytest.fixture(scope="module")
 def shield():
-    return SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA)
+    return SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC, value_margin=VALUE_MARGIN)
+
+
+def alpha(h):
+    return K_ALPHA * h + K_CUBIC * h**3
 
 
 def expected_constraints(ego, hvs, posts, n_posts=3):
@@ -52,13 +58,13 @@ def expected_constraints(ego, hvs, posts, n_posts=3):
         x = np_relative_hv(ego, hv)
         v, g = HV_VF.np_value_and_grad(x)
         lga, lf0, dmin = np_hv_terms(g, x, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high)
-        labels.append(f"hv{i}"), values.append(v), rows.append(lga), offsets.append(lf0 + K_ALPHA * v + dmin)
+        labels.append(f"hv{i}"), values.append(v), rows.append(lga), offsets.append(lf0 + alpha(v - VALUE_MARGIN) + dmin)
     nearest = np.argsort(np.linalg.norm(posts - ego[:2], axis=1), kind="stable")[:n_posts]
     for j in nearest:
         x = np_relative_post(ego, posts[j])
         v, g = POST_VF.np_value_and_grad(x)
         lga, lf0, dmin = np_post_terms(g, x)
-        labels.append(f"post{j}"), values.append(v), rows.append(lga), offsets.append(lf0 + K_ALPHA * v + dmin)
+        labels.append(f"post{j}"), values.append(v), rows.append(lga), offsets.append(lf0 + alpha(v - VALUE_MARGIN) + dmin)
     return labels, np.array(values), np.array(rows), np.array(offsets)
 
 
@@ -183,7 +189,8 @@ def test_bad_inputs_raise(shield, args, message):
 
 def test_bad_parameters_raise():
     vfs = Pair(HV_VF, POST_VF)
-    for kwargs in ({"k_alpha": 0.0}, {"k_alpha": math.nan}, {"c_eps": -1.0}, {"n_posts": -1},
+    for kwargs in ({"k_alpha": 0.0}, {"k_alpha": math.nan}, {"k_cubic": -1.0}, {"value_margin": -0.1},
+                   {"c_eps": -1.0}, {"n_posts": -1},
                    {"n_posts": 1.5}, {"max_iter": 0}):
         with pytest.raises(ValueError):
             SafetyFilter.from_value_functions(vfs, **kwargs)
@@ -211,7 +218,7 @@ def test_fallback_when_all_broken_brakes():
 
 
 def test_fallback_when_piqp_fails():
-    shield = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, max_iter=1)
+    shield = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC, value_margin=VALUE_MARGIN, max_iter=1)
     ego = np.array([3.0, 1.0, -math.pi / 2, 2.0])
     result = shield(ego, np.zeros((0, 4)), POSTS_XY, np.array([0.0, 1.0]))
     assert result.fallback_used and result.status == "PIQP_MAX_ITER_REACHED"
