@@ -36,6 +36,28 @@ class PlanRecord:
     info: Mapping[str, Any] = field(default_factory=dict)
 
 
+def read_observation(observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``ego (4,)``, ``hvs (M, 4)``, ``posts (P, 2)`` of an observation, checked.
+
+    Raises:
+        ValueError: a key is missing, an array has the wrong shape or holds NaN/inf.
+    """
+    try:
+        ego = np.asarray(observation["ego"], dtype=float)
+        hvs = np.asarray(observation["hvs"], dtype=float).reshape(-1, 4)
+        posts = np.asarray(observation["posts"], dtype=float).reshape(-1, 2)
+    except KeyError as missing:
+        raise ValueError(f"observation lacks {missing}; it needs 'ego', 'hvs' and 'posts'") from None
+    except ValueError as bad:
+        raise ValueError(f"observation arrays have wrong shapes: {bad}") from None
+    if ego.shape != (4,):
+        raise ValueError(f"observation['ego'] must have shape (4,), got {ego.shape}")
+    for key, value in (("ego", ego), ("hvs", hvs), ("posts", posts)):
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"observation[{key!r}] holds non-finite values")
+    return ego, hvs, posts
+
+
 class Planner(Protocol):
     """A receding-horizon controller for ``uturn-v0``."""
 

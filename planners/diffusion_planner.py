@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.kinematics import unicycle_step
-from planners.base import PlanRecord
+from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start
 
@@ -60,18 +60,6 @@ def nearest_posts(posts: np.ndarray, position: np.ndarray, count: int) -> np.nda
     posts = np.asarray(posts, dtype=float).reshape(-1, 2)
     order = np.argsort(np.linalg.norm(posts - np.asarray(position)[:2], axis=1), kind="stable")
     return posts[order[: min(count, len(posts))]]
-
-
-def _validate_observation(observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    try:
-        ego = np.asarray(observation["ego"], dtype=float)
-        hvs = np.asarray(observation["hvs"], dtype=float).reshape(-1, 4)
-        posts = np.asarray(observation["posts"], dtype=float).reshape(-1, 2)
-    except KeyError as missing:
-        raise ValueError(f"observation lacks {missing}; need 'ego', 'hvs', 'posts'") from None
-    if ego.shape != (4,):
-        raise ValueError(f"observation['ego'] must have shape (4,), got {ego.shape}")
-    return ego, hvs, posts
 
 
 class DiffusionPlanner:
@@ -114,7 +102,7 @@ class DiffusionPlanner:
 
     def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
         """Start an episode: forget the previous plan and seed the noise with ``seed``."""
-        _validate_observation(observation)
+        read_observation(observation)
         self._key = jax.random.PRNGKey(int(seed))
         self._z_prev = None
 
@@ -131,7 +119,7 @@ class DiffusionPlanner:
         if self._key is None:
             raise ValueError("call reset() before act()")
         t_start = time.perf_counter()
-        ego, hvs, posts = _validate_observation(observation)
+        ego, hvs, posts = read_observation(observation)
         self._key, k_init, k_loop = jax.random.split(self._key, 3)
         if self._z_prev is None:
             z_start, n_steps = cold_start(self.config, k_init), self.config.n_denoise

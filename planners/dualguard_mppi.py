@@ -43,13 +43,10 @@ from jax import Array
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, ControlBox
 from highway_uturn.kinematics import unicycle_step
-from planners.base import PlanRecord
+from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
-from planners.diffusion_planner import (
-    _validate_observation,
-    unicycle_rollout,
-)
+from planners.diffusion_planner import unicycle_rollout
 from shield.relative import (
     hv_control_jacobian,
     post_control_jacobian,
@@ -404,7 +401,7 @@ class DualGuardMPPIPlanner:
 
     def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
         """Start an episode: zero mean plan, noise seeded with ``seed``."""
-        _validate_observation(observation)
+        read_observation(observation)
         self._key = jax.random.PRNGKey(int(seed))
         self._z_prev = None
         self.last_step = None
@@ -415,7 +412,7 @@ class DualGuardMPPIPlanner:
         if self._key is None:
             raise ValueError("call reset() before act()")
         t_start = time.perf_counter()
-        ego, hvs, posts = _validate_observation(observation)
+        ego, hvs, posts = read_observation(observation)
         if not (np.all(np.isfinite(ego)) and np.all(np.isfinite(hvs)) and np.all(np.isfinite(posts))):
             raise ValueError("observation must be finite")
         self._key, key = jax.random.split(self._key)

@@ -35,7 +35,7 @@ import numpy as np
 from highway_uturn.constants import DT, EV_CONTROL_BOX
 from highway_uturn.geometry import post_clearance_footprint, post_clearance_point
 from highway_uturn.kinematics import unicycle_step
-from planners.base import PlanRecord
+from planners.base import PlanRecord, read_observation
 from planners.nmpc_problem import (
     CONTROL_DIM,
     STATE_DIM,
@@ -78,24 +78,6 @@ def rollout(state: np.ndarray, controls: np.ndarray, dt: float = DT) -> np.ndarr
     for control in controls:
         states.append(unicycle_step(states[-1], control, dt))
     return np.stack(states)
-
-
-def read_observation(observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``ego (4,)``, ``hvs (M, 4)``, ``posts (P, 2)`` of an observation, checked."""
-    try:
-        ego = np.asarray(observation["ego"], dtype=float)
-        hvs = np.asarray(observation["hvs"], dtype=float).reshape(-1, STATE_DIM)
-        posts = np.asarray(observation["posts"], dtype=float).reshape(-1, 2)
-    except KeyError as missing:
-        raise ValueError(f"observation lacks {missing}; it needs 'ego', 'hvs' and 'posts'") from None
-    except ValueError as bad:
-        raise ValueError(f"observation arrays have wrong shapes: {bad}") from None
-    if ego.shape != (STATE_DIM,):
-        raise ValueError(f"observation['ego'] must be (4,), got {ego.shape}")
-    for key, value in (("ego", ego), ("hvs", hvs), ("posts", posts)):
-        if not np.all(np.isfinite(value)):
-            raise ValueError(f"observation[{key!r}] holds non-finite values")
-    return ego, hvs, posts
 
 
 @dataclass(frozen=True)

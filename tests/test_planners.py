@@ -196,3 +196,17 @@ def test_closed_loop_dualshield_completes_the_uturn_against_cooperative_hvs():
 def test_closed_loop_mbd_completes_the_uturn_against_cooperative_hvs():
     log = _closed_loop(make_mbd(config=DiffusionConfig(n_samples=256)), seed=1)
     assert not log.collision and log.metrics().success
+
+
+def test_observations_are_checked_at_the_planner_boundary():
+    from planners.base import read_observation
+
+    good = observation()
+    ego, hvs, posts = read_observation(good)
+    assert ego.shape == (4,) and hvs.shape[1] == 4 and posts.shape[1] == 2
+    with pytest.raises(ValueError, match="lacks"):
+        read_observation({"ego": good["ego"], "hvs": good["hvs"]})
+    with pytest.raises(ValueError, match="non-finite"):
+        read_observation({**good, "ego": np.array([0.0, np.nan, 0.0, 1.0])})
+    with pytest.raises(ValueError, match=r"shape \(4,\)"):
+        read_observation({**good, "ego": np.zeros(3)})
