@@ -62,29 +62,6 @@ OPTION_KEYS = ("hv_speeds", "hv_x", "hv_modes", "hv_policies", "ev_state", "conf
 _KEEP = object()  # set_overlays: "leave this overlay as it is"
 
 
-class _NaN(float):
-    """The NaN of ``info["completion_time"]`` before success: a plain float NaN for every use,
-    except that it compares equal to itself, so that gymnasium's ``check_env`` (which compares
-    two infos with ``==``) can check the step's determinism."""
-
-    def __new__(cls) -> _NaN:
-        return super().__new__(cls, "nan")
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, float) and math.isnan(other)
-
-    def __ne__(self, other: object) -> bool:
-        return not self.__eq__(other)
-
-    __hash__ = float.__hash__
-
-    def __reduce__(self) -> tuple[type, tuple]:
-        return (_NaN, ())
-
-    def __repr__(self) -> str:
-        return "nan"
-
-
 class UTurnEnv(AbstractEnv):
     """The U-turn environment (see the module docstring and ``docs/environment.md``)."""
 
@@ -342,7 +319,7 @@ class UTurnEnv(AbstractEnv):
             "clearance_post_footprint": geometry.post_clearance_footprint(ev_state[None, :], posts),
             "in_target_state": self._in_target[-1],
             "success": self.success,
-            "completion_time": completion_time(self._onset) if self.success else _NaN(),
+            "completion_time": completion_time(self._onset) if self.success else None,
             "off_road": self._off_road(),
             "hv_modes": tuple(hv.mode for hv in self.hvs),
             "ev_state": ev_state.copy(),

@@ -241,7 +241,7 @@ def test_success_and_completion_time_follow_the_papers_criterion(env):
         assert info["in_target_state"] == flags[-1]
         assert info["success"] == (step >= 4)
         if step < 4:
-            assert math.isnan(info["completion_time"])
+            assert info["completion_time"] is None
     assert info["completion_time"] == completion_time(success_onset(flags)) == 0.0
 
 
@@ -254,7 +254,7 @@ def test_info_has_the_agreed_keys_and_shapes(env):
     assert info["clearance_post_paper"].shape == info["clearance_post_footprint"].shape == (20,)
     assert info["ev_state"].shape == (4,) and info["hv_states"].shape == (HV_COUNT, 4)
     assert isinstance(info["hv_modes"], tuple) and len(info["hv_modes"]) == HV_COUNT
-    assert isinstance(info["completion_time"], float)
+    assert info["completion_time"] is None  # no success yet
     distance = np.linalg.norm(info["hv_states"][:, :2] - info["ev_state"][:2], axis=1)
     np.testing.assert_allclose(info["clearance_hv_paper"], distance - 0.6)
 
