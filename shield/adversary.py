@@ -23,6 +23,7 @@ import numpy as np
 
 from highway_uturn.constants import HV_CONTROL_BOX, ControlBox
 from shield.relative import hv_disturbance_jacobian, relative_state
+from shield.validation import check_array
 
 
 def worst_case_disturbance(vf: Any, hv_state: jax.Array, ev_state: jax.Array,
@@ -36,15 +37,6 @@ def worst_case_disturbance(vf: Any, hv_state: jax.Array, ev_state: jax.Array,
     g = jnp.einsum("...d,...dk->...k", grad, hv_disturbance_jacobian(x_r))
     low, high = jnp.asarray(box.low, dtype=g.dtype), jnp.asarray(box.high, dtype=g.dtype)
     return (low + high) / 2 - jnp.sign(g) * (high - low) / 2
-
-
-def _check_state(name: str, value: Any) -> np.ndarray:
-    state = np.asarray(value, dtype=float)
-    if state.shape != (4,):
-        raise ValueError(f"{name} must have shape (4,) = [px, py, theta, v], got {state.shape}")
-    if not np.all(np.isfinite(state)):
-        raise ValueError(f"{name} must be finite, got {state!r}")
-    return state
 
 
 @dataclass(frozen=True)
@@ -72,8 +64,8 @@ class WorstCaseHVPolicy:
 
     def __call__(self, hv_state: Any, ev_state: Any) -> tuple[float, float]:
         """``(w_h, a_h)`` for the HV at ``hv_state (4,)`` facing the EV at ``ev_state (4,)``."""
-        hv = _check_state("hv_state", hv_state)
-        ev = _check_state("ev_state", ev_state)
+        hv = check_array("hv_state", hv_state, (4,))
+        ev = check_array("ev_state", ev_state, (4,))
         u_h = np.asarray(self._step(self.vf, hv, ev), dtype=float)
         if not np.all(np.isfinite(u_h)):  # a broken value function must not stop the episode
             return (0.0, 0.0)

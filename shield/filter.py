@@ -55,11 +55,10 @@ from shield.relative import (
     post_relative_state,
     relative_state,
 )
+from shield.validation import check_array
 
-# k_α (1/s) of α(V) = k_α V. Reasoning in docs/shield_filter.md: with the 0.1 s zero-order
-# hold the allowed decay per step is k_α·dt = 0.2 of the current value, small enough that
-# the first-order CBVF condition is not defeated by the hold, large enough that the filter
-# does not brake for objects it is moving away from safely.
+# k_α (1/s), the linear part of α: the largest linear gain that saved every reckless-nominal
+# stress episode on the default grid (sweep in docs/shield_filter.md).
 DEFAULT_K_ALPHA = 0.5
 DEFAULT_VALUE_MARGIN = 0.0
 # α(h) = k_α h + k_cubic h³ (ours). The cubic term releases the filter far from the boundary:
@@ -331,16 +330,6 @@ class CBVFQP:
 
 _BOUND_ROWS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
 
-def _check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
-    array = np.asarray(value, dtype=float)
-    if array.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, array.shape)):
-        wanted = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name} must have shape {wanted}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} must be finite, got {array!r}")
-    return array
-
-
 @dataclass(frozen=True)
 class SafetyFilter:
     """The CBVF-QP shield. Build with :meth:`from_value_functions`; call it every control step.
@@ -419,10 +408,10 @@ class SafetyFilter:
         Raises ValueError for wrongly shaped or non-finite inputs; never raises afterwards.
         """
         t0 = time.perf_counter()
-        ego = _check_array("ego", ego, (4,))
-        hvs = _check_array("hvs", hvs, (None, 4))
-        posts = _check_array("posts", posts, (None, 2))
-        u_nom = _check_array("u_nom", u_nom, (2,))
+        ego = check_array("ego", ego, (4,))
+        hvs = check_array("hvs", hvs, (None, 4))
+        posts = check_array("posts", posts, (None, 2))
+        u_nom = check_array("u_nom", u_nom, (2,))
         n_hv, n_post = hvs.shape[0], min(self.n_posts, posts.shape[0])
         if n_hv + n_post == 0:
             control = np.clip(u_nom, EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
@@ -446,9 +435,9 @@ class SafetyFilter:
     def constraints(self, ego: Any, hvs: Any, posts: Any) -> Constraints:
         """The constraints the filter would impose at this state (validated inputs, as
         :meth:`__call__`); for diagnostics, plots and tests."""
-        ego = _check_array("ego", ego, (4,))
-        hvs = _check_array("hvs", hvs, (None, 4))
-        posts = _check_array("posts", posts, (None, 2))
+        ego = check_array("ego", ego, (4,))
+        hvs = check_array("hvs", hvs, (None, 4))
+        posts = check_array("posts", posts, (None, 2))
         return self._constraints(ego, hvs, posts, hvs.shape[0], min(self.n_posts, posts.shape[0]))
 
     def _constraints(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, n_hv: int,
