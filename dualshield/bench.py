@@ -85,7 +85,7 @@ def run_benchmark(
     planner_options = dict(planner_options or {})
     out = Path(out)
     settings = {
-        "planners": sorted(planners),
+        "planners": list(dict.fromkeys(planners)),
         "configs": configs,
         "trials": trials,
         "suite": suite,

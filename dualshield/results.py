@@ -3,7 +3,8 @@
 Rows are appended by one writer, one whole line per ``write`` followed by ``fsync``, so an
 interrupted run loses at most the trial that was running; a torn last line is dropped when
 the file is read back. The sidecar records versions and settings; a rerun into the same
-directory with different settings is refused instead of mixing two experiments.
+directory with different settings is refused instead of mixing two experiments (adding a
+planner to an experiment is allowed).
 """
 
 from __future__ import annotations
@@ -41,18 +42,33 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def write_sidecar(directory: Path, settings: Mapping[str, Any], extra: Mapping[str, Any]) -> None:
-    """Write the sidecar, refusing when the directory holds a run with other settings."""
+def write_sidecar(directory: Path, settings: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+    """Write the sidecar and return the settings it now holds.
+
+    A rerun into a directory with other settings is refused, with one exception: planners
+    may be added to an experiment, because every planner's trials are the same and
+    independent of the others (``dualshield.trials``). The recorded planner list is then the
+    union, in the order the planners were first run.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / SIDECAR_FILE
+    settings = json.loads(json.dumps(dict(settings)))
     if path.exists():
-        previous = json.loads(path.read_text())
-        if previous.get("settings") != json.loads(json.dumps(dict(settings))):
+        previous = json.loads(path.read_text()).get("settings", {})
+        if _without_planners(previous) != _without_planners(settings):
             raise ValueError(
                 f"{directory} holds results of a run with other settings "
-                f"({previous.get('settings')}); use another --out or the same settings"
+                f"({previous}); use another --out or the same settings"
             )
+        if "planners" in settings:
+            known = list(previous.get("planners", []))
+            settings["planners"] = known + [name for name in settings["planners"] if name not in known]
     _atomic_write_text(path, json.dumps({"settings": settings, "versions": package_versions(), **extra}, indent=2))
+    return settings
+
+
+def _without_planners(settings: Mapping[str, Any]) -> dict[str, Any]:
+    return {key: value for key, value in settings.items() if key != "planners"}
 
 
 def read_sidecar(directory: Path) -> dict[str, Any]:

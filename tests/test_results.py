@@ -5,7 +5,7 @@ import math
 import pytest
 
 from dualshield.metrics import TrialMetrics
-from dualshield.results import ResultsFile, trial_row, write_sidecar
+from dualshield.results import ResultsFile, read_sidecar, trial_row, write_sidecar
 from dualshield.trials import Trial
 
 
@@ -59,3 +59,12 @@ def test_sidecar_refuses_other_settings(tmp_path):
     write_sidecar(tmp_path, {"configs": 10, "planners": ["mbd"]}, {})  # same settings: resume
     with pytest.raises(ValueError, match="other settings"):
         write_sidecar(tmp_path, {"configs": 5, "planners": ["mbd"]}, {})
+
+
+def test_sidecar_accepts_added_planners(tmp_path):
+    write_sidecar(tmp_path, {"configs": 10, "planners": ["mbd"]}, {})
+    merged = write_sidecar(tmp_path, {"configs": 10, "planners": ["nmpc", "mbd"]}, {})
+    assert merged["planners"] == ["mbd", "nmpc"]
+    assert read_sidecar(tmp_path)["settings"]["planners"] == ["mbd", "nmpc"]
+    # Rerunning a subset keeps every planner already recorded.
+    assert write_sidecar(tmp_path, {"configs": 10, "planners": ["nmpc"]}, {})["planners"] == ["mbd", "nmpc"]
