@@ -94,10 +94,12 @@ def main() -> None:
 
     # The parts alone: the jitted JAX function, and PIQP on the QPs of the "qp" class.
     ego, hvs, _ = scenes[0]
+    vehicles = np.vstack([ego, hvs]).astype(np.float32)
+    posts = shield._device_posts(POSTS_XY)
     times = []
     for _ in range(500):
         started = time.perf_counter()
-        np.asarray(shield._terms(shield.hv_vf, shield.post_vf, ego, hvs, POSTS_XY, n_posts=3))
+        np.asarray(shield._terms(shield.hv_vf, shield.post_vf, vehicles, posts, n_posts=3))
         times.append(time.perf_counter() - started)
     print(f"JAX constraint terms alone (5 queries + Lie derivatives + host copy): "
           f"median {np.median(times) * 1e6:.1f} us, min {np.min(times) * 1e6:.1f} us")

@@ -160,15 +160,17 @@ def disturbance_minimum(g: Any, low: Any, high: Any, xp: Any = jnp) -> Any:
     return xp.sum(g * mid - xp.abs(g) * half, axis=-1)
 
 
-def _constraint_terms(hv_vf: Any, post_vf: Any, ego: jax.Array, hvs: jax.Array,
-                      posts: jax.Array, n_posts: int) -> jax.Array:
+def _constraint_terms(hv_vf: Any, post_vf: Any, vehicles: jax.Array, posts: jax.Array,
+                      n_posts: int) -> jax.Array:
     """Per-constraint ``[V, L_GA V (2), L_f0 V + min L_GB V u_h, index]``, ``(M + n_posts, 5)``.
 
-    ``n_posts`` (static) nearest posts by centre distance; ``index`` is the row in ``hvs``
-    or ``posts`` (as float, exact for these sizes).
+    ``vehicles (1 + M, 4)``: the EV's state, then the HVs' (one array, so that a call moves
+    one host buffer). ``n_posts`` (static) nearest posts by centre distance; ``index`` is the
+    row in ``hvs`` or ``posts`` (as float, exact for these sizes).
     """
     dtype = jnp.result_type(float)
-    ego = ego.astype(dtype)
+    vehicles = vehicles.astype(dtype)
+    ego, hvs = vehicles[0], vehicles[1:]
     blocks = []
     if hvs.shape[0]:
         x_h = relative_state(ego[None, :], hvs.astype(dtype))
@@ -252,7 +254,7 @@ class QPSolution:
 
     @property
     def solved(self) -> bool:
-        return self.status == "PIQP_SOLVED" and bool(np.all(np.isfinite(self.z)))
+        return self.status == "PIQP_SOLVED" and bool(np.isfinite(self.z).all())
 
 
 @dataclass(frozen=True)
@@ -302,7 +304,7 @@ class CBVFQP:
         status_name = getattr(status, "name", str(status))
         iterations = int(solver.result.info.iter)
         t1 = time.perf_counter()
-        if status != piqp.PIQP_SOLVED or not np.all(np.isfinite(z)):
+        if status != piqp.PIQP_SOLVED or not np.isfinite(z).all():
             self._solvers.pop(k, None)  # start the next call from a fresh setup
             return QPSolution(z, status_name, iterations, "", t1 - t0)
         if z[2] <= POLISH_ABOVE_SLACK:
@@ -361,6 +363,8 @@ class SafetyFilter:
     max_iter: int = 250
     _terms: Callable[..., jax.Array] = field(default=None, repr=False, compare=False)
     _qp: CBVFQP = field(default=None, repr=False, compare=False)
+    # The posts rarely change between calls: their device copy is kept (keyed by content).
+    _posts_on_device: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name, vf in (("hv_vf", self.hv_vf), ("post_vf", self.post_vf)):
@@ -442,14 +446,24 @@ class SafetyFilter:
 
     def _constraints(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, n_hv: int,
                      n_post: int) -> Constraints:
-        terms = np.asarray(self._terms(self.hv_vf, self.post_vf, ego, hvs, posts, n_posts=n_post),
-                           dtype=float)
+        vehicles = np.empty((1 + n_hv, 4), dtype=np.float32)
+        vehicles[0], vehicles[1:] = ego, hvs
+        terms = np.asarray(self._terms(self.hv_vf, self.post_vf, vehicles,
+                                       self._device_posts(posts), n_posts=n_post), dtype=float)
         rows = terms[:, 1:3]
         # Lie derivatives come from float32 JAX: entries below its resolution are noise, and
         # with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into 0.04 rad/s.
         rows = np.where(np.abs(rows) < ROW_NOISE, 0.0, rows)
         return Constraints(_kinds(n_hv, n_post), _labels(n_hv, terms[n_hv:, 4]), terms[:, 0],
                            rows, terms[:, 3] + self.alpha(terms[:, 0] - self.value_margin))
+
+    def _device_posts(self, posts: np.ndarray) -> jax.Array:
+        key = (posts.shape, posts.tobytes())
+        cached = self._posts_on_device.get("posts")
+        if cached is None or cached[0] != key:
+            cached = (key, jnp.asarray(posts, dtype=jnp.float32))
+            self._posts_on_device["posts"] = cached
+        return cached[1]
 
     def _filter(self, t0: float, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray,
                 u_nom: np.ndarray, n_hv: int, n_post: int) -> FilterResult:
@@ -459,14 +473,13 @@ class SafetyFilter:
                                                cons.offsets)
         rhs = -offset  # constraint form: rows · u + ε ≥ rhs
         low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
-        if not (np.all(np.isfinite(values)) and np.all(np.isfinite(rows))
-                and np.all(np.isfinite(offset))):
+        if not (np.isfinite(values).all() and np.isfinite(rows).all() and np.isfinite(offset).all()):
             return self._fallback(t0, u_nom, values, rows, offset, kinds, labels,
                                   "non-finite value or gradient", t1 - t0, 0.0, 0.0,
                                   STATUS_FALLBACK, 0)
 
         clipped = np.clip(u_nom, low, high)
-        if np.all(rows @ clipped >= rhs):
+        if (rows @ clipped >= rhs).all():
             t2 = time.perf_counter()
             return self._result(t0, clipped, u_nom, values, rows, offset, 0.0, kinds, labels,
                                 STATUS_NOMINAL, 0, t1 - t0, t2 - t1, 0.0)
@@ -493,10 +506,13 @@ class SafetyFilter:
                 labels: tuple[str, ...], status: str, iterations: int, query: float,
                 build: float, solve: float, fallback: bool = False,
                 reason: str = "", polish: str = "", polish_time: float = 0.0) -> FilterResult:
-        with np.errstate(invalid="ignore"):
+        if fallback:  # inputs may be non-finite here; elsewhere they were checked
+            with np.errstate(invalid="ignore"):
+                margins = rows @ control + offset
+            margins = np.where(np.isfinite(margins), margins, -np.inf)
+            values = np.where(np.isfinite(values), values, -np.inf)
+        else:
             margins = rows @ control + offset
-        margins = np.where(np.isfinite(margins), margins, -np.inf)
-        values = np.where(np.isfinite(values), values, -np.inf)
         active = margins + slack <= ACTIVE_TOL
         return FilterResult(control, u_nom, kinds, labels, values, margins, active, float(slack),
                             _modified(control, u_nom), status, iterations, query, build, solve,
@@ -519,7 +535,7 @@ class SafetyFilter:
 
 
 def _modified(control: np.ndarray, u_nom: np.ndarray) -> bool:
-    return bool(np.any(np.abs(control - u_nom) > MODIFIED_TOL))
+    return bool((np.abs(control - u_nom) > MODIFIED_TOL).any())
 
 
 def _kinds(n_hv: int, n_post: int) -> tuple[str, ...]:

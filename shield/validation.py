@@ -17,6 +17,6 @@ def check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndar
     if array.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, array.shape)):
         wanted = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {wanted}, got {array.shape}")
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():  # the method: np.all's dispatch costs µs per call
         raise ValueError(f"{name} must be finite, got {array!r}")
     return array
