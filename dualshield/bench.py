@@ -32,6 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=int, default=0, help="master seed of configurations and trials")
     parser.add_argument("--grid", default="default", help="HJ grid preset (tiny, default, paper)")
+    parser.add_argument("--t-hj", type=float, default=None,
+                        help="HJ game horizon in s of the planners' value functions (default: the paper's 1 s; "
+                        "the worst-case adversary keeps 1 s, so every horizon meets the same HVs)")
     parser.add_argument("--samples", type=int, default=None, help="override the sample count N_m (smoke tests)")
     parser.add_argument("--table-only", action="store_true", help="redraw the table from --out and exit")
     parser.add_argument("--figures", action="store_true", help="also draw the figures into --out")
@@ -46,6 +49,8 @@ def main(args: argparse.Namespace) -> int:
     planner_options: dict[str, Any] = {"grid": args.grid}
     if args.samples is not None:
         planner_options["n_samples"] = args.samples
+    if args.t_hj is not None:
+        planner_options["t_hj"] = args.t_hj
     run_benchmark(
         planners=planners,
         configs=args.configs,
@@ -151,7 +156,10 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
         return None
     from shield.value_function import load_value_functions
 
-    vfs = load_value_functions(preset=planner_options.get("grid", "default"))
+    grid = planner_options.get("grid", "default")
+    if suite == WORST_CASE:
+        load_value_functions(preset=grid)  # the adversary's, at the paper's horizon
+    vfs = load_value_functions(preset=grid, t_hj=planner_options.get("t_hj"))
     return {"hv": vfs.hv.metadata, "post": vfs.post.metadata}
 
 

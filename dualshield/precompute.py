@@ -16,6 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="grid preset (default: default)")
     parser.add_argument("--failure", choices=FAILURE_SETS, default="footprint", help="failure set (default: footprint)")
     parser.add_argument("--cache-dir", default=None, help="cache directory (default: $DUALSHIELD_CACHE_DIR or ~/.cache/dualshield)")
+    parser.add_argument("--t-hj", type=float, default=None, help="game horizon in s (default: the paper's 1 s)")
     parser.add_argument("--force", action="store_true", help="recompute even if a valid file is cached")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -26,9 +27,10 @@ def run(args: argparse.Namespace) -> int:
 
     for game in ("hv", "post"):
         vf = load_or_compute(
-            game, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force
+            game, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force,
+            t_hj=args.t_hj,
         )
         meta = vf.metadata
-        print(f"{game}: {meta['path']}  (grid {tuple(vf.shape)}, {meta['accuracy']}, "
+        print(f"{game}: {meta['path']}  (grid {tuple(vf.shape)}, {meta['accuracy']}, T_hj {meta['t_hj']:g} s, "
               f"computed in {meta['compute_seconds']} s)")
     return 0

@@ -45,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "default: drawn from the paper's three",
     )
     parser.add_argument("--grid", default="default", help="HJ grid preset: tiny, default or paper (default default)")
+    parser.add_argument("--t-hj", type=float, default=None,
+                        help="HJ game horizon in s of the planner's value functions (default: the paper's 1 s)")
     parser.add_argument("--samples", type=int, default=None, help="override the sample count N_m")
     parser.add_argument("--out", default="uturn_run.gif", help="GIF to write (default uturn_run.gif)")
     parser.add_argument("--fps", type=float, default=10.0, help="GIF frame rate (default 10, real time)")
@@ -60,7 +62,7 @@ def main(args: argparse.Namespace) -> int:
     from dualshield.video import FrameRecorder, write_gif
     from planners.registry import make_planner
 
-    planner = make_planner(args.planner, grid=args.grid, n_samples=args.samples)
+    planner = make_planner(args.planner, grid=args.grid, t_hj=args.t_hj, n_samples=args.samples)
     options = scenario_options(args.hv_modes, args.grid)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder()

@@ -169,21 +169,22 @@ def make_dualshield(
     weights: CostWeights = CostWeights(),
     options: PlannerOptions = PlannerOptions(),
     grid: str = "default",
+    t_hj: float | None = None,
     k_alpha: float | None = None,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
     """DualShield: HJ-guided diffusion + CBVF-QP shield on the first control.
 
-    ``value_functions`` default to ``shield.value_function.load_value_functions(preset=grid)``
-    (built and cached on first use); ``shield`` defaults to
+    ``value_functions`` default to ``shield.value_function.load_value_functions(preset=grid,
+    t_hj=t_hj)`` (built and cached on first use; ``t_hj=None`` is the paper's 1 s horizon); ``shield`` defaults to
     ``SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts)``.
     ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``.
     """
     if value_functions is None:
         from shield.value_function import load_value_functions
 
-        value_functions = load_value_functions(preset=grid)
+        value_functions = load_value_functions(preset=grid, t_hj=t_hj)
     if shield is None:
         from shield.filter import SafetyFilter
 

@@ -4,7 +4,8 @@ Each entry names a factory ``(**options) -> Planner`` and what the planner is ma
 that callers (``dualshield run``, ``dualshield bench``) can pass the options every planner
 shares without knowing each planner:
 
-- ``grid``: the HJ grid preset, forwarded only to planners that use the value functions;
+- ``grid`` and ``t_hj``: the HJ grid preset and game horizon (s), forwarded only to planners
+  that use the value functions;
 - ``n_samples``: the sample count ``N_m``, forwarded only to sampling-based planners.
 
 Every other option goes to the factory as is (an unknown one raises ``ValueError`` there).
@@ -68,8 +69,10 @@ def uses_value_functions(name: str) -> bool:
     return _REGISTRY[name].uses_value_functions
 
 
-def make_planner(name: str, *, grid: str | None = None, n_samples: int | None = None, **options: Any) -> Planner:
-    """Build planner ``name``; ``grid`` and ``n_samples`` go where they apply (module docstring).
+def make_planner(
+    name: str, *, grid: str | None = None, t_hj: float | None = None, n_samples: int | None = None, **options: Any
+) -> Planner:
+    """Build planner ``name``; ``grid``, ``t_hj`` and ``n_samples`` go where they apply (module docstring).
 
     Raises:
         ValueError: ``name`` is not registered, or the factory refuses an option.
@@ -78,6 +81,8 @@ def make_planner(name: str, *, grid: str | None = None, n_samples: int | None = 
     entry = _REGISTRY[name]
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
+    if t_hj is not None and entry.uses_value_functions:
+        options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:
         options["n_samples"] = n_samples
     factory = entry.factory

@@ -175,15 +175,19 @@ def load_or_compute(
     on_corrupt: str = "recompute",
     force: bool = False,
     packed_axes: int | None = None,
+    t_hj: float | None = None,
 ):
     """The :class:`~shield.value_function.ValueFunction` of ``game`` on ``preset``.
 
     Loaded from the cache when a valid file exists (unless ``force``); otherwise solved with
     hj-reachability and written to the cache first. ``on_corrupt``: ``"recompute"`` (warn and
-    recompute) or ``"raise"`` (raise :class:`CacheError`).
+    recompute) or ``"raise"`` (raise :class:`CacheError`). ``t_hj``: the game's horizon in s
+    (default: the paper's ``T_HJ = 1``); each horizon is cached on its own.
     """
-    from shield.precompute import T_HJ, solve
+    from shield.precompute import T_HJ, check_horizon, solve
     from shield.value_function import ValueFunction
+
+    t_hj = T_HJ if t_hj is None else check_horizon(t_hj)
 
     if on_corrupt not in ("recompute", "raise"):
         raise ValueError(f"on_corrupt must be 'recompute' or 'raise', got {on_corrupt!r}")
@@ -191,7 +195,7 @@ def load_or_compute(
     grid = getattr(preset, game) if game in ("hv", "post") else None
     if grid is None:
         raise ValueError(f"unknown game {game!r}; choose 'hv' or 'post'")
-    key = cache_key(game, grid, failure, T_HJ, ev_box, hv_box)
+    key = cache_key(game, grid, failure, t_hj, ev_box, hv_box)
     path = cache_path(key, preset.name, cache_dir)
     values = metadata = None
     if path.exists() and not force:
@@ -202,7 +206,7 @@ def load_or_compute(
                 raise
             warnings.warn(f"{error}; recomputing it", RuntimeWarning, stacklevel=2)
     if values is None:
-        result = solve(game, grid, failure, ev_box, hv_box, T_HJ, progress=progress)
+        result = solve(game, grid, failure, ev_box, hv_box, t_hj, progress=progress)
         info = _info(result.seconds, preset.name)
         save(path, result.values, key, info)
         values, metadata = result.values, {"key": key, "info": info}

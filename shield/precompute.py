@@ -77,8 +77,7 @@ def solve(
     ``stop_after_s`` (game seconds) stops early — for measuring big grids; the result is then
     the tube to that horizon only.
     """
-    if t_hj <= 0:
-        raise ValueError(f"t_hj must be positive, got {t_hj}")
+    t_hj = check_horizon(t_hj)
     start = _time.perf_counter()
     hj_grid = grid.to_hj()
     dynamics = make_dynamics(game, ev_box, hv_box)
@@ -105,6 +104,17 @@ def solve(
     if not np.all(np.isfinite(out)):
         raise FloatingPointError(f"HJ solve of {game} on {grid.shape} produced non-finite values")
     return SolveResult(out, _time.perf_counter() - start)
+
+
+def check_horizon(t_hj: float) -> float:
+    """``t_hj`` as a float, or ``ValueError`` unless it is a finite number of seconds > 0."""
+    try:
+        value = float(t_hj)
+    except (TypeError, ValueError):
+        raise ValueError(f"t_hj must be a number of seconds, got {t_hj!r}") from None
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"t_hj must be a finite number of seconds > 0, got {t_hj!r}")
+    return value
 
 
 def _progress_bar(total: int, desc: str):

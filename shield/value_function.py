@@ -291,13 +291,15 @@ def load_value_functions(
     failure: str = "footprint",
     cache_dir: str | os.PathLike | None = None,
     progress: bool = True,
+    t_hj: float | None = None,
 ) -> SafetyValueFunctions:
     """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
     computing and caching them first if absent (a corrupt or mismatched file is reported with a
-    warning and recomputed, never used). ``failure``: ``"footprint"`` or ``"point"``."""
+    warning and recomputed, never used). ``failure``: ``"footprint"`` or ``"point"``;
+    ``t_hj``: the games' horizon in s (default: the paper's 1 s)."""
     from shield.cache import load_or_compute  # lazy: pulls in hj-reachability
 
     return SafetyValueFunctions(
-        hv=load_or_compute("hv", preset, failure, cache_dir=cache_dir, progress=progress),
-        post=load_or_compute("post", preset, failure, cache_dir=cache_dir, progress=progress),
+        hv=load_or_compute("hv", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
+        post=load_or_compute("post", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
     )

@@ -57,7 +57,7 @@ def test_registry():
     with pytest.raises(ValueError, match="already registered"):
         register("mbd", PlannerEntry(make_mbd, samples=True))
     # Shared options go only where they apply: MBD takes a sample count but no grid.
-    assert make_planner("mbd", grid="tiny", n_samples=8, config=SMALL).config.n_samples == 8
+    assert make_planner("mbd", grid="tiny", t_hj=2.0, n_samples=8, config=SMALL).config.n_samples == 8
     assert uses_value_functions("dualshield") and not uses_value_functions("mbd")
 
 
@@ -210,3 +210,12 @@ def test_observations_are_checked_at_the_planner_boundary():
         read_observation({**good, "ego": np.array([0.0, np.nan, 0.0, 1.0])})
     with pytest.raises(ValueError, match=r"shape \(4,\)"):
         read_observation({**good, "ego": np.zeros(3)})
+
+
+def test_shared_options_reach_only_the_planners_they_apply_to(monkeypatch):
+    from planners import registry
+
+    monkeypatch.setitem(registry._REGISTRY, "probe_hj", PlannerEntry(lambda **kw: kw, uses_value_functions=True))
+    monkeypatch.setitem(registry._REGISTRY, "probe_plain", PlannerEntry(lambda **kw: kw))
+    assert make_planner("probe_hj", grid="tiny", t_hj=2.0, n_samples=8) == {"grid": "tiny", "t_hj": 2.0}
+    assert make_planner("probe_plain", grid="tiny", t_hj=2.0, n_samples=8, other=1) == {"other": 1}

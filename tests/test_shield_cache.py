@@ -141,6 +141,25 @@ def test_load_or_compute_uses_valid_files_and_recomputes_corrupt_ones(tiny_value
     cache.load(target, cache.cache_key("post", GridPreset.tiny().post, "footprint", precompute.T_HJ))
 
 
+def test_each_horizon_is_cached_on_its_own(tmp_path, monkeypatch):
+    horizons = []
+
+    def fake_solve(game, grid, failure, ev_box, hv_box, t_hj, **kwargs):
+        horizons.append(t_hj)
+        return precompute.SolveResult(np.full(grid.shape, t_hj, np.float32), 0.0)
+
+    monkeypatch.setattr(precompute, "solve", fake_solve)
+    paper = cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False)
+    longer = cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False, t_hj=2.0)
+    again = cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False, t_hj=2)
+    assert horizons == [precompute.T_HJ, 2.0]
+    assert paper.metadata["t_hj"] == precompute.T_HJ and longer.metadata["t_hj"] == 2.0
+    assert paper.metadata["path"] != longer.metadata["path"] == again.metadata["path"]
+    for bad in (0.0, -1.0, float("nan"), "long"):
+        with pytest.raises(ValueError, match="t_hj"):
+            cache.load_or_compute("post", "tiny", cache_dir=tmp_path, progress=False, t_hj=bad)
+
+
 def test_cli_precompute_reports_paths(tiny_value_functions, shield_cache_dir, capsys):
     from dualshield.cli import main
 
