@@ -1,6 +1,11 @@
 """Time one call of the CBVF-QP safety filter for 2 HVs and the 3 nearest posts.
 
-Usage: ``python benchmarks/bench_filter.py [--preset default] [--states 200] [--repeats 5]``.
+Usage: ``python benchmarks/bench_filter.py [--preset default] [--states 200] [--repeats 5] [--sync]``.
+
+``--sync`` turns off JAX's asynchronous dispatch on the CPU
+(``jax_cpu_enable_async_dispatch``): the jitted part then runs on the calling thread instead
+of being handed to XLA's worker threads, which saves their wake-up on every call. It is a
+process-wide JAX setting, so the shield does not set it itself (docs/shield_filter.md).
 
 Random EV/HV states around the U-turn opening (HVs within a few metres of the EV, so that
 constraints bind) and random nominal controls are sorted by what the filter had to do:
@@ -55,7 +60,12 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=600, help="random scenes to sort")
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per scene")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sync", action="store_true", help="JAX CPU dispatch on the calling thread")
     args = parser.parse_args()
+    if args.sync:
+        import jax
+
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
 
     vfs = load_value_functions(args.preset, progress=True)
     shield = SafetyFilter.from_value_functions(vfs)
@@ -69,6 +79,7 @@ def main() -> None:
         by_class.setdefault(classify(shield(scene[0], scene[1], POSTS_XY, scene[2])), []).append(scene)
 
     print(f"preset {args.preset!r}, 2 HVs + 3 nearest posts, k_alpha={shield.k_alpha}, "
+          f"{'synchronous' if args.sync else 'asynchronous (JAX default)'} CPU dispatch, "
           f"{args.repeats} calls per scene; times in microseconds (median / min: the min approximates "
           f"an unloaded machine)")
     header = f"{'class':<10} {'scenes':>6} {'total':>15} {'JAX':>13} {'build':>11} {'PIQP':>11} {'polish':>11}"
