@@ -4,6 +4,10 @@ The default is the main job: DualShield (HJ-guided diffusion + CBVF-QP shield) o
 the ``default`` HJ grid, which is built and cached on first use (a few minutes, with a
 progress bar). The GIF shows the scene with the planned trajectory (white) and a subsample of
 the candidates (cyan) drawn over it; the episode's metrics are printed.
+
+``--trial C,T`` replays trial ``T`` of configuration ``C`` of ``dualshield bench`` (master seed
+``--bench-seed``, the paper's HV behaviours): the same HV speeds, positions, behaviours and
+planner seed as that row of the results file.
 """
 
 from __future__ import annotations
@@ -32,6 +36,17 @@ def parse_hv_modes(text: str | None) -> list[str] | None:
     return modes
 
 
+def parse_trial(text: str) -> tuple[int, int]:
+    """``"5,4"`` -> configuration 5, trial 4 of the benchmark's plan."""
+    try:
+        config, trial = (int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--trial wants CONFIG,TRIAL (two integers), got {text!r}") from None
+    if config < 0 or trial < 0:
+        raise argparse.ArgumentTypeError(f"--trial wants non-negative indices, got {text!r}")
+    return config, trial
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
 
@@ -44,6 +59,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma list of {HV_COUNT} HV modes (or one for all) from {', '.join(RUN_HV_MODES)}; "
         "default: drawn from the paper's three",
     )
+    parser.add_argument("--trial", type=parse_trial, default=None,
+                        help="replay benchmark trial CONFIG,TRIAL (its seed and scenario; not with --seed/--hv-modes)")
+    parser.add_argument("--bench-seed", type=int, default=0, help="master seed of the benchmark for --trial (default 0)")
     parser.add_argument("--grid", default="default", help="HJ grid preset: tiny, default or paper (default default)")
     parser.add_argument("--t-hj", type=float, default=None,
                         help="HJ game horizon in s of the planner's value functions (default: the paper's 1 s)")
@@ -62,22 +80,37 @@ def main(args: argparse.Namespace) -> int:
     from dualshield.video import FrameRecorder, write_gif
     from planners.registry import make_planner
 
+    if args.trial is not None:
+        if args.hv_modes is not None or args.seed != 0:
+            raise SystemExit("dualshield run: --trial fixes the seed and the HV behaviours; drop --seed/--hv-modes")
+        seed, options = _trial_scenario(*args.trial, args.bench_seed, args.grid)
+    else:
+        seed, options = args.seed, scenario_options(args.hv_modes, args.grid)
     planner = make_planner(args.planner, grid=args.grid, t_hj=args.t_hj, n_samples=args.samples)
-    options = scenario_options(args.hv_modes, args.grid)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder()
     try:
-        log = run_episode(planner, seed=args.seed, options=options, env=env, on_step=recorder)
+        log = run_episode(planner, seed=seed, options=options, env=env, on_step=recorder)
     finally:
         env.close()
     path = write_gif(recorder.frames, args.out, fps=args.fps)
     metrics = log.metrics()
     steps = len(log.actions)
     outcome = f"collision with {log.collided_with}" if log.collision else ("success" if metrics.success else "no success")
-    print(f"{args.planner}, seed {args.seed}, HVs {', '.join(log.hv_modes)}: {outcome} after {steps} steps")
+    which = f"trial {args.trial[0]},{args.trial[1]} (seed {seed})" if args.trial is not None else f"seed {seed}"
+    print(f"{args.planner}, {which}, HVs {', '.join(log.hv_modes)}: {outcome} after {steps} steps")
     completion = metrics.completion_time
     print(f"completion time {completion:.1f} s" if not math.isnan(completion) else "completion time -")
     print(f"min clearance paper {metrics.min_clearance_paper:.3f} m, footprint {metrics.min_clearance_footprint:.3f} m")
     print(f"jerk {metrics.jerk:.2f} m/s^3, mean planning time {metrics.planning_time_mean * 1e3:.1f} ms per step")
     print(f"wrote {len(recorder.frames)} frames to {path}")
     return 0
+
+
+def _trial_scenario(config: int, trial: int, master_seed: int, grid: str) -> tuple[int, dict]:
+    """Seed and ``env.reset`` options of one trial of the benchmark's plan."""
+    from dualshield.trials import trial_plan
+
+    plan = trial_plan(["replay"], config + 1, trial + 1, master_seed)
+    chosen = next(t for t in plan if (t.config, t.trial) == (config, trial))
+    return chosen.seed, chosen.reset_options(grid)

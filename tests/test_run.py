@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dualshield.cli import main
-from dualshield.run import parse_hv_modes
+from dualshield.run import parse_hv_modes, parse_trial
 from dualshield.video import write_gif
 
 
@@ -48,3 +48,19 @@ def test_run_with_a_diffusion_planner_prints_the_episode_metrics(tmp_path, capsy
     printed = capsys.readouterr().out
     assert printed.startswith("mbd, seed 0") and "jerk" in printed and "mean planning time" in printed
     assert out.exists()
+
+
+def test_trial_flag_replays_the_benchmark_row(tmp_path, capsys):
+    from dualshield.trials import trial_plan
+
+    assert parse_trial("2,7") == (2, 7)
+    for bad in ("2", "a,b", "-1,0"):
+        with pytest.raises(Exception, match="--trial"):
+            parse_trial(bad)
+    expected = next(t for t in trial_plan(["scripted"], 2, 3, 0) if (t.config, t.trial) == (1, 2))
+    out = tmp_path / "replay.gif"
+    assert main(["run", "--planner", "scripted", "--trial", "1,2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith(f"scripted, trial 1,2 (seed {expected.seed})")
+    with pytest.raises(SystemExit):
+        main(["run", "--planner", "scripted", "--trial", "1,2", "--seed", "4", "--out", str(out)])
