@@ -6,8 +6,9 @@ The scene is the task's start with two HVs in the target lane; the loop advances
 the executed control and the HVs at constant velocity, so every step is a real warm start.
 
 Breakdown: the parts of one denoising step are jitted and timed on their own at the same
-batch size (rollout of ``N_m`` sequences, the batched value queries, the rest of the cost,
-the weights and weighted mean), times ``N_ws``; the shield's time comes from the planner's
+batch size (rollout of ``N_m`` sequences, the batched value queries — on the 4D sections at
+the HVs' fixed speeds, and the 5D queries they replace as the baseline of the same run — the
+rest of the cost, the weights and weighted mean), times ``N_ws``; the shield's time comes from the planner's
 record. The parts do not add up exactly to the fused step (XLA fuses across them).
 
 Usage: ``python benchmarks/bench_planner.py [--samples 2000] [--steps 20] [--grid default]``.
@@ -88,8 +89,15 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     states = rollout(x0, controls)
     parts = {"rollout": _time(rollout, x0, controls)}
     if planner.safety == "hj":
-        values = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc), weights))
+        from shield.value_function import world_values
+
+        values = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, planner.values_fn), weights))
         parts["value queries (HVs + posts)"] = _time(values, states, scene)
+        # The same values without fixing the HV speeds (5D queries): the baseline of the
+        # speed-fixed sections, measured in the same run.
+        full_scene = scene._replace(value_functions=planner.value_functions)
+        full = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, world_values), weights))
+        parts["  same, 5D queries (no sections)"] = _time(full, states, full_scene)
     perf = jax.jit(lambda u, s: performance_cost(u, s, weights))
     parts["performance cost"] = _time(perf, controls, states)
     costs = perf(controls, states)
@@ -102,6 +110,13 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     parts["weights + weighted mean"] = _time(weigh, costs, z)
     noise = jax.jit(lambda k: jax.random.normal(k, z.shape))
     parts["sampling noise"] = _time(noise, key)
+    if planner.safety == "hj":
+        # once per control step, not per denoising step
+        from shield.value_function import fix_hv_speeds
+
+        hv_speeds = jnp.asarray(HVS[:, 3], jnp.float32)
+        per_step = _time(fix_hv_speeds, planner.value_functions, hv_speeds) / config.n_warm
+        parts["fixing HV speeds (per step / N_ws)"] = per_step
     return parts
 
 

@@ -73,7 +73,11 @@ class DiffusionPlanner:
         value_functions: the HJ value functions (required for ``safety="hj"``).
         shield: ``shield(ego, hvs, posts, u_nom) -> FilterResult`` with ``.control``, or ``None``.
         options: post counts.
-        values_fn: batched world-value query (default ``shield.value_function.world_values``).
+        values_fn: batched world-value query; by default the HJ term fixes each HV's speed
+            once per step (``shield.value_function.fix_hv_speeds``: the constant-velocity HVs
+            keep it over the horizon) and queries the 4D sections
+            (``fixed_speed_world_values``), the same values as ``world_values`` at half the
+            gathers. Tests pass stand-ins, which then see the full value functions.
     """
 
     def __init__(
@@ -96,6 +100,12 @@ class DiffusionPlanner:
         self.value_functions = value_functions
         self.shield = shield
         self.options = options
+        self._fix_speeds = safety == "hj" and values_fn is None
+        if self._fix_speeds:
+            from shield.value_function import fixed_speed_world_values
+
+            values_fn = fixed_speed_world_values
+        self.values_fn = values_fn
         self._denoise = make_denoiser(config, unicycle_rollout, make_cost(weights, safety, values_fn))
         self._key: jax.Array | None = None
         self._z_prev: jax.Array | None = None
@@ -107,11 +117,19 @@ class DiffusionPlanner:
         self._z_prev = None
 
     def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
-        """The cost's view of the world: constant-velocity HVs and the nearest posts."""
+        """The cost's view of the world: constant-velocity HVs, the nearest posts and the value
+        functions in the form :attr:`values_fn` reads."""
+        value_functions = None
+        if self.safety == "hj":
+            value_functions = self.value_functions
+            if self._fix_speeds:
+                from shield.value_function import fix_hv_speeds
+
+                value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32))
         return Scene(
             hv_predictions=predict_constant_velocity(jnp.asarray(hvs), self.config.horizon, self.config.dt),
             posts=jnp.asarray(nearest_posts(posts, ego, self.options.guidance_posts)),
-            value_functions=self.value_functions if self.safety == "hj" else None,
+            value_functions=value_functions,
         )
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:

@@ -6,11 +6,23 @@ with batched, jittable interpolants (:mod:`shield.value_function`).
 """
 
 from shield.value_function import (
+    FixedSpeedValueFunctions,
     SafetyValueFunctions,
     ValueFunction,
     WorldValues,
+    fix_hv_speeds,
+    fixed_speed_world_values,
     load_value_functions,
     world_values,
 )
 
-__all__ = ["SafetyValueFunctions", "ValueFunction", "WorldValues", "load_value_functions", "world_values"]
+__all__ = [
+    "FixedSpeedValueFunctions",
+    "SafetyValueFunctions",
+    "ValueFunction",
+    "WorldValues",
+    "fix_hv_speeds",
+    "fixed_speed_world_values",
+    "load_value_functions",
+    "world_values",
+]

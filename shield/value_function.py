@@ -33,7 +33,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,14 +46,15 @@ from shield.relative import post_relative_state, relative_state
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
 
 
-def build_table(values: np.ndarray, periodic: tuple[bool, ...], packed_axes: int) -> np.ndarray:
+def build_table(values: Any, periodic: tuple[bool, ...], packed_axes: int, xp: Any = np) -> Any:
     """Repack lattice ``values`` into rows of the ``2^k`` corners of the trailing ``k`` axes.
 
     Returns ``(n_lead_nodes · n_trailing_cells, 2^k)``: row ``lead_flat · n_tc + cell_flat``
     holds the corners (first trailing axis most significant) of trailing cell ``cell_flat`` at
     leading node ``lead_flat``. Periodic trailing axes wrap (their last cell spans the seam).
+    ``xp``: ``numpy`` (at load time) or ``jax.numpy`` (inside ``jit``, for sections).
     """
-    values = np.asarray(values)
+    values = xp.asarray(values)
     d = values.ndim
     if not 0 <= packed_axes <= d:
         raise ValueError(f"packed_axes must be in [0, {d}], got {packed_axes}")
@@ -61,14 +62,14 @@ def build_table(values: np.ndarray, periodic: tuple[bool, ...], packed_axes: int
     padded = values
     for axis in range(lead, d):
         if periodic[axis]:
-            padded = np.concatenate([padded, np.take(padded, [0], axis=axis)], axis=axis)
+            padded = xp.concatenate([padded, xp.take(padded, xp.asarray([0]), axis=axis)], axis=axis)
     cells = [padded.shape[a] - 1 for a in range(lead, d)]
     columns = []
     for corner in range(2**packed_axes):
         bits = [(corner >> (packed_axes - 1 - j)) & 1 for j in range(packed_axes)]
         index = (slice(None),) * lead + tuple(slice(b, b + m) for b, m in zip(bits, cells))
         columns.append(padded[index].reshape(-1))
-    return np.ascontiguousarray(np.stack(columns, axis=-1))
+    return xp.stack(columns, axis=-1)
 
 
 @partial(
@@ -111,7 +112,7 @@ class ValueFunction:
         k = grid.ndim if packed_axes is None else int(packed_axes)
         table = build_table(values, grid.periodic, k)
         return cls(
-            table=jnp.asarray(table),
+            table=jnp.asarray(np.ascontiguousarray(table)),
             values=jnp.asarray(values),
             shape=tuple(grid.shape),
             lo=tuple(float(x) for x in grid.lo),
@@ -143,6 +144,48 @@ class ValueFunction:
         return ValueFunction(
             jnp.asarray(table), self.values, self.shape, self.lo, self.spacing, self.periodic,
             int(packed_axes), self.metadata_json,
+        )
+
+    def section(self, last: Array) -> "ValueFunction":
+        """The interpolant with its last coordinate fixed to ``last`` (a scalar, clamped to the
+        grid): a ``(d − 1)``-D :class:`ValueFunction` over the first ``d − 1`` axes.
+
+        Exact — the interpolant is linear along each axis, so interpolating the lattice along
+        the last axis first gives the same values — and jittable (``last`` may be traced). The
+        DualShield planner fixes the HV's speed ``v_h`` this way once per planning step: its
+        constant-velocity HVs keep their speed over the horizon, and a 4D query gathers 16
+        corners instead of 32 (docs/value_functions.md, "Query throughput"). The last axis must
+        not be periodic; its gradient is lost (only values are needed there).
+        """
+        axis = self.ndim - 1
+        if self.periodic[axis] or self.ndim < 2:
+            raise ValueError("section() fixes a non-periodic last axis of a function of >= 2 axes")
+        n = self.shape[axis]
+        p = jnp.clip((jnp.asarray(last, self.values.dtype) - self.lo[axis]) / self.spacing[axis], 0, n - 1)
+        c = jnp.minimum(jnp.floor(p), n - 2)
+        f = p - c
+        c = c.astype(jnp.int32)
+        lower = jax.lax.dynamic_index_in_dim(self.values, c, axis, keepdims=False)
+        upper = jax.lax.dynamic_index_in_dim(self.values, c + 1, axis, keepdims=False)
+        lattice = lower + f * (upper - lower)
+        k = min(self.packed_axes, axis)
+        if self.packed_axes == self.ndim:
+            # Straight from the packed table: the last axis is the least significant of both the
+            # row (cell) and the column (corner) index, so the section's rows are every
+            # (n − 1)-th row and its corners the lerp of column pairs — one pass over 1/(n − 1)
+            # of the table instead of a repack of the lattice.
+            # One static branch per cell: XLA copies the whole table for a dynamic strided slice.
+            by_cell = self.table.reshape(-1, n - 1, self.table.shape[-1])
+
+            def lerp_cell(j: int) -> Callable[[Array, Array], Array]:
+                return lambda t, w: t[:, j, 0::2] + w * (t[:, j, 1::2] - t[:, j, 0::2])
+
+            table = jax.lax.switch(c, [lerp_cell(j) for j in range(n - 1)], by_cell, f)
+        else:
+            table = build_table(lattice, self.periodic[:axis], k, xp=jnp)
+        return ValueFunction(
+            table, lattice, self.shape[:axis], self.lo[:axis], self.spacing[:axis],
+            self.periodic[:axis], k, self.metadata_json,
         )
 
     # -- queries -----------------------------------------------------------------------
@@ -279,6 +322,50 @@ def world_values(vfs: SafetyValueFunctions, ego: Array, hvs: Array, posts: Array
     if hvs.shape[-2] + posts.shape[0] == 0:
         raise ValueError("world_values needs at least one HV or post")
     v_hv = vfs.hv.value(relative_state(ego[..., None, :], hvs))
+    v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
+    batch = jnp.broadcast_shapes(v_hv.shape[:-1], v_post.shape[:-1])
+    v_hv = jnp.broadcast_to(v_hv, batch + v_hv.shape[-1:])
+    v_post = jnp.broadcast_to(v_post, batch + v_post.shape[-1:])
+    return WorldValues(v_hv, v_post, jnp.min(jnp.concatenate([v_hv, v_post], axis=-1), axis=-1))
+
+
+@partial(jax.tree_util.register_dataclass, data_fields=["hv", "post"], meta_fields=[])
+@dataclass(frozen=True)
+class FixedSpeedValueFunctions:
+    """The value functions for HVs that keep their speeds: ``hv`` one 4D section of the EV–HV
+    game per HV, at that HV's speed (:meth:`ValueFunction.section`); ``post`` unchanged."""
+
+    hv: tuple[ValueFunction, ...]
+    post: ValueFunction
+
+
+@jax.jit
+def fix_hv_speeds(vfs: SafetyValueFunctions, hv_speeds: Array) -> FixedSpeedValueFunctions:
+    """Sections of ``vfs.hv`` at each of ``hv_speeds (M,)`` (m/s), for
+    :func:`fixed_speed_world_values`. Costs one pass over the lattice per HV."""
+    hv_speeds = jnp.asarray(hv_speeds)
+    if hv_speeds.ndim != 1:
+        raise ValueError(f"hv_speeds must have shape (M,), got {hv_speeds.shape}")
+    return FixedSpeedValueFunctions(tuple(vfs.hv.section(v) for v in hv_speeds), vfs.post)
+
+
+@jax.jit
+def fixed_speed_world_values(vfs: FixedSpeedValueFunctions, ego: Array, hvs: Array, posts: Array) -> WorldValues:
+    """:func:`world_values` for HVs at the speeds ``vfs`` was fixed at (``hvs[..., m, 3]`` is
+    not read): the same values, with 16 corners per EV–HV query instead of 32.
+
+    Args as :func:`world_values`; ``hvs (..., M, 4)`` must have one row per section.
+    """
+    ego, hvs, posts = jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts)
+    if hvs.ndim < 2 or hvs.shape[-2] != len(vfs.hv):
+        raise ValueError(f"hvs has {hvs.shape[-2] if hvs.ndim >= 2 else '?'} rows, the value functions "
+                         f"were fixed for {len(vfs.hv)} HVs")
+    if hvs.shape[-2] + posts.shape[0] == 0:
+        raise ValueError("fixed_speed_world_values needs at least one HV or post")
+    x_h = relative_state(ego[..., None, :], hvs)  # (..., M, 5)
+    batch = jnp.broadcast_shapes(x_h.shape[:-2], ego.shape[:-1])
+    v_hv = [section.value(x_h[..., m, :4]) for m, section in enumerate(vfs.hv)]
+    v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(batch + (0,), ego.dtype)
     v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
     batch = jnp.broadcast_shapes(v_hv.shape[:-1], v_post.shape[:-1])
     v_hv = jnp.broadcast_to(v_hv, batch + v_hv.shape[-1:])

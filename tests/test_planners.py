@@ -153,7 +153,7 @@ def test_hj_guidance_lowers_the_share_of_candidates_entering_unsafe_states(tiny_
     x0 = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
     shares, nominal = {}, {}
     for lam in (0.0, 1.0):
-        denoise = make_denoiser(config, unicycle_rollout, make_cost(CostWeights(lambda_s=lam), "hj"))
+        denoise = make_denoiser(config, unicycle_rollout, make_cost(CostWeights(lambda_s=lam), "hj", planner.values_fn))
         per_seed, margins = [], []
         for seed in range(3):
             k1, k2 = jax.random.split(jax.random.PRNGKey(seed))

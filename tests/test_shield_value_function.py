@@ -8,8 +8,16 @@ import numpy as np
 import pytest
 
 from highway_uturn.constants import POSTS_XY
+from shield.grids import GameGrid
 from shield.relative import post_relative_state, relative_state
-from shield.value_function import SafetyValueFunctions, ValueFunction, WorldValues, world_values
+from shield.value_function import (
+    SafetyValueFunctions,
+    ValueFunction,
+    WorldValues,
+    fix_hv_speeds,
+    fixed_speed_world_values,
+    world_values,
+)
 
 
 def _inside(vf: ValueFunction, n: int, seed: int = 0, margin: float = 0.0) -> jnp.ndarray:
@@ -129,3 +137,36 @@ def test_world_values(tiny_value_functions):
     assert single.min.shape == () and np.isclose(single.min, result.min[0], atol=1e-6)
     with pytest.raises(ValueError):
         world_values(vfs, ego, hvs[0], posts)
+
+
+def test_section_is_the_interpolant_at_a_fixed_last_coordinate(tiny_value_functions):
+    hv = tiny_value_functions.hv
+    rng = np.random.default_rng(11)
+    x = np.column_stack([rng.uniform(-6, 6, 500), rng.uniform(-6, 6, 500), rng.uniform(-7, 7, 500),
+                         rng.uniform(-0.5, 4.5, 500)]).astype(np.float32)
+    # every memory layout: the packed table's own route (k = 5) and the lattice's (k < 5)
+    for layout in (hv, hv.with_packed_axes(3), hv.with_packed_axes(0)):
+        for speed in (0.0, 1.37, 2.0, 4.0, 5.5, -1.0):  # nodes, between nodes, beyond both ends
+            section = jax.jit(lambda vf, s: vf.section(s))(layout, speed)
+            assert section.shape == hv.shape[:4] and section.packed_axes == min(layout.packed_axes, 4)
+            full = hv.value(jnp.column_stack([x, np.full(500, speed, np.float32)]))
+            np.testing.assert_allclose(section.value(x), full, atol=1e-5)
+    with pytest.raises(ValueError, match="periodic"):
+        ValueFunction.from_lattice(np.zeros((3, 4)), GameGrid((3, 4), (0, 0), (1, 1), (False, True), "low")).section(0.5)
+
+
+def test_fixed_speed_world_values_equal_world_values(tiny_value_functions):
+    vfs = tiny_value_functions
+    rng = np.random.default_rng(12)
+    ego = jnp.asarray(np.column_stack([rng.uniform(-3, 3, 60), rng.uniform(-1.5, 1.5, 60), rng.uniform(-3, 3, 60),
+                                       rng.uniform(0, 3, 60)]).reshape(20, 3, 4), jnp.float32)
+    # HVs moving at constant speeds (one beyond the grid's 4 m/s), predicted over 3 steps
+    hvs = jnp.asarray(np.stack([[[0.5 + 0.1 * k, -0.7, 0.0, 1.3], [-3.0 + 0.4 * k, -0.7, 0.1, 4.5]] for k in range(3)]),
+                      jnp.float32)
+    posts = jnp.asarray(POSTS_XY[8:12], jnp.float32)
+    fixed = fix_hv_speeds(vfs, hvs[0, :, 3])
+    got, want = fixed_speed_world_values(fixed, ego, hvs, posts), world_values(vfs, ego, hvs, posts)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    with pytest.raises(ValueError, match="fixed for 2 HVs"):
+        fixed_speed_world_values(fixed, ego, hvs[:, :1], posts)
