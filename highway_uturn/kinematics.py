@@ -20,9 +20,11 @@ import numpy as np
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
 
-# Below this |w| (rad/s) the closed form divides by ~0 and a Taylor expansion is used;
-# its truncation error is O(|w|^3 dt^4 v) < 1e-10 m.
-_SMALL_YAW_RATE = 1e-2
+# Below this |w| (rad/s) a Taylor expansion replaces the closed form, which divides by w and
+# w²: in float32 (the planners' rollouts) its rounding error a·eps/w² is ~6e-4 m per step at
+# w = 0.01 rad/s and ~6e-6 m at 0.1; the expansion's truncation error O(|w|³ dt⁴ (v + a dt))
+# is < 1e-7 m up to 0.1 rad/s (v ≤ 4 m/s, dt = 0.1 s).
+_SMALL_YAW_RATE = 0.1
 
 
 def wrap_angle(angle: Any, xp: Any = np) -> Any:

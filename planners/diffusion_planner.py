@@ -19,20 +19,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from highway_uturn.kinematics import unicycle_step
+from highway_uturn.constants import DT, EV_CONTROL_BOX
+from highway_uturn.kinematics import clip_control, effective_acceleration, unicycle_flow, wrap_angle
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start
 
 
 def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
-    """States ``(N + 1, 4)`` from ``x0 (4,)`` under ``controls (N, 2)``: the simulator's step."""
+    """States ``(N + 1, 4)`` from ``x0 (4,)`` under ``controls (N, 2)``: the simulator's step.
 
-    def step(state, control):
-        nxt = unicycle_step(state, control, xp=jnp)
-        return nxt, nxt
+    The same exact zero-order-hold step as ``highway_uturn.kinematics.unicycle_step``
+    (clipped controls, speed bounds), computed in parallel over time: only the speed depends
+    on the past through a clip, so it alone is scanned; headings are a cumulative sum, the
+    per-step displacements one vectorised flow from each step's start, the positions their
+    cumulative sum. Equal to the step-by-step rollout up to float rounding, and several times
+    faster on a CPU than scanning the whole step (benchmarks/bench_planner.py).
+    """
+    controls = clip_control(controls, EV_CONTROL_BOX, jnp)
+    yaw_rate, accel = controls[..., 0], controls[..., 1]
 
-    _, states = jax.lax.scan(step, x0, controls)
+    def speed_step(v, a):
+        a_eff = effective_acceleration(v, a, DT, jnp)
+        return v + a_eff * DT, (v, a_eff)
+
+    _, (v_start, a_eff) = jax.lax.scan(speed_step, x0[3], accel)
+    theta_start = wrap_angle(x0[2] + DT * (jnp.cumsum(yaw_rate) - yaw_rate), jnp)
+    start = jnp.stack([jnp.zeros_like(v_start), jnp.zeros_like(v_start), theta_start, v_start], axis=-1)
+    flow = unicycle_flow(start, yaw_rate, a_eff, DT, jnp)  # (N, 4): displacement, θ_{k+1}, v_{k+1}
+    xy = x0[:2] + jnp.cumsum(flow[:, :2], axis=0)
+    states = jnp.concatenate([xy, flow[:, 2:]], axis=-1)
     return jnp.concatenate([x0[None], states], axis=0)
 
 

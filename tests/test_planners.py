@@ -34,12 +34,22 @@ def observation(ego=EV_INITIAL_STATE, hvs=HVS):
 
 def test_unicycle_rollout_is_the_simulator_step():
     rng = np.random.default_rng(0)
-    controls = rng.uniform(-1, 1, size=(12, 2))
-    states = np.asarray(unicycle_rollout(jnp.asarray(EV_INITIAL_STATE, jnp.float32), jnp.asarray(controls, jnp.float32)))
-    x = np.array(EV_INITIAL_STATE)
-    for k, u in enumerate(controls):
-        x = unicycle_step(x, u)
-        np.testing.assert_allclose(states[k + 1], x, atol=2e-5)
+    random = rng.uniform(-2, 2, size=(20, 2))  # beyond the box on both axes
+    # 50 steps each: one run brakes to a standstill, the other accelerates to v_max, and both
+    # hold the bound — the clip is what makes the speed sequential
+    cases = [
+        (np.array(EV_INITIAL_STATE), np.concatenate([random, np.tile([[0.3, -1.5]], (30, 1))]), 0.0),
+        (np.array([1.0, -0.5, 3.0, 3.8]), np.concatenate([np.tile([[-0.2, 3.0]], (30, 1)), random]), 4.0),
+    ]
+    for x0, controls, bound in cases:
+        states = np.asarray(unicycle_rollout(jnp.asarray(x0, jnp.float32), jnp.asarray(controls, jnp.float32)))
+        x = x0.copy()
+        np.testing.assert_allclose(states[0], x, atol=1e-6)
+        for k, u in enumerate(controls):
+            x = unicycle_step(x, u)
+            np.testing.assert_allclose(states[k + 1, [0, 1, 3]], x[[0, 1, 3]], atol=1e-4)
+            assert abs(np.angle(np.exp(1j * (states[k + 1, 2] - x[2])))) < 1e-4  # heading, wrapped
+        assert np.sum(np.isclose(states[:, 3], bound, atol=1e-5)) >= 5
 
 
 def test_nearest_posts():
