@@ -74,6 +74,14 @@ def closed_loop(planner: DiffusionPlanner, steps: int) -> dict[str, float]:
     }
 
 
+def _sequential_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
+    def step(state, control):
+        nxt = unicycle_step(state, control, xp=jnp)
+        return nxt, nxt
+
+    return jnp.concatenate([x0[None], jax.lax.scan(step, x0, controls)[1]], axis=0)
+
+
 def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     config, weights = planner.config, planner.weights
     ego = np.array(EV_INITIAL_STATE)
@@ -88,6 +96,9 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     rollout = jax.jit(jax.vmap(unicycle_rollout, in_axes=(None, 0)))
     states = rollout(x0, controls)
     parts = {"rollout": _time(rollout, x0, controls)}
+    # Baseline of the same run: the simulator's whole step under lax.scan.
+    sequential = jax.jit(jax.vmap(_sequential_rollout, in_axes=(None, 0)))
+    parts["  same, whole step scanned"] = _time(sequential, x0, controls)
     if planner.safety == "hj":
         from shield.value_function import world_values
 
