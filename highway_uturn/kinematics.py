@@ -51,7 +51,8 @@ def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -
     px, py, theta, v = (state[..., i] for i in range(4))
     w, a = yaw_rate, accel
     theta1 = theta + w * t
-    v1 = v + a * t
+    # a keeps the speed in bounds; the clip only removes rounding (v − v/dt·dt = −7e-18)
+    v1 = xp.clip(v + a * t, SPEED_MIN, SPEED_MAX)
 
     small = xp.abs(w) < _SMALL_YAW_RATE
     w_safe = xp.where(small, 1.0, w)  # keeps gradients of the unused branch finite
