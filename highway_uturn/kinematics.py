@@ -24,7 +24,7 @@ from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, Co
 # w²: in float32 (the planners' rollouts) its rounding error a·eps/w² is ~6e-4 m per step at
 # w = 0.01 rad/s and ~6e-6 m at 0.1; the expansion's truncation error O(|w|³ dt⁴ (v + a dt))
 # is < 1e-7 m up to 0.1 rad/s (v ≤ 4 m/s, dt = 0.1 s).
-_SMALL_YAW_RATE = 0.1
+SMALL_YAW_RATE = 0.1
 
 
 def wrap_angle(angle: Any, xp: Any = np) -> Any:
@@ -54,7 +54,7 @@ def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -
     # a keeps the speed in bounds; the clip only removes rounding (v − v/dt·dt = −7e-18)
     v1 = xp.clip(v + a * t, SPEED_MIN, SPEED_MAX)
 
-    small = xp.abs(w) < _SMALL_YAW_RATE
+    small = xp.abs(w) < SMALL_YAW_RATE
     w_safe = xp.where(small, 1.0, w)  # keeps gradients of the unused branch finite
     c0, s0, c1, s1 = xp.cos(theta), xp.sin(theta), xp.cos(theta1), xp.sin(theta1)
     dx_exact = (v1 * s1 - v * s0) / w_safe + a * (c1 - c0) / w_safe**2

@@ -82,14 +82,13 @@ from highway_uturn.constants import (
     VEHICLE_LENGTH,
     VEHICLE_WIDTH,
 )
+from highway_uturn.kinematics import SMALL_YAW_RATE
 from planners.costs import CostWeights
 
 STATE_DIM = 4
 CONTROL_DIM = 2
 COLLISION_MODELS = ("footprint", "point")
 
-# Same switch as highway_uturn.kinematics: below this |w| the closed form divides by ~0.
-_SMALL_YAW_RATE = 1e-2
 # The dual-circle model misses the rectangle's corners by this much (m, ≈ 0.020): the corner
 # (L/2, W/2) lies that far outside the circle centred CIRCLE_OFFSET ahead of the centre.
 CORNER_GAP = math.hypot(VEHICLE_LENGTH / 2 - CIRCLE_OFFSET, VEHICLE_WIDTH / 2) - CIRCLE_RADIUS
@@ -187,7 +186,7 @@ def zoh_unicycle_step(state: Any, control: Any, dt: float = DT) -> Any:
     t = dt
     theta1 = theta + w * t
     v1 = v + a * t
-    small = ca.fabs(w) < _SMALL_YAW_RATE
+    small = ca.fabs(w) < SMALL_YAW_RATE  # the simulator's switch to the Taylor expansion
     w_safe = ca.if_else(small, 1.0, w)  # keeps the unused branch (and its derivatives) finite
     c0, s0, c1, s1 = ca.cos(theta), ca.sin(theta), ca.cos(theta1), ca.sin(theta1)
     dx_exact = (v1 * s1 - v * s0) / w_safe + a * (c1 - c0) / w_safe**2
