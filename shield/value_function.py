@@ -313,16 +313,26 @@ def world_values(vfs: SafetyValueFunctions, ego: Array, hvs: Array, posts: Array
     Returns:
         :class:`WorldValues`; ``min`` is over the ``M + P`` values (needs ``M + P ≥ 1``).
     """
+    ego, hvs, posts = _world_arrays("world_values", ego, hvs, posts)
+    v_hv = vfs.hv.value(relative_state(ego[..., None, :], hvs))
+    return _with_minimum(v_hv, vfs.post.value(post_relative_state(ego[..., None, :], posts)))
+
+
+def _world_arrays(caller: str, ego: Array, hvs: Array, posts: Array) -> tuple[Array, Array, Array]:
+    """The arguments of the world-value queries as arrays, their shapes checked."""
     ego, hvs, posts = jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts)
     if ego.shape[-1:] != (4,) or hvs.shape[-1:] != (4,) or hvs.ndim < 2 or posts.ndim != 2 or posts.shape[-1] != 2:
         raise ValueError(
-            f"world_values wants ego (..., 4), hvs (M, 4) or (..., M, 4), posts (P, 2); "
+            f"{caller} wants ego (..., 4), hvs (M, 4) or (..., M, 4), posts (P, 2); "
             f"got {ego.shape}, {hvs.shape}, {posts.shape}"
         )
     if hvs.shape[-2] + posts.shape[0] == 0:
-        raise ValueError("world_values needs at least one HV or post")
-    v_hv = vfs.hv.value(relative_state(ego[..., None, :], hvs))
-    v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
+        raise ValueError(f"{caller} needs at least one HV or post")
+    return ego, hvs, posts
+
+
+def _with_minimum(v_hv: Array, v_post: Array) -> WorldValues:
+    """``v_hv (..., M)`` and ``v_post (..., P)`` broadcast to one batch, and their minimum."""
     batch = jnp.broadcast_shapes(v_hv.shape[:-1], v_post.shape[:-1])
     v_hv = jnp.broadcast_to(v_hv, batch + v_hv.shape[-1:])
     v_post = jnp.broadcast_to(v_post, batch + v_post.shape[-1:])
@@ -356,21 +366,13 @@ def fixed_speed_world_values(vfs: FixedSpeedValueFunctions, ego: Array, hvs: Arr
 
     Args as :func:`world_values`; ``hvs (..., M, 4)`` must have one row per section.
     """
-    ego, hvs, posts = jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts)
-    if hvs.ndim < 2 or hvs.shape[-2] != len(vfs.hv):
-        raise ValueError(f"hvs has {hvs.shape[-2] if hvs.ndim >= 2 else '?'} rows, the value functions "
-                         f"were fixed for {len(vfs.hv)} HVs")
-    if hvs.shape[-2] + posts.shape[0] == 0:
-        raise ValueError("fixed_speed_world_values needs at least one HV or post")
+    ego, hvs, posts = _world_arrays("fixed_speed_world_values", ego, hvs, posts)
+    if hvs.shape[-2] != len(vfs.hv):
+        raise ValueError(f"hvs has {hvs.shape[-2]} rows, the value functions were fixed for {len(vfs.hv)} HVs")
     x_h = relative_state(ego[..., None, :], hvs)  # (..., M, 5)
-    batch = jnp.broadcast_shapes(x_h.shape[:-2], ego.shape[:-1])
     v_hv = [section.value(x_h[..., m, :4]) for m, section in enumerate(vfs.hv)]
-    v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(batch + (0,), ego.dtype)
-    v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
-    batch = jnp.broadcast_shapes(v_hv.shape[:-1], v_post.shape[:-1])
-    v_hv = jnp.broadcast_to(v_hv, batch + v_hv.shape[-1:])
-    v_post = jnp.broadcast_to(v_post, batch + v_post.shape[-1:])
-    return WorldValues(v_hv, v_post, jnp.min(jnp.concatenate([v_hv, v_post], axis=-1), axis=-1))
+    v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(x_h.shape[:-1], x_h.dtype)
+    return _with_minimum(v_hv, vfs.post.value(post_relative_state(ego[..., None, :], posts)))
 
 
 def load_value_functions(
