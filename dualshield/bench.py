@@ -156,10 +156,10 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
         return None
     from shield.value_function import load_value_functions
 
-    grid = planner_options.get("grid", "default")
-    if suite == WORST_CASE:
+    grid, t_hj = planner_options.get("grid", "default"), planner_options.get("t_hj")
+    if suite == WORST_CASE and t_hj is not None:
         load_value_functions(preset=grid)  # the adversary's, at the paper's horizon
-    vfs = load_value_functions(preset=grid, t_hj=planner_options.get("t_hj"))
+    vfs = load_value_functions(preset=grid, t_hj=t_hj)
     return {"hv": vfs.hv.metadata, "post": vfs.post.metadata}
 
 

@@ -42,6 +42,12 @@ def effective_acceleration(speed: Any, accel: Any, dt: float = DT, xp: Any = np)
     return xp.clip(accel, (SPEED_MIN - speed) / dt, (SPEED_MAX - speed) / dt)
 
 
+def speed_after(speed: Any, accel: Any, t: Any, xp: Any = np) -> Any:
+    """Speed (m/s) after ``t`` at ``accel`` that already respects the bounds (see
+    :func:`effective_acceleration`); the clip only removes rounding (``v − v/dt·dt = −7e-18``)."""
+    return xp.clip(speed + accel * t, SPEED_MIN, SPEED_MAX)
+
+
 def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -> Any:
     """State ``(..., 4)`` after time ``t`` (s) at constant yaw rate and acceleration.
 
@@ -51,8 +57,7 @@ def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -
     px, py, theta, v = (state[..., i] for i in range(4))
     w, a = yaw_rate, accel
     theta1 = theta + w * t
-    # a keeps the speed in bounds; the clip only removes rounding (v − v/dt·dt = −7e-18)
-    v1 = xp.clip(v + a * t, SPEED_MIN, SPEED_MAX)
+    v1 = speed_after(v, a, t, xp)
 
     small = xp.abs(w) < SMALL_YAW_RATE
     w_safe = xp.where(small, 1.0, w)  # keeps gradients of the unused branch finite

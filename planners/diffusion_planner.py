@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN
-from highway_uturn.kinematics import clip_control, effective_acceleration, unicycle_flow, wrap_angle
+from highway_uturn.constants import DT, EV_CONTROL_BOX
+from highway_uturn.kinematics import clip_control, effective_acceleration, speed_after, unicycle_flow, wrap_angle
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start
@@ -41,7 +41,7 @@ def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
 
     def speed_step(v, a):
         a_eff = effective_acceleration(v, a, DT, jnp)
-        return jnp.clip(v + a_eff * DT, SPEED_MIN, SPEED_MAX), (v, a_eff)  # as unicycle_flow
+        return speed_after(v, a_eff, DT, jnp), (v, a_eff)
 
     _, (v_start, a_eff) = jax.lax.scan(speed_step, x0[3], accel)
     theta_start = wrap_angle(x0[2] + DT * (jnp.cumsum(yaw_rate) - yaw_rate), jnp)

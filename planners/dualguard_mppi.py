@@ -412,9 +412,7 @@ class DualGuardMPPIPlanner:
         if self._key is None:
             raise ValueError("call reset() before act()")
         t_start = time.perf_counter()
-        ego, hvs, posts = read_observation(observation)
-        if not (np.all(np.isfinite(ego)) and np.all(np.isfinite(hvs)) and np.all(np.isfinite(posts))):
-            raise ValueError("observation must be finite")
+        ego, hvs, posts = read_observation(observation)  # checked: shapes, finite values
         self._key, key = jax.random.split(self._key)
         if self._z_prev is None:
             z_mean, n_iter = jnp.zeros((self.config.horizon, 2)), self.config.n_iterations_cold

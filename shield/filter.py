@@ -173,7 +173,7 @@ def _constraint_terms(hv_vf: Any, post_vf: Any, vehicles: jax.Array, posts: jax.
     ego, hvs = vehicles[0], vehicles[1:]
     blocks = []
     if hvs.shape[0]:
-        x_h = relative_state(ego[None, :], hvs.astype(dtype))
+        x_h = relative_state(ego[None, :], hvs)
         v_h, dv_h = hv_vf.value_and_grad(x_h)
         # products and sums rather than einsum: XLA fuses them into one loop (dot_general
         # would not fuse, and each unfused op costs microseconds on a CPU)
