@@ -25,7 +25,7 @@ import numpy as np
 
 from highway_uturn.constants import EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
-from planners.costs import CostWeights, hj_margins, performance_cost, safety_penalty
+from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
 from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, unicycle_rollout
 
@@ -109,6 +109,9 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
         full_scene = scene._replace(value_functions=planner.value_functions)
         full = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, world_values), weights))
         parts["  same, 5D queries (no sections)"] = _time(full, states, full_scene)
+    if planner.safety == "distance":
+        clearance = jax.jit(lambda s, sc: safety_penalty(clearance_margins(s, sc), weights))
+        parts["clearance penalty (HVs + posts)"] = _time(clearance, states, scene)
     perf = jax.jit(lambda u, s: performance_cost(u, s, weights))
     parts["performance cost"] = _time(perf, controls, states)
     costs = perf(controls, states)

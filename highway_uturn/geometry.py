@@ -27,36 +27,48 @@ from highway_uturn.constants import (
 )
 
 
-def circle_centres(state: Any, xp: Any = np) -> Any:
-    """Centres ``(..., 2, 2)`` of the dual-circle model: ``[..., 0]`` front, ``[..., 1]`` rear."""
-    heading = xp.stack([xp.cos(state[..., 2]), xp.sin(state[..., 2])], axis=-1)
-    centre = state[..., :2]
-    return xp.stack([centre + CIRCLE_OFFSET * heading, centre - CIRCLE_OFFSET * heading], axis=-2)
+def _centre_components(state: Any, xp: Any) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
+    """``((front_x, front_y), (rear_x, rear_y))``, each ``(...)``.
+
+    The clearances below work on these components rather than on stacked ``(..., 2)``
+    points: under ``jit`` on a CPU, XLA vectorises contiguous per-component arrays far better
+    than strided slices (2.7x faster for the MBD planner's batch, benchmarks/bench_planner.py).
+    """
+    cos, sin = xp.cos(state[..., 2]), xp.sin(state[..., 2])
+    x, y = state[..., 0], state[..., 1]
+    return (x + CIRCLE_OFFSET * cos, y + CIRCLE_OFFSET * sin), (x - CIRCLE_OFFSET * cos, y - CIRCLE_OFFSET * sin)
 
 
-def _distance(a: Any, b: Any, xp: Any) -> Any:
-    return xp.sqrt(xp.sum((a - b) ** 2, axis=-1))
+def _squared_distance(a: tuple[Any, Any], b: tuple[Any, Any]) -> Any:
+    return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2
 
 
 def hv_clearance_point(ego: Any, other: Any, xp: Any = np) -> Any:
     """Paper's clearance to a vehicle: centre distance − 0.6 m."""
-    return _distance(ego[..., :2], other[..., :2], xp) - POINT_MODEL_HV_RADIUS
+    centre_distance = xp.sqrt(_squared_distance((ego[..., 0], ego[..., 1]), (other[..., 0], other[..., 1])))
+    return centre_distance - POINT_MODEL_HV_RADIUS
 
 
 def hv_clearance_footprint(ego: Any, other: Any, xp: Any = np) -> Any:
     """Dual-circle clearance to a vehicle: min over the 4 circle pairs of distance − 0.6 m."""
-    ego_c = circle_centres(ego, xp)[..., :, None, :]  # (..., 2, 1, 2)
-    other_c = circle_centres(other, xp)[..., None, :, :]  # (..., 1, 2, 2)
-    pair_distances = _distance(ego_c, other_c, xp)  # (..., 2, 2)
-    return xp.min(pair_distances.reshape(pair_distances.shape[:-2] + (4,)), axis=-1) - FOOTPRINT_HV_RADIUS
+    ego_front, ego_rear = _centre_components(ego, xp)
+    other_front, other_rear = _centre_components(other, xp)
+    # The square root is monotonic: one of it, after the minimum over the pairs.
+    nearest = xp.minimum(
+        xp.minimum(_squared_distance(ego_front, other_front), _squared_distance(ego_front, other_rear)),
+        xp.minimum(_squared_distance(ego_rear, other_front), _squared_distance(ego_rear, other_rear)),
+    )
+    return xp.sqrt(nearest) - FOOTPRINT_HV_RADIUS
 
 
 def post_clearance_point(ego: Any, post_xy: Any, xp: Any = np) -> Any:
     """Paper's clearance to a post: centre distance − 0.4 m."""
-    return _distance(ego[..., :2], post_xy, xp) - POINT_MODEL_POST_RADIUS
+    post = (post_xy[..., 0], post_xy[..., 1])
+    return xp.sqrt(_squared_distance((ego[..., 0], ego[..., 1]), post)) - POINT_MODEL_POST_RADIUS
 
 
 def post_clearance_footprint(ego: Any, post_xy: Any, xp: Any = np) -> Any:
     """Dual-circle clearance to a post: min over the EV's 2 circles of distance − 0.4 m."""
-    distances = _distance(circle_centres(ego, xp), post_xy[..., None, :], xp)  # (..., 2)
-    return xp.min(distances, axis=-1) - FOOTPRINT_POST_RADIUS
+    front, rear = _centre_components(ego, xp)
+    post = (post_xy[..., 0], post_xy[..., 1])
+    return xp.sqrt(xp.minimum(_squared_distance(front, post), _squared_distance(rear, post))) - FOOTPRINT_POST_RADIUS
