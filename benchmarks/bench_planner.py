@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +28,7 @@ from highway_uturn.constants import EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
 from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
-from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, unicycle_rollout
+from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, nearest_posts, unicycle_rollout
 
 HVS = np.array([[-4.0, -0.75, 0.0, 1.4], [-9.0, -0.75, 0.0, 0.9]])
 
@@ -103,12 +104,15 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
         from shield.value_function import world_values
 
         values = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, planner.values_fn), weights))
-        parts["value queries (HVs + posts)"] = _time(values, states, scene)
-        # The same values without fixing the HV speeds (5D queries): the baseline of the
-        # speed-fixed sections, measured in the same run.
-        full_scene = scene._replace(value_functions=planner.value_functions)
+        parts["value queries (HVs + post field)"] = _time(values, states, scene)
+        # Baselines of the same run: the posts one by one (the nearest ones, exact), and
+        # that without fixing the HV speeds (5D queries).
+        nearest = jnp.asarray(nearest_posts(POSTS_XY, ego, planner.options.guidance_posts), jnp.float32)
+        by_post = scene._replace(posts=nearest, value_functions=replace(scene.value_functions, post_field=None))
+        parts["  same, 4 nearest posts one by one"] = _time(values, states, by_post)
+        full_scene = scene._replace(posts=nearest, value_functions=planner.value_functions)
         full = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, world_values), weights))
-        parts["  same, 5D queries (no sections)"] = _time(full, states, full_scene)
+        parts["  same, and 5D HV queries"] = _time(full, states, full_scene)
     if planner.safety == "distance":
         clearance = jax.jit(lambda s, sc: safety_penalty(clearance_margins(s, sc), weights))
         parts["clearance penalty (HVs + posts)"] = _time(clearance, states, scene)
@@ -134,6 +138,34 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     return parts
 
 
+def post_field_report(planner: DiffusionPlanner) -> None:
+    """Build time of the post field, and its error against the exact minimum over all posts
+    on the paper's batch of rollouts (uniform random controls) from the start."""
+    from shield.relative import post_relative_state
+
+    start = time.perf_counter()
+    planner._post_field = None
+    field = planner._field_of(POSTS_XY)
+    build = time.perf_counter() - start
+    ego = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
+    z = jax.random.uniform(jax.random.PRNGKey(1), (planner.config.n_samples, planner.config.horizon, 2), minval=-1, maxval=1)
+    low, high = jnp.asarray(planner.config.control_box.low), jnp.asarray(planner.config.control_box.high)
+    states = jax.vmap(unicycle_rollout, in_axes=(None, 0))(ego, (high + low) / 2 + (high - low) / 2 * z)[:, 1:]
+    post_vf, posts = planner.value_functions.post, jnp.asarray(POSTS_XY, jnp.float32)
+    exact = jnp.min(post_vf.value(post_relative_state(states[..., None, :], posts)), axis=-1)
+    error = np.asarray(field.value(states) - exact)
+    x_lo, y_lo = field.lo[:2]
+    x_hi, y_hi = (l + s * (n - 1) for l, s, n in zip(field.lo[:2], field.spacing[:2], field.shape[:2]))
+    s = np.asarray(states)
+    inside = (s[..., 0] >= x_lo) & (s[..., 0] <= x_hi) & (s[..., 1] >= y_lo) & (s[..., 1] <= y_hi)
+    e = np.abs(error[inside])
+    print(f"  post field {field.shape}, table {field.table.size * 4 / 2**20:.0f} MiB, built in {build:.2f} s")
+    print(f"  post field error vs exact min over all {len(POSTS_XY)} posts, {inside.mean():.2%} of states inside:"
+          f" mean {e.mean():.4f}, p99 {np.quantile(e, 0.99):.3f}, max {e.max():.3f};"
+          f" sign differs at {np.mean(np.sign(error + exact) != np.sign(exact)):.3%};"
+          f" outside: max overestimate {max(0.0, float(error[~inside].max(initial=0.0))):.3f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=2000)
@@ -157,6 +189,8 @@ def main() -> None:
         print(f"  -- one denoising step, parts timed apart (x N_ws = {config.n_warm} per control step) --")
         for label, seconds in breakdown(planner).items():
             print(f"  {label:36s} {seconds * 1e3:9.1f} ms   x{config.n_warm}: {seconds * config.n_warm * 1e3:7.1f} ms")
+        if planner.safety == "hj":
+            post_field_report(planner)
 
 
 if __name__ == "__main__":

@@ -52,23 +52,37 @@ def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
     return jnp.concatenate([x0[None], states], axis=0)
 
 
+POST_FIELD_LATERAL_MARGIN = 1.0  # m beyond the road's lateral bounds the post field covers
+
+
 @dataclass(frozen=True)
 class PlannerOptions:
     """Planner settings beyond the diffusion core.
 
     Attributes:
-        guidance_posts: how many posts, nearest to the EV now, the cost considers (ours:
-            the horizon covers a few metres; farther posts cannot be reached).
+        guidance_posts: how many posts, nearest to the EV now, a cost that queries posts one
+            by one considers (MBD's clearance penalty; DualShield with a custom ``values_fn``).
+            Ours: the horizon covers a few metres; farther posts cannot be reached.
         shield_posts: how many nearest posts the shield constrains (paper: 3); passed to
             the default filter of :func:`make_dualshield`.
+        post_field_spacing, post_field_headings: lattice of the world-frame post field that
+            DualShield's HJ guidance queries for all posts at once (:mod:`shield.post_field`;
+            ours, docs/value_functions.md "Post field"): position spacing (m) and heading nodes.
     """
 
     guidance_posts: int = 4
     shield_posts: int = 3
+    post_field_spacing: float = 0.2
+    post_field_headings: int = 32
 
     def __post_init__(self) -> None:
         if self.guidance_posts < 0 or self.shield_posts < 0:
             raise ValueError("post counts must be >= 0")
+        if not self.post_field_spacing > 0 or self.post_field_headings < 4:
+            raise ValueError(
+                f"need post_field_spacing > 0 and post_field_headings >= 4, got "
+                f"{self.post_field_spacing}, {self.post_field_headings}"
+            )
 
 
 def nearest_posts(posts: np.ndarray, position: np.ndarray, count: int) -> np.ndarray:
@@ -89,11 +103,13 @@ class DiffusionPlanner:
         value_functions: the HJ value functions (required for ``safety="hj"``).
         shield: ``shield(ego, hvs, posts, u_nom) -> FilterResult`` with ``.control``, or ``None``.
         options: post counts.
-        values_fn: batched world-value query; by default the HJ term fixes each HV's speed
+        values_fn: batched world-value query. By default the HJ term fixes each HV's speed
             once per step (``shield.value_function.fix_hv_speeds``: the constant-velocity HVs
             keep it over the horizon) and queries the 4D sections
             (``fixed_speed_world_values``), the same values as ``world_values`` at half the
-            gathers. Tests pass stand-ins, which then see the full value functions.
+            gathers; and it reads all posts from one world-frame field
+            (``shield.post_field.build_post_field``, built on the first step for the observed
+            posts). Stand-ins (tests) see the full value functions and the nearest posts.
     """
 
     def __init__(
@@ -125,6 +141,7 @@ class DiffusionPlanner:
         self._denoise = make_denoiser(config, unicycle_rollout, make_cost(weights, safety, values_fn))
         self._key: jax.Array | None = None
         self._z_prev: jax.Array | None = None
+        self._post_field: tuple[bytes, Any] | None = None  # (posts it was built for, field)
 
     def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
         """Start an episode: forget the previous plan and seed the noise with ``seed``."""
@@ -133,20 +150,48 @@ class DiffusionPlanner:
         self._z_prev = None
 
     def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
-        """The cost's view of the world: constant-velocity HVs, the nearest posts and the value
-        functions in the form :attr:`values_fn` reads."""
+        """The cost's view of the world: constant-velocity HVs, the posts (nearest ones, or all
+        of them in the post field) and the value functions in the form :attr:`values_fn` reads."""
         value_functions = None
+        scene_posts = nearest_posts(posts, ego, self.options.guidance_posts)
         if self.safety == "hj":
             value_functions = self.value_functions
             if self._fix_speeds:
                 from shield.value_function import fix_hv_speeds
 
-                value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32))
+                field = self._field_of(posts)
+                if field is not None:
+                    scene_posts = np.zeros((0, 2))
+                value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32), field)
         return Scene(
             hv_predictions=predict_constant_velocity(jnp.asarray(hvs), self.config.horizon, self.config.dt),
-            posts=jnp.asarray(nearest_posts(posts, ego, self.options.guidance_posts)),
+            posts=jnp.asarray(scene_posts, jnp.float32),
             value_functions=value_functions,
         )
+
+    def _field_of(self, posts: np.ndarray) -> Any:
+        """The post field of ``posts`` (``None`` without posts), built once per set of posts."""
+        posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
+        if len(posts) == 0:
+            return None
+        if self._post_field is None or self._post_field[0] != posts.tobytes():
+            from shield.post_field import build_post_field
+
+            post_vf = self.value_functions.post
+            reach = max(abs(post_vf.lo[0]), abs(post_vf.lo[1]))  # beyond it every post is "far"
+            # Laterally the road and a margin: candidates farther out already pay the boundary
+            # cost, and a clamped query reads the field's edge, nearer the posts (lower).
+            y_lo, y_hi = self.weights.y_min - POST_FIELD_LATERAL_MARGIN, self.weights.y_max + POST_FIELD_LATERAL_MARGIN
+            field = build_post_field(
+                post_vf,
+                posts,
+                lo=(float(posts[:, 0].min()) - reach, min(y_lo, float(posts[:, 1].min()))),
+                hi=(float(posts[:, 0].max()) + reach, max(y_hi, float(posts[:, 1].max()))),
+                spacing=self.options.post_field_spacing,
+                n_headings=self.options.post_field_headings,
+            )
+            self._post_field = (posts.tobytes(), field)
+        return self._post_field[1]
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         """Plan from ``observation``; return the action ``(2,)`` and the step's record."""

@@ -2,8 +2,11 @@
 
 Pure math on states (no environment objects). The value functions are precomputed with
 hj-reachability (:mod:`shield.precompute`), cached on disk (:mod:`shield.cache`) and queried
-with batched, jittable interpolants (:mod:`shield.value_function`).
+with batched, jittable interpolants (:mod:`shield.value_function`); fixed posts also as one
+world-frame field (:mod:`shield.post_field`).
 """
+
+from shield.post_field import build_post_field
 
 from shield.value_function import (
     FixedSpeedValueFunctions,
@@ -21,6 +24,7 @@ __all__ = [
     "SafetyValueFunctions",
     "ValueFunction",
     "WorldValues",
+    "build_post_field",
     "fix_hv_speeds",
     "fixed_speed_world_values",
     "load_value_functions",

@@ -318,15 +318,16 @@ def world_values(vfs: SafetyValueFunctions, ego: Array, hvs: Array, posts: Array
     return _with_minimum(v_hv, vfs.post.value(post_relative_state(ego[..., None, :], posts)))
 
 
-def _world_arrays(caller: str, ego: Array, hvs: Array, posts: Array) -> tuple[Array, Array, Array]:
-    """The arguments of the world-value queries as arrays, their shapes checked."""
+def _world_arrays(caller: str, ego: Array, hvs: Array, posts: Array, extra: int = 0) -> tuple[Array, Array, Array]:
+    """The arguments of the world-value queries as arrays, their shapes checked (``extra``:
+    values the caller adds beyond the HVs and posts)."""
     ego, hvs, posts = jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts)
     if ego.shape[-1:] != (4,) or hvs.shape[-1:] != (4,) or hvs.ndim < 2 or posts.ndim != 2 or posts.shape[-1] != 2:
         raise ValueError(
             f"{caller} wants ego (..., 4), hvs (M, 4) or (..., M, 4), posts (P, 2); "
             f"got {ego.shape}, {hvs.shape}, {posts.shape}"
         )
-    if hvs.shape[-2] + posts.shape[0] == 0:
+    if hvs.shape[-2] + posts.shape[0] + extra == 0:
         raise ValueError(f"{caller} needs at least one HV or post")
     return ego, hvs, posts
 
@@ -339,24 +340,30 @@ def _with_minimum(v_hv: Array, v_post: Array) -> WorldValues:
     return WorldValues(v_hv, v_post, jnp.min(jnp.concatenate([v_hv, v_post], axis=-1), axis=-1))
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["hv", "post"], meta_fields=[])
+@partial(jax.tree_util.register_dataclass, data_fields=["hv", "post", "post_field"], meta_fields=[])
 @dataclass(frozen=True)
 class FixedSpeedValueFunctions:
-    """The value functions for HVs that keep their speeds: ``hv`` one 4D section of the EV–HV
-    game per HV, at that HV's speed (:meth:`ValueFunction.section`); ``post`` unchanged."""
+    """The value functions of one planning step, for HVs that keep their speeds: ``hv`` one 4D
+    section of the EV–HV game per HV, at that HV's speed (:meth:`ValueFunction.section`);
+    ``post`` the EV–post game, unchanged, for posts queried one by one; ``post_field``
+    optionally the world-frame minimum over a fixed set of posts (:func:`shield.post_field.build_post_field`)."""
 
     hv: tuple[ValueFunction, ...]
     post: ValueFunction
+    post_field: ValueFunction | None = None
 
 
 @jax.jit
-def fix_hv_speeds(vfs: SafetyValueFunctions, hv_speeds: Array) -> FixedSpeedValueFunctions:
+def fix_hv_speeds(
+    vfs: SafetyValueFunctions, hv_speeds: Array, post_field: ValueFunction | None = None
+) -> FixedSpeedValueFunctions:
     """Sections of ``vfs.hv`` at each of ``hv_speeds (M,)`` (m/s), for
-    :func:`fixed_speed_world_values`. Costs one pass over the lattice per HV."""
+    :func:`fixed_speed_world_values`, with ``post_field`` passed through. Costs one pass over
+    the lattice per HV."""
     hv_speeds = jnp.asarray(hv_speeds)
     if hv_speeds.ndim != 1:
         raise ValueError(f"hv_speeds must have shape (M,), got {hv_speeds.shape}")
-    return FixedSpeedValueFunctions(tuple(vfs.hv.section(v) for v in hv_speeds), vfs.post)
+    return FixedSpeedValueFunctions(tuple(vfs.hv.section(v) for v in hv_speeds), vfs.post, post_field)
 
 
 @jax.jit
@@ -364,15 +371,21 @@ def fixed_speed_world_values(vfs: FixedSpeedValueFunctions, ego: Array, hvs: Arr
     """:func:`world_values` for HVs at the speeds ``vfs`` was fixed at (``hvs[..., m, 3]`` is
     not read): the same values, with 16 corners per EV–HV query instead of 32.
 
-    Args as :func:`world_values`; ``hvs (..., M, 4)`` must have one row per section.
+    Args as :func:`world_values`; ``hvs (..., M, 4)`` must have one row per section, and
+    ``posts`` may be empty ``(0, 2)`` when ``vfs.post_field`` covers them. With a field,
+    ``WorldValues.post`` has ``P + 1`` columns: the ``P`` posts, then the field's minimum.
     """
-    ego, hvs, posts = _world_arrays("fixed_speed_world_values", ego, hvs, posts)
+    field = vfs.post_field
+    ego, hvs, posts = _world_arrays("fixed_speed_world_values", ego, hvs, posts, extra=int(field is not None))
     if hvs.shape[-2] != len(vfs.hv):
         raise ValueError(f"hvs has {hvs.shape[-2]} rows, the value functions were fixed for {len(vfs.hv)} HVs")
     x_h = relative_state(ego[..., None, :], hvs)  # (..., M, 5)
     v_hv = [section.value(x_h[..., m, :4]) for m, section in enumerate(vfs.hv)]
     v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(x_h.shape[:-1], x_h.dtype)
-    return _with_minimum(v_hv, vfs.post.value(post_relative_state(ego[..., None, :], posts)))
+    v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
+    if field is not None:
+        v_post = jnp.concatenate([v_post, field.value(ego)[..., None]], axis=-1)
+    return _with_minimum(v_hv, v_post)
 
 
 def load_value_functions(

@@ -153,6 +153,35 @@ def test_dualshield_with_the_real_filter(tiny_value_functions):
     assert np.all(np.isfinite(action))
 
 
+def test_dualshield_guidance_reads_all_posts_from_one_field(tiny_value_functions, monkeypatch):
+    import shield.post_field
+    from planners.costs import hj_margins
+    from shield.value_function import world_values
+
+    builds = []
+    build = shield.post_field.build_post_field
+    monkeypatch.setattr(shield.post_field, "build_post_field", lambda *a, **k: builds.append(a[1]) or build(*a, **k))
+    planner = make_dualshield(tiny_value_functions, _RecordingShield(), config=SMALL)
+    ego = np.array(EV_INITIAL_STATE)
+    scene = planner.scene(ego, HVS, POSTS_XY)
+    assert scene.posts.shape == (0, 2) and len(scene.value_functions.post_field.metadata["posts"]) == len(POSTS_XY)
+    planner.scene(ego, HVS, POSTS_XY)
+    assert len(builds) == 1  # once per set of posts
+    planner.scene(ego, HVS, POSTS_XY[:5])
+    assert len(builds) == 2 and len(builds[1]) == 5
+    scene = planner.scene(ego, HVS, POSTS_XY)
+    # The guidance margins against the exact minimum over every HV and every post.
+    key = jax.random.PRNGKey(0)
+    z = jax.random.uniform(key, (64, SMALL.horizon, 2), minval=-1, maxval=1)
+    box = SMALL.control_box
+    controls = (jnp.asarray(box.high) + jnp.asarray(box.low)) / 2 + (jnp.asarray(box.high) - jnp.asarray(box.low)) / 2 * z
+    states = jax.vmap(unicycle_rollout, in_axes=(None, 0))(jnp.asarray(ego, jnp.float32), controls)
+    got = hj_margins(states, scene, planner.values_fn)
+    exact = world_values(tiny_value_functions, states[:, 1:], scene.hv_predictions, jnp.asarray(POSTS_XY, jnp.float32)).min
+    error = np.abs(np.asarray(got - exact))
+    assert error.mean() < 0.02 and np.quantile(error, 0.99) < 0.2
+
+
 def test_hj_guidance_lowers_the_share_of_candidates_entering_unsafe_states(tiny_value_functions):
     """An HV comes up the target lane as the EV turns: without the HJ term (λ_s = 0) more of
     the denoising candidates enter V < 0, and the nominal plan enters it far deeper."""
