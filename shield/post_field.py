@@ -5,15 +5,15 @@ least HJ value against any post, for an EV in world state ``x = [px, py, θ, v]`
 function of ``x``. :func:`build_post_field` tabulates it once on a world-frame lattice and returns
 it as a 4D :class:`~shield.value_function.ValueFunction`, so a query is one 16-corner lookup
 of the state itself instead of a rotation and an 8-corner lookup per post. The DualShield
-planner's guidance queries it for every candidate state (benchmarks/bench_planner.py: 7x
-faster than four exact post queries at the paper's batch). The shield keeps the exact
-per-post values: the field is for the soft guidance cost only.
+planner's guidance queries it for every candidate state (benchmarks/bench_planner.py: its HJ
+queries per denoising step took 23 ms instead of 50 ms with four posts one by one). The
+shield keeps the exact per-post values: the field is for the soft guidance cost only.
 
 Accuracy (docs/value_functions.md, "Post field"): exact at the lattice nodes, the multilinear
 interpolant between them. At the planner's 0.2 m × 2π/32 lattice on the ``default`` preset
-the error against the exact minimum over all posts was 0.008 on average and 0.07 at the
-99th percentile, over the rollouts of the paper's batch inside the field. Outside the field's
-position bounds a query is clamped onto them, as every :class:`ValueFunction` does.
+the error against the exact minimum over all posts was 0.007 on average and 0.06 at the
+99th percentile, over the paper's batch of random rollouts inside the field. Outside the
+field's position bounds a query is clamped onto them, as every :class:`ValueFunction` does.
 """
 
 from __future__ import annotations
