@@ -222,6 +222,37 @@ class ValueFunction:
         grad = jnp.where(outside[..., None], 0.0, grad)
         return columns[0], grad
 
+    def _row_matrix(self, wrapping: list[int]) -> np.ndarray:
+        """``(d + 1 + len(wrapping), 2^lead)`` int32: the table rows of a cell's ``2^lead``
+        leading corners are ``[nodes, 1, wraps] @ matrix`` (first leading axis most significant).
+
+        ``nodes`` are the cell's lower node per axis, ``wraps`` whether a periodic leading
+        axis's upper node wraps to node 0. The rows come out of one integer ``dot``, which XLA
+        does not fuse into the gather: on a CPU, index arithmetic fused into a gather is
+        redone for every gathered scalar, and with several rows per query that made the
+        lattice layout 1.9x and the 4- and 8-corner layouts 4-5x slower
+        (docs/value_functions.md, "Query throughput").
+        """
+        d, lead = self.ndim, self.ndim - self.packed_axes
+        cells = [self.shape[i] if self.periodic[i] else self.shape[i] - 1 for i in range(lead, d)]
+        n_trailing_cells = int(np.prod(cells))
+        strides = np.ones(d, dtype=np.int64)
+        for i in range(d - 2, lead - 1, -1):  # trailing axes: mixed radix over their cells
+            strides[i] = strides[i + 1] * cells[i + 1 - lead]
+        for i in range(lead - 1, -1, -1):  # leading axes: over their nodes, times the cells
+            strides[i] = (strides[i + 1] * self.shape[i + 1]) if i + 1 < lead else n_trailing_cells
+        matrix = np.zeros((d + 1 + len(wrapping), 2**lead), dtype=np.int64)
+        matrix[:d] = strides[:, None]
+        for corner in range(2**lead):
+            for i in range(lead):
+                if (corner >> (lead - 1 - i)) & 1:  # upper node on leading axis i
+                    matrix[d, corner] += strides[i]
+                    if i in wrapping:
+                        matrix[d + 1 + wrapping.index(i), corner] -= self.shape[i] * strides[i]
+        if self.table.shape[0] >= 2**31:
+            raise ValueError(f"a table of {self.table.shape[0]} rows is beyond int32 row indices")
+        return matrix.astype(np.int32)
+
     def _corners(self, x: Array) -> tuple[Array, list[Array], Array, Array]:
         """Gather the ``2^d`` corners ``(..., 2^d)`` and the cell fractions of every axis.
 
@@ -234,6 +265,7 @@ class ValueFunction:
             raise ValueError(f"relative states must have shape (..., {d}), got {x.shape}")
         k = self.packed_axes
         lead = d - k
+        wrapping = [i for i in range(lead) if self.periodic[i]]  # leading axes whose upper node wraps
         outside = jnp.zeros(x.shape[:-1], dtype=bool)
         fractions, scales, nodes = [], [], []
         for i in range(d):
@@ -254,20 +286,19 @@ class ValueFunction:
             fractions.append(p - c)
             scales.append(scale)
             nodes.append(c.astype(jnp.int32))
-        # Row of the trailing cell (its corners are contiguous in the table).
-        trailing = jnp.zeros(x.shape[:-1], dtype=jnp.int32)
-        n_trailing_cells = 1
-        for i in range(lead, d):
-            cells = self.shape[i] if self.periodic[i] else self.shape[i] - 1
-            trailing = trailing * cells + nodes[i]
-            n_trailing_cells *= cells
-        # Rows of the 2^lead leading corners, first leading axis most significant.
-        rows = [jnp.zeros(x.shape[:-1], dtype=jnp.int32)]
-        for i in range(lead):
-            n = self.shape[i]
-            upper = jnp.mod(nodes[i] + 1, n) if self.periodic[i] else nodes[i] + 1
-            rows = [r * n + node for r in rows for node in (nodes[i], upper)]
-        rows = jnp.stack([r * n_trailing_cells + trailing for r in rows], axis=-1)
+        if lead == 0:
+            # One row per query: fused index arithmetic was measured as fast as the dot below.
+            rows = jnp.zeros(x.shape[:-1], dtype=jnp.int32)
+            for i in range(d):
+                rows = rows * (self.shape[i] if self.periodic[i] else self.shape[i] - 1) + nodes[i]
+            rows = rows[..., None]
+        else:
+            rows = jnp.dot(  # (..., 2^lead)
+                jnp.stack(nodes + [jnp.ones_like(nodes[0])] + [nodes[i] == self.shape[i] - 1 for i in wrapping],
+                          axis=-1).astype(jnp.int32),
+                jnp.asarray(self._row_matrix(wrapping)),
+                preferred_element_type=jnp.int32,
+            )
         corners = jnp.take(self.table, rows, axis=0, mode="clip")  # (..., 2^lead, 2^k)
         corners = corners.reshape(x.shape[:-1] + (2**d,))
         return corners, fractions, jnp.stack(scales, axis=-1), outside
