@@ -19,6 +19,11 @@ included, and the split: JAX (relative states, values, gradients, Lie derivative
 copy), QP build (numpy), PIQP (update + solve), polish. It also times PIQP alone on the same
 QPs and the jitted JAX function alone. Timings on a shared 2-core machine are noisy: the
 medians are what a loaded machine gives, the minima what it gives when it is momentarily free.
+
+Back-to-back calls are the optimistic case. A control loop calls the shield once per step,
+after idling or planning; the last lines time the nominal class after ``--idle-ms`` of sleep
+before each call (the shield's own cost plus whatever the machine loses waking up), and a
+pure-Python loop of similar length the same way, for the machine's share.
 """
 
 from __future__ import annotations
@@ -61,6 +66,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="timed calls per scene")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sync", action="store_true", help="JAX CPU dispatch on the calling thread")
+    parser.add_argument("--idle-ms", type=float, default=100.0, help="sleep before each call of the idle timing")
     args = parser.parse_args()
     if args.sync:
         import jax
@@ -126,6 +132,50 @@ def main() -> None:
         print(f"PIQP alone (update + solve, {len(group)} QPs): median {np.median(times) * 1e6:.1f} us, "
               f"min {np.min(times) * 1e6:.1f} us, "
               f"iterations median {np.median(iterations):.0f}, max {max(iterations)}")
+
+    idle_timing(shield, by_class.get("nominal", [])[:30], args.idle_ms / 1e3)
+
+
+def _python_work() -> None:
+    total = 0
+    for i in range(4000):
+        total += i * i % 7
+
+
+def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
+    """Median call time back to back and after ``idle_s`` of sleep, for the shield on
+    ``scenes`` and for a pure-Python loop."""
+    if not scenes:
+        return
+
+    jax_part: list[float] = []
+
+    def timed(call) -> float:
+        started = time.perf_counter()
+        result = call()
+        elapsed = time.perf_counter() - started
+        if result is not None:
+            jax_part.append(result.query_time_s)
+        return elapsed
+
+    calls = {
+        "shield, nominal class": [lambda scene=scene: shield(scene[0], scene[1], POSTS_XY, scene[2]) for scene in scenes],
+        "pure-Python loop (the machine's share)": [_python_work] * len(scenes),
+    }
+    for label, group in calls.items():
+        back_to_back = [timed(call) for call in group for _ in range(3)]
+        jax_back_to_back, jax_part[:] = list(jax_part), []
+        after_idle = []
+        for call in group:
+            time.sleep(idle_s)
+            after_idle.append(timed(call))
+        split = ""
+        if jax_part:
+            split = (f" (JAX part {np.median(jax_back_to_back) * 1e6:.0f} us and "
+                     f"{np.median(jax_part) * 1e6:.0f} us)")
+            jax_part.clear()
+        print(f"{label}: back to back median {np.median(back_to_back) * 1e6:.0f} us, after {idle_s * 1e3:.0f} ms "
+              f"of sleep {np.median(after_idle) * 1e6:.0f} us{split}")
 
 
 if __name__ == "__main__":
