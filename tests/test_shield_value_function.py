@@ -170,3 +170,14 @@ def test_fixed_speed_world_values_equal_world_values(tiny_value_functions):
         np.testing.assert_allclose(a, b, atol=1e-5)
     with pytest.raises(ValueError, match="fixed for 2 HVs"):
         fixed_speed_world_values(fixed, ego, hvs[:, :1], posts)
+
+
+@pytest.mark.parametrize("shape, periodic", [((4, 5, 6), (False, True, False)), ((3, 4, 5, 3), (False, False, True, False))])
+def test_build_table_under_jit_equals_the_numpy_build(shape, periodic):
+    from shield.value_function import build_table
+
+    values = np.random.default_rng(3).normal(size=shape).astype(np.float32)
+    for k in range(len(shape) + 1):
+        expected = build_table(values, periodic, k)
+        got = jax.jit(lambda v, k=k: build_table(v, periodic, k, xp=jnp))(values)
+        np.testing.assert_array_equal(np.asarray(got), expected, err_msg=f"packed_axes={k}")
