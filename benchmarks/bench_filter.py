@@ -148,15 +148,11 @@ def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
     if not scenes:
         return
 
-    jax_part: list[float] = []
-
-    def timed(call) -> float:
+    def timed(call) -> tuple[float, float | None]:
+        """Wall time of ``call()`` and, for a shield call, its JAX part."""
         started = time.perf_counter()
         result = call()
-        elapsed = time.perf_counter() - started
-        if result is not None:
-            jax_part.append(result.query_time_s)
-        return elapsed
+        return time.perf_counter() - started, (None if result is None else result.query_time_s)
 
     calls = {
         "shield, nominal class": [lambda scene=scene: shield(scene[0], scene[1], POSTS_XY, scene[2]) for scene in scenes],
@@ -164,18 +160,17 @@ def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
     }
     for label, group in calls.items():
         back_to_back = [timed(call) for call in group for _ in range(3)]
-        jax_back_to_back, jax_part[:] = list(jax_part), []
         after_idle = []
         for call in group:
             time.sleep(idle_s)
             after_idle.append(timed(call))
+        wall = [np.median([t for t, _ in runs]) * 1e6 for runs in (back_to_back, after_idle)]
+        jax_part = [[j for _, j in runs if j is not None] for runs in (back_to_back, after_idle)]
         split = ""
-        if jax_part:
-            split = (f" (JAX part {np.median(jax_back_to_back) * 1e6:.0f} us and "
-                     f"{np.median(jax_part) * 1e6:.0f} us)")
-            jax_part.clear()
-        print(f"{label}: back to back median {np.median(back_to_back) * 1e6:.0f} us, after {idle_s * 1e3:.0f} ms "
-              f"of sleep {np.median(after_idle) * 1e6:.0f} us{split}")
+        if jax_part[0]:
+            split = f" (JAX part {np.median(jax_part[0]) * 1e6:.0f} us and {np.median(jax_part[1]) * 1e6:.0f} us)"
+        print(f"{label}: back to back median {wall[0]:.0f} us, after {idle_s * 1e3:.0f} ms "
+              f"of sleep {wall[1]:.0f} us{split}")
 
 
 if __name__ == "__main__":

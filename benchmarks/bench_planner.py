@@ -154,8 +154,7 @@ def post_field_report(planner: DiffusionPlanner) -> None:
     post_vf, posts = planner.value_functions.post, jnp.asarray(POSTS_XY, jnp.float32)
     exact = jnp.min(post_vf.value(post_relative_state(states[..., None, :], posts)), axis=-1)
     error = np.asarray(field.value(states) - exact)
-    x_lo, y_lo = field.lo[:2]
-    x_hi, y_hi = (l + s * (n - 1) for l, s, n in zip(field.lo[:2], field.spacing[:2], field.shape[:2]))
+    (x_lo, y_lo), (x_hi, y_hi) = field.grid.lo[:2], field.grid.hi[:2]
     s = np.asarray(states)
     inside = (s[..., 0] >= x_lo) & (s[..., 0] <= x_hi) & (s[..., 1] >= y_lo) & (s[..., 1] <= y_hi)
     e = np.abs(error[inside])

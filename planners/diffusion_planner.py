@@ -152,17 +152,16 @@ class DiffusionPlanner:
     def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
         """The cost's view of the world: constant-velocity HVs, the posts (nearest ones, or all
         of them in the post field) and the value functions in the form :attr:`values_fn` reads."""
-        value_functions = None
-        scene_posts = nearest_posts(posts, ego, self.options.guidance_posts)
+        value_functions, field = None, None
         if self.safety == "hj":
             value_functions = self.value_functions
             if self._fix_speeds:
                 from shield.value_function import fix_hv_speeds
 
                 field = self._field_of(posts)
-                if field is not None:
-                    scene_posts = np.zeros((0, 2))
                 value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32), field)
+        # The field holds every post; without it the cost queries the nearest ones.
+        scene_posts = np.zeros((0, 2)) if field is not None else nearest_posts(posts, ego, self.options.guidance_posts)
         return Scene(
             hv_predictions=predict_constant_velocity(jnp.asarray(hvs), self.config.horizon, self.config.dt),
             posts=jnp.asarray(scene_posts, jnp.float32),

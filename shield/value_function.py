@@ -46,32 +46,38 @@ from shield.relative import post_relative_state, relative_state
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
 
 
+def _cell_count(n_nodes: int, periodic: bool) -> int:
+    """Cells of an axis of ``n_nodes``: a periodic axis has one more, spanning the seam."""
+    return n_nodes if periodic else n_nodes - 1
+
+
 def build_table(values: Any, periodic: tuple[bool, ...], packed_axes: int, xp: Any = np) -> Any:
     """Repack lattice ``values`` into rows of the ``2^k`` corners of the trailing ``k`` axes.
 
     Returns ``(n_lead_nodes · n_trailing_cells, 2^k)``: row ``lead_flat · n_tc + cell_flat``
     holds the corners (first trailing axis most significant) of trailing cell ``cell_flat`` at
     leading node ``lead_flat``. Periodic trailing axes wrap (their last cell spans the seam).
-    ``xp``: ``numpy`` (at load time) or ``jax.numpy`` (inside ``jit``, for sections).
+    ``xp``: ``numpy`` (at load time: slices, light on memory) or ``jax.numpy`` (inside
+    ``jit``, for sections: one gather, see :func:`_build_table_by_gather`).
     """
     values = xp.asarray(values)
     d = values.ndim
     if not 0 <= packed_axes <= d:
         raise ValueError(f"packed_axes must be in [0, {d}], got {packed_axes}")
-    lead = d - packed_axes
     if xp is jnp:
         return _build_table_by_gather(values, periodic, packed_axes)
+    lead = d - packed_axes
     padded = values
     for axis in range(lead, d):
         if periodic[axis]:
-            padded = xp.concatenate([padded, xp.take(padded, xp.asarray([0]), axis=axis)], axis=axis)
+            padded = np.concatenate([padded, np.take(padded, [0], axis=axis)], axis=axis)
     cells = [padded.shape[a] - 1 for a in range(lead, d)]
     columns = []
     for corner in range(2**packed_axes):
         bits = [(corner >> (packed_axes - 1 - j)) & 1 for j in range(packed_axes)]
         index = (slice(None),) * lead + tuple(slice(b, b + m) for b, m in zip(bits, cells))
         columns.append(padded[index].reshape(-1))
-    return xp.stack(columns, axis=-1)
+    return np.stack(columns, axis=-1)
 
 
 def _build_table_by_gather(values: Array, periodic: tuple[bool, ...], packed_axes: int) -> Array:
@@ -79,7 +85,7 @@ def _build_table_by_gather(values: Array, periodic: tuple[bool, ...], packed_axe
     (3.5 ms for a 4D section of the default grid, against 11 ms for the slices and stack)."""
     d, lead = values.ndim, values.ndim - packed_axes
     shape = values.shape
-    extent = tuple(shape[:lead]) + tuple(shape[i] if periodic[i] else shape[i] - 1 for i in range(lead, d))
+    extent = tuple(shape[:lead]) + tuple(_cell_count(shape[i], periodic[i]) for i in range(lead, d))
     out_shape = extent + (2**packed_axes,)
     corner = jax.lax.broadcasted_iota(jnp.int32, out_shape, d)
     index = jnp.zeros(out_shape, jnp.int32)
@@ -133,7 +139,7 @@ class ValueFunction:
         k = grid.ndim if packed_axes is None else int(packed_axes)
         table = build_table(values, grid.periodic, k)
         return cls(
-            table=jnp.asarray(np.ascontiguousarray(table)),
+            table=jnp.asarray(table),
             values=jnp.asarray(values),
             shape=tuple(grid.shape),
             lo=tuple(float(x) for x in grid.lo),
@@ -155,7 +161,7 @@ class ValueFunction:
     def grid(self) -> GameGrid:
         """The lattice this interpolant lives on."""
         hi = tuple(
-            l + s * (n if p else n - 1) for l, s, n, p in zip(self.lo, self.spacing, self.shape, self.periodic)
+            l + s * _cell_count(n, p) for l, s, n, p in zip(self.lo, self.spacing, self.shape, self.periodic)
         )
         return GameGrid(self.shape, self.lo, hi, self.periodic, self.metadata.get("accuracy", "low"))
 
@@ -189,10 +195,11 @@ class ValueFunction:
         lower = jax.lax.dynamic_index_in_dim(self.values, c, axis, keepdims=False)
         upper = jax.lax.dynamic_index_in_dim(self.values, c + 1, axis, keepdims=False)
         lattice = lower + f * (upper - lower)
-        table = build_table(lattice, self.periodic[:axis], min(self.packed_axes, axis), xp=jnp)
+        k = min(self.packed_axes, axis)
+        table = build_table(lattice, self.periodic[:axis], k, xp=jnp)
         return ValueFunction(
             table, lattice, self.shape[:axis], self.lo[:axis], self.spacing[:axis],
-            self.periodic[:axis], min(self.packed_axes, axis), self.metadata_json,
+            self.periodic[:axis], k, self.metadata_json,
         )
 
     # -- queries -----------------------------------------------------------------------
@@ -241,7 +248,7 @@ class ValueFunction:
         (docs/value_functions.md, "Query throughput").
         """
         d, lead = self.ndim, self.ndim - self.packed_axes
-        cells = [self.shape[i] if self.periodic[i] else self.shape[i] - 1 for i in range(lead, d)]
+        cells = [_cell_count(self.shape[i], self.periodic[i]) for i in range(lead, d)]
         n_trailing_cells = int(np.prod(cells))
         strides = np.ones(d, dtype=np.int64)
         for i in range(d - 2, lead - 1, -1):  # trailing axes: mixed radix over their cells
@@ -297,7 +304,7 @@ class ValueFunction:
             # One row per query: fused index arithmetic was measured as fast as the dot below.
             rows = jnp.zeros(x.shape[:-1], dtype=jnp.int32)
             for i in range(d):
-                rows = rows * (self.shape[i] if self.periodic[i] else self.shape[i] - 1) + nodes[i]
+                rows = rows * _cell_count(self.shape[i], self.periodic[i]) + nodes[i]
             rows = rows[..., None]
         else:
             rows = jnp.dot(  # (..., 2^lead)
