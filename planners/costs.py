@@ -22,6 +22,7 @@ import functools
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -111,9 +112,15 @@ def performance_cost(controls: Array, states: Array, weights: CostWeights) -> Ar
 
 def safety_penalty(margins: Array, weights: CostWeights) -> Array:
     """``λ_s Σ_k γ max(−s_k, 0)`` over the last axis of ``margins`` ``(..., N)``."""
-    return weights.lambda_s * jnp.sum(weights.gamma * jnp.maximum(-margins, 0.0), axis=-1)
+    # ``where`` rather than ``maximum``: XLA's CPU reduction fusion (YNNPACK) takes a
+    # ``maximum`` into the sum and with it the tail of every interpolation feeding the
+    # margins, which splits the value queries into ~40 small fusions; a ``select`` stops it
+    # there (DualShield's queries 17 -> 10 ms per denoising step, benchmarks/bench_planner.py).
+    hinge = jnp.where(margins < 0.0, -margins, 0.0)
+    return weights.lambda_s * jnp.sum(weights.gamma * hinge, axis=-1)
 
 
+@functools.partial(jax.jit, static_argnames=("n_steps", "dt"))
 def predict_constant_velocity(hvs: Array, n_steps: int, dt: float = DT) -> Array:
     """HV states ``(n_steps, M, 4)`` at ``t = dt, 2 dt, …``: straight lines at constant speed."""
     hvs = jnp.asarray(hvs)

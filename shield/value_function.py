@@ -398,17 +398,23 @@ class FixedSpeedValueFunctions:
     post_field: ValueFunction | None = None
 
 
-@jax.jit
 def fix_hv_speeds(
     vfs: SafetyValueFunctions, hv_speeds: Array, post_field: ValueFunction | None = None
 ) -> FixedSpeedValueFunctions:
     """Sections of ``vfs.hv`` at each of ``hv_speeds (M,)`` (m/s), for
-    :func:`fixed_speed_world_values`, with ``post_field`` passed through. Costs one pass over
-    the lattice per HV."""
+    :func:`fixed_speed_world_values`, with ``vfs.post`` and ``post_field`` passed through.
+    Costs one pass over the lattice per HV."""
     hv_speeds = jnp.asarray(hv_speeds)
     if hv_speeds.ndim != 1:
         raise ValueError(f"hv_speeds must have shape (M,), got {hv_speeds.shape}")
-    return FixedSpeedValueFunctions(tuple(vfs.hv.section(v) for v in hv_speeds), vfs.post, post_field)
+    # Only the sections are jitted: a jitted function that returned the inputs it passes
+    # through would copy them (the 72 MiB post field: 11 ms per planning step).
+    return FixedSpeedValueFunctions(_hv_sections(vfs.hv, hv_speeds), vfs.post, post_field)
+
+
+@jax.jit
+def _hv_sections(hv: ValueFunction, hv_speeds: Array) -> tuple[ValueFunction, ...]:
+    return tuple(hv.section(v) for v in hv_speeds)
 
 
 @jax.jit
