@@ -6,7 +6,8 @@
 
 Query throughput: value and gradient together for a batch of 200 000 random 5D relative
 states, jitted, median of repeats, against a naive interpolant (one gather per corner from the
-lattice, gradient by autodiff) in the same run. Precompute: run each preset in a fresh process
+lattice, gradient by autodiff) in the same run: the pure-JAX interpolant on each table layout,
+and the native kernel (``shield/multilinear.cc``) on the fully packed one. Precompute: run each preset in a fresh process
 under ``/usr/bin/time -v`` for its peak RSS. Timings on a shared CPU are noisy.
 """
 
@@ -25,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from shield import native
 from shield.value_function import ValueFunction, load_value_functions
 
 
@@ -86,20 +88,31 @@ def bench_queries(preset: str, batch: int, cache_dir: str | None) -> None:
     t_naive = time_call(naive, vf, x, repeats=5)
     print(f"  naive (one gather per corner, autodiff)  {t_naive * 1e3:8.2f} ms  {batch / t_naive:10.3g} /s")
     fused = jax.jit(lambda v, s: v.value_and_grad(s))
+    values_only = jax.jit(lambda v, s: v.value(s))
     results = {}
     for k in (0, 2, 3, vf.ndim):
-        layout = vf.with_packed_axes(k)
+        layout = vf.with_packed_axes(k).with_kernel("jax")
         t = time_call(fused, layout, x)
-        results[k] = t
+        results[f"jax, packed_axes={k}"] = t
         mib = layout.table.size * 4 / 2**20
-        print(f"  packed_axes={k} ({2 ** (vf.ndim - k):2d} rows of {2 ** k:2d}, table {mib:7.1f} MiB)"
+        print(f"  jax, packed_axes={k} ({2 ** (vf.ndim - k):2d} rows of {2 ** k:2d}, table {mib:7.1f} MiB)"
               f"  {t * 1e3:8.2f} ms  {batch / t:10.3g} /s  ratio to naive {t_naive / t:5.1f}x")
-    t_value = time_call(jax.jit(lambda v, s: v.value(s)), vf, x)
-    print(f"  value only, packed_axes={vf.packed_axes}           {t_value * 1e3:8.2f} ms  {batch / t_value:10.3g} /s")
+    t_value = time_call(values_only, vf.with_kernel("jax"), x)
+    print(f"  jax, value only, packed_axes={vf.packed_axes}              {t_value * 1e3:8.2f} ms  {batch / t_value:10.3g} /s")
+    if native.available():
+        t = time_call(fused, vf.with_kernel("native"), x)
+        results["native kernel"] = t
+        print(f"  native kernel (shield/multilinear.cc), packed_axes={vf.ndim}  {t * 1e3:8.2f} ms  {batch / t:10.3g} /s"
+              f"  ratio to naive {t_naive / t:5.1f}x")
+        t_value = time_call(values_only, vf.with_kernel("native"), x)
+        print(f"  native kernel, value only                 {t_value * 1e3:8.2f} ms  {batch / t_value:10.3g} /s")
+    else:
+        print("  native kernel: off (no C++ compiler, or $DUALSHIELD_NATIVE=0)")
     closed = jax.jit(lambda s: vf.value_and_grad(s))
     t_closed = time_call(closed, x)
-    print(f"  closed over (constant), packed_axes={vf.packed_axes}  {t_closed * 1e3:8.2f} ms  {batch / t_closed:10.3g} /s")
-    print(f"  best: {batch / min(results.values()):.3g} /s (target 2e7), ratio to naive {t_naive / min(results.values()):.1f}x")
+    print(f"  closed over (constant), kernel {vf.kernel!r}      {t_closed * 1e3:8.2f} ms  {batch / t_closed:10.3g} /s")
+    best = min(results, key=results.get)
+    print(f"  best: {best}, {batch / results[best]:.3g} /s (target 2e7), ratio to naive {t_naive / results[best]:.1f}x")
 
 
 def bench_precompute(preset: str, cache_dir: str) -> None:

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -44,6 +44,7 @@ from shield.grids import GameGrid, GridPreset
 from shield.relative import post_relative_state, relative_state
 
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
+KERNELS = ("auto", "native", "jax")  # which code answers a ValueFunction's queries
 
 
 def _cell_count(n_nodes: int, periodic: bool) -> int:
@@ -102,7 +103,7 @@ def _build_table_by_gather(values: Array, periodic: tuple[bool, ...], packed_axe
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["table", "values"],
-    meta_fields=["shape", "lo", "spacing", "periodic", "packed_axes", "metadata_json"],
+    meta_fields=["shape", "lo", "spacing", "periodic", "packed_axes", "metadata_json", "kernel"],
 )
 @dataclass(frozen=True)
 class ValueFunction:
@@ -110,7 +111,10 @@ class ValueFunction:
 
     Fields: ``table (rows, 2^k)`` the repacked corners, ``values (shape)`` the lattice itself
     (float32; for inspection and plots); static: ``shape``, ``lo``, ``spacing`` (per axis),
-    ``periodic`` flags, ``packed_axes = k`` and the cache ``metadata_json``.
+    ``periodic`` flags, ``packed_axes = k``, the cache ``metadata_json`` and ``kernel``, which
+    code answers queries: ``"auto"`` (the native CPU kernel of :mod:`shield.native` where it is
+    built and the layout fully packed, else pure JAX), ``"native"`` (that kernel or an error) or
+    ``"jax"`` (the pure-JAX interpolant). They agree to float32 rounding.
     """
 
     table: Array
@@ -121,6 +125,11 @@ class ValueFunction:
     periodic: tuple[bool, ...]
     packed_axes: int
     metadata_json: str = field(default="{}")
+    kernel: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
 
     @classmethod
     def from_lattice(
@@ -129,6 +138,7 @@ class ValueFunction:
         grid: GameGrid,
         metadata: dict[str, Any] | None = None,
         packed_axes: int | None = None,
+        kernel: str = "auto",
     ) -> "ValueFunction":
         """Build from lattice ``values (grid.shape)``; ``packed_axes`` defaults to all axes."""
         values = np.asarray(values, dtype=np.float32)
@@ -147,6 +157,7 @@ class ValueFunction:
             periodic=tuple(grid.periodic),
             packed_axes=k,
             metadata_json=json.dumps(metadata or {}, sort_keys=True),
+            kernel=kernel,
         )
 
     @property
@@ -168,10 +179,15 @@ class ValueFunction:
     def with_packed_axes(self, packed_axes: int) -> "ValueFunction":
         """The same function with another memory layout (see the module docstring)."""
         table = build_table(np.asarray(self.values), self.periodic, packed_axes)
-        return ValueFunction(
-            jnp.asarray(table), self.values, self.shape, self.lo, self.spacing, self.periodic,
-            int(packed_axes), self.metadata_json,
-        )
+        return replace(self, table=jnp.asarray(table), packed_axes=int(packed_axes))
+
+    def with_kernel(self, kernel: str) -> "ValueFunction":
+        """The same function answered by another ``kernel`` (see the class docstring)."""
+        return replace(self, kernel=kernel)
+
+    def replace_table(self, table: Array) -> "ValueFunction":
+        """The same lattice parameters over another ``table`` of the same layout."""
+        return replace(self, table=table)
 
     def section(self, last: Array) -> "ValueFunction":
         """The interpolant with its last coordinate fixed to ``last`` (a scalar, clamped to the
@@ -199,7 +215,7 @@ class ValueFunction:
         table = build_table(lattice, self.periodic[:axis], k, xp=jnp)
         return ValueFunction(
             table, lattice, self.shape[:axis], self.lo[:axis], self.spacing[:axis],
-            self.periodic[:axis], k, self.metadata_json,
+            self.periodic[:axis], k, self.metadata_json, self.kernel,
         )
 
     # -- queries -----------------------------------------------------------------------
@@ -212,7 +228,37 @@ class ValueFunction:
         """``(V (...), ∂V/∂x (..., d))`` at relative states ``x (..., d)``, one gather each."""
         return _value_and_grad(self, x)
 
+    def _native(self, x: Array) -> bool:
+        """Whether this query goes to the native kernel (checks ``x``'s last axis first)."""
+        if jnp.shape(x)[-1:] != (self.ndim,):
+            raise ValueError(f"relative states must have shape (..., {self.ndim}), got {jnp.shape(x)}")
+        if self.kernel == "jax":
+            return False
+        from shield import native
+
+        if self.kernel == "native":
+            if not native.supports(self):
+                raise ValueError(f"the native kernel needs the fully packed float32 layout, got packed_axes={self.packed_axes}")
+            if not native.available():
+                raise native.NativeKernelUnavailable(f"the native kernel is off: {native._load()}")
+            return True
+        return native.supports(self) and native.available()
+
     def _value(self, x: Array) -> Array:
+        if self._native(x):
+            from shield import native
+
+            return native.value(self, x)
+        return self._value_by_jax(x)
+
+    def _value_and_grad(self, x: Array) -> tuple[Array, Array]:
+        if self._native(x):
+            from shield import native
+
+            return native.value_and_grad(self, x)
+        return self._value_and_grad_by_jax(x)
+
+    def _value_by_jax(self, x: Array) -> Array:
         corners, fractions, _, _ = self._corners(x)
         # Fold one axis at a time over a list of (...)-arrays: XLA fuses this into one loop
         # with unit-stride operands, ~3x faster than slicing the (..., 2^d) block.
@@ -222,7 +268,7 @@ class ValueFunction:
             columns = [a + f * (b - a) for a, b in zip(columns[:half], columns[half:])]
         return columns[0]
 
-    def _value_and_grad(self, x: Array) -> tuple[Array, Array]:
+    def _value_and_grad_by_jax(self, x: Array) -> tuple[Array, Array]:
         corners, fractions, scales, outside = self._corners(x)
         columns = [corners[..., j] for j in range(corners.shape[-1])]
         partials: list[list[Array]] = []  # ∂/∂fraction_i, folded over the axes seen so far

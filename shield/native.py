@@ -1,0 +1,234 @@
+"""The native CPU kernel of the value-function queries: build, cache, load and call.
+
+``shield/multilinear.cc`` is the interpolant of :class:`~shield.value_function.ValueFunction`
+for its fully packed layout, written as an XLA FFI custom call: one pass per query over a
+contiguous row of ``2^d`` corners, value and gradient folded together. It is several times
+faster on a CPU than what XLA makes of the same interpolant in ``jax.numpy``
+(docs/value_functions.md, "Native kernel").
+
+It is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``/``g++``)
+against the FFI headers that ship with jaxlib, into the value-function cache directory
+(:func:`shield.cache.cache_directory`), keyed by the source, the jaxlib version and the
+compiler flags; the write is atomic. If there is no compiler, the build fails, or
+``$DUALSHIELD_NATIVE=0``, :func:`available` is ``False`` with a warning (once) that says why,
+and every query uses the pure-JAX interpolant: the results agree to float32 rounding.
+
+Queries (:func:`value`, :func:`value_and_grad`) take relative states of any batch shape, work
+under ``jit`` and ``vmap`` (a vmapped table falls back to the pure-JAX path for that call), and
+:func:`value` is differentiable in ``x`` (its derivative is the kernel's exact gradient).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+if TYPE_CHECKING:  # the value-function module imports this one
+    from shield.value_function import ValueFunction
+
+SOURCE = Path(__file__).with_name("multilinear.cc")
+# -march=native: the kernel's block loops are vectorised for this CPU; the library's cache
+# key carries the CPU's feature flags, so a cache shared between machines keeps one per CPU.
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-pthread")
+_TARGETS = {"value": "dualshield_multilinear_value", "value_and_grad": "dualshield_multilinear_value_and_grad"}
+_SYMBOLS = {"value": "MultilinearValue", "value_and_grad": "MultilinearValueAndGrad"}
+ENV_SWITCH = "DUALSHIELD_NATIVE"  # "0" turns the kernel off
+
+
+class NativeKernelUnavailable(RuntimeError):
+    """The native kernel could not be built or loaded (the message says why)."""
+
+
+def _compiler() -> str | None:
+    for candidate in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if candidate and shutil.which(candidate):
+            return candidate
+    return None
+
+
+def _cpu_signature() -> str:
+    """The machine and its CPU feature flags (what ``-march=native`` compiles for)."""
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            flags = next((line for line in cpuinfo if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    return f"{platform.machine()} {platform.processor()} {flags}"
+
+
+def library_path(cache_dir: str | os.PathLike | None = None) -> Path:
+    """Where the compiled kernel for this source, jaxlib and flag set lives."""
+    from shield.cache import cache_directory  # lazy: the cache module pulls in the games' constants
+    import jaxlib
+
+    digest = hashlib.sha256(
+        SOURCE.read_bytes() + jaxlib.__version__.encode() + " ".join(FLAGS).encode() + _cpu_signature().encode()
+    ).hexdigest()[:16]
+    return cache_directory(cache_dir) / "native" / f"multilinear-{digest}.so"
+
+
+def build(cache_dir: str | os.PathLike | None = None) -> Path:
+    """Compile the kernel into the cache (if not there yet) and return the library's path.
+
+    Raises:
+        NativeKernelUnavailable: no C++ compiler, or the compilation failed.
+    """
+    path = library_path(cache_dir)
+    if path.exists():
+        return path
+    compiler = _compiler()
+    if compiler is None:
+        raise NativeKernelUnavailable("no C++ compiler found (set $CXX, or install g++)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    command = [compiler, *FLAGS, "-isystem", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
+    try:
+        result = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        if result.returncode != 0:
+            raise NativeKernelUnavailable(f"{' '.join(command)} failed:\n{result.stderr[-2000:]}")
+        os.chmod(tmp, 0o755)
+        os.replace(tmp, path)  # atomic: a concurrent or interrupted build leaves no half library
+    except (OSError, subprocess.TimeoutExpired) as error:
+        raise NativeKernelUnavailable(f"{' '.join(command)} failed: {error}") from error
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+@functools.lru_cache(maxsize=1)
+def _load() -> str | None:
+    """Build, load and register the kernel once per process; ``None`` if it works, else why not."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return f"${ENV_SWITCH}=0"
+    try:
+        import ctypes
+
+        library = ctypes.CDLL(str(build()))
+        for kind, target in _TARGETS.items():
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, _SYMBOLS[kind])), platform="cpu")
+    except (NativeKernelUnavailable, OSError, AttributeError) as error:
+        return str(error)
+    return None
+
+
+def available() -> bool:
+    """Whether the native kernel is built and registered (builds it on the first call)."""
+    reason = _load()
+    if reason is not None:
+        _warn_once(reason)
+    return reason is None
+
+
+@functools.lru_cache(maxsize=1)
+def _warn_once(reason: str) -> None:
+    warnings.warn(
+        f"the native value-function kernel is off ({reason}); queries use the pure-JAX interpolant",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
+def supports(vf: "ValueFunction") -> bool:
+    """Whether the kernel handles ``vf``'s layout (fully packed, float32, at most 6 axes)."""
+    return vf.packed_axes == vf.ndim and 1 <= vf.ndim <= 6 and vf.table.dtype == jnp.float32
+
+
+def _attributes(vf: "ValueFunction") -> dict[str, np.ndarray]:
+    from shield.value_function import POSITION_AXES
+
+    return {
+        "shape": np.asarray(vf.shape, np.int64),
+        "lo": np.asarray(vf.lo, np.float32),
+        # 1/spacing rounded to float32 once, as the pure-JAX path's constant
+        "inv_spacing": np.asarray([1.0 / s for s in vf.spacing], np.float32),
+        "periodic": np.asarray(vf.periodic, np.int64),
+        "position": np.asarray([i in POSITION_AXES for i in range(vf.ndim)], np.int64),
+    }
+
+
+def _call(kind: str, vf: "ValueFunction", table: Array, x: Array) -> Any:
+    """The custom call on a flat batch: ``x (n, d)`` -> ``value (n,)`` [and ``grad (n, d)``]."""
+    n, d = x.shape
+    out = [jax.ShapeDtypeStruct((n,), jnp.float32)]
+    if kind == "value_and_grad":
+        out.append(jax.ShapeDtypeStruct((n, d), jnp.float32))
+    call = jax.ffi.ffi_call(_TARGETS[kind], tuple(out))
+    return call(table, x, **_attributes(vf))
+
+
+def _batched(kind: str, vf: "ValueFunction", fallback: Callable[[Array], Any]) -> Callable[[Array, Array], Any]:
+    """``f(table, x (..., d))`` on the kernel, with a vmap rule: batched states are one bigger
+    batch; a batched table (one per vmapped element) goes to ``fallback``'s pure-JAX path."""
+
+    @jax.custom_batching.custom_vmap
+    def f(table: Array, x: Array) -> Any:
+        batch = x.shape[:-1]
+        out = _call(kind, vf, table, x.reshape(-1, vf.ndim))
+        if kind == "value":
+            return out[0].reshape(batch)
+        return out[0].reshape(batch), out[1].reshape(batch + (vf.ndim,))
+
+    @f.def_vmap
+    def rule(axis_size: int, in_batched: list[bool], table: Array, x: Array) -> tuple[Any, Any]:
+        table_batched, x_batched = in_batched
+        if table_batched:
+            out = jax.vmap(lambda t, s: fallback(t, s), in_axes=(0, 0 if x_batched else None))(table, x)
+        else:
+            out = f(table, x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape))
+        batched = True if kind == "value" else (True, True)
+        return out, batched
+
+    return f
+
+
+def value(vf: "ValueFunction", x: Array) -> Array:
+    """``V (...)`` at ``x (..., d)`` by the kernel (differentiable in ``x``)."""
+    x = jnp.asarray(x, jnp.float32)
+
+    def by_jax(table: Array, s: Array) -> Array:
+        return vf.replace_table(table)._value_by_jax(s)
+
+    def by_jax_grad(table: Array, s: Array) -> Any:
+        return vf.replace_table(table)._value_and_grad_by_jax(s)
+
+    kernel_value = _batched("value", vf, by_jax)
+    kernel_value_and_grad = _batched("value_and_grad", vf, by_jax_grad)
+
+    @jax.custom_jvp
+    def v(table: Array, s: Array) -> Array:
+        return kernel_value(table, s)
+
+    @v.defjvp
+    def v_jvp(primals: tuple[Array, Array], tangents: tuple[Array, Array]) -> tuple[Array, Array]:
+        table, s = primals
+        _, s_dot = tangents
+        val, grad = kernel_value_and_grad(table, s)
+        # the table is data, not a parameter: its tangent is not propagated
+        return val, jnp.sum(grad * s_dot, axis=-1)
+
+    return v(vf.table, x)
+
+
+def value_and_grad(vf: "ValueFunction", x: Array) -> tuple[Array, Array]:
+    """``(V (...), ∂V/∂x (..., d))`` at ``x (..., d)`` by the kernel."""
+
+    def by_jax(table: Array, s: Array) -> Any:
+        return vf.replace_table(table)._value_and_grad_by_jax(s)
+
+    return _batched("value_and_grad", vf, by_jax)(vf.table, jnp.asarray(x, jnp.float32))

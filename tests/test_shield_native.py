@@ -1,0 +1,117 @@
+"""The native CPU kernel of the value-function queries (shield.native) against the pure-JAX
+interpolant, its transformations (jit, vmap, grad) and its fallbacks."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from shield import native
+from shield.value_function import ValueFunction
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="no C++ compiler: the native kernel is off")
+
+
+def _states(vf: ValueFunction, n: int, seed: int, beyond: float = 1.3) -> jax.Array:
+    """Random relative states over the grid and ``beyond`` times past it (out-of-grid positions,
+    clamped speeds, headings of several turns), plus the grid's nodes and bounds exactly."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(vf.grid.lo), np.array(vf.grid.hi)
+    centre, half = (lo + hi) / 2, (hi - lo) / 2
+    x = rng.uniform(centre - beyond * half, centre + beyond * half, size=(n, vf.ndim))
+    corners = np.stack(np.meshgrid(*[[l, h] for l, h in zip(lo, hi)], indexing="ij"), -1).reshape(-1, vf.ndim)
+    return jnp.asarray(np.concatenate([x, corners]), jnp.float32)
+
+
+@pytest.fixture(scope="module", params=["hv", "post"])
+def vf(request, tiny_value_functions) -> ValueFunction:
+    return getattr(tiny_value_functions, request.param)
+
+
+def test_native_equals_the_jax_interpolant(vf):
+    x = _states(vf, 4000, 0)
+    value_n, grad_n = jax.jit(lambda s: vf.with_kernel("native").value_and_grad(s))(x)
+    value_j, grad_j = jax.jit(lambda s: vf.with_kernel("jax").value_and_grad(s))(x)
+    np.testing.assert_allclose(value_n, value_j, rtol=0, atol=2e-6)
+    np.testing.assert_allclose(grad_n, grad_j, rtol=1e-5, atol=2e-5)
+    np.testing.assert_allclose(vf.with_kernel("native").value(x), value_j, rtol=0, atol=2e-6)
+    assert np.isfinite(np.asarray(value_n)).all() and np.isfinite(np.asarray(grad_n)).all()
+
+
+def test_native_keeps_the_batch_shape_and_the_auto_choice(vf):
+    x = _states(vf, 60, 1)[:60].reshape(3, 4, 5, vf.ndim)
+    value, grad = vf.value_and_grad(x)  # "auto": native for the fully packed layout
+    assert value.shape == (3, 4, 5) and grad.shape == (3, 4, 5, vf.ndim)
+    np.testing.assert_allclose(value, vf.with_kernel("jax").value(x), atol=2e-6)
+    lattice = vf.with_packed_axes(0)  # not packed: "auto" takes the JAX path, same values
+    np.testing.assert_allclose(lattice.value(x), value, atol=2e-6)
+
+
+def test_native_under_vmap_with_batched_states_and_batched_tables(vf):
+    x = _states(vf, 300, 2)[:300].reshape(6, 50, vf.ndim)
+    native_vf = vf.with_kernel("native")
+    by_vmap = jax.vmap(native_vf.value)(x)
+    np.testing.assert_allclose(by_vmap, native_vf.value(x), atol=2e-6)
+    _, g = jax.vmap(native_vf.value_and_grad)(x)
+    np.testing.assert_allclose(g, vf.with_kernel("jax").value_and_grad(x)[1], rtol=1e-5, atol=2e-5)
+    # One table per vmapped element (here the same one twice, scaled): the pure-JAX fallback.
+    tables = jnp.stack([native_vf.table, 2.0 * native_vf.table])
+    scaled = jax.vmap(lambda t, s: native_vf.replace_table(t).value(s))(tables, x[:2])
+    np.testing.assert_allclose(scaled[1], 2.0 * native_vf.value(x[1]), rtol=1e-5, atol=4e-6)
+
+
+def test_native_value_is_differentiable_with_the_kernels_gradient(vf):
+    x = _states(vf, 500, 3, beyond=1.0)[:500]
+    native_vf = vf.with_kernel("native")
+    by_autodiff = jax.grad(lambda s: jnp.sum(native_vf.value(s)))(x)
+    np.testing.assert_allclose(by_autodiff, native_vf.value_and_grad(x)[1], rtol=1e-6, atol=1e-6)
+
+
+def test_bad_kernel_requests_are_refused(vf):
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        vf.with_kernel("fortran")
+    with pytest.raises(ValueError, match="fully packed"):
+        vf.with_packed_axes(1).with_kernel("native").value(jnp.zeros((2, vf.ndim)))
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., %d\)" % vf.ndim):
+        vf.with_kernel("native").value(jnp.zeros((2, vf.ndim + 1)))
+
+
+def test_build_without_a_compiler_says_so(tmp_path, monkeypatch):
+    monkeypatch.setattr(native, "_compiler", lambda: None)
+    with pytest.raises(native.NativeKernelUnavailable, match="no C\\+\\+ compiler"):
+        native.build(cache_dir=tmp_path)
+    assert not any(tmp_path.rglob("*.so"))
+
+
+def test_build_is_cached_and_leaves_no_temporary_files(tmp_path):
+    path = native.build(cache_dir=tmp_path)
+    assert path.exists() and path.parent == tmp_path / "native"
+    mtime = path.stat().st_mtime_ns
+    assert native.build(cache_dir=tmp_path) == path and path.stat().st_mtime_ns == mtime
+    assert [p.name for p in path.parent.iterdir()] == [path.name]
+
+
+def test_switched_off_the_queries_fall_back_to_jax_with_a_warning(tmp_path):
+    code = (
+        "import warnings, jax.numpy as jnp, numpy as np\n"
+        "from shield import native\n"
+        "from shield.grids import GameGrid\n"
+        "from shield.value_function import ValueFunction\n"
+        "grid = GameGrid((3, 4), (0.0, 0.0), (2.0, 3.0), (False, False), 'low')\n"
+        "vf = ValueFunction.from_lattice(np.arange(12.0).reshape(3, 4), grid)\n"
+        "with warnings.catch_warnings(record=True) as caught:\n"
+        "    warnings.simplefilter('always')\n"
+        "    print(float(vf.value(jnp.array([1.5, 1.0]))), native.available())\n"
+        "print([str(w.message) for w in caught])\n"
+    )
+    env = dict(os.environ, DUALSHIELD_NATIVE="0", DUALSHIELD_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
+    first, second = out.splitlines()
+    assert first == "7.0 False"  # (1.5, 1.0) on 4 columns: 1.5 * 4 + 1
+    assert "native value-function kernel is off ($DUALSHIELD_NATIVE=0)" in second
