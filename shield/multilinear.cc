@@ -40,6 +40,45 @@ struct Lattice {
 // while one block is folded, the rows of the next are already located and being prefetched.
 constexpr int kBlock = 64;
 
+// Where the queries' coordinates come from: ``x`` (n, D), the relative states themselves, or
+// EV-HV pairs, transformed here as shield/relative.py's relative_state: EV states ``ego``
+// (n, 4) [px, py, θ, v] with ``trig`` (n, 2) = cos θ, sin θ, and HV states ``other``
+// (period, 4), query q pairing ego q with other q % period.
+struct Queries {
+  const float* x = nullptr;
+  const float* ego = nullptr;
+  const float* trig = nullptr;
+  const float* other = nullptr;
+  int64_t period = 1;
+};
+
+constexpr float kTwoPi = 6.28318530717958647692f;
+
+template <int D>
+void Load(const Queries& qs, int64_t first, int64_t end, float (*xs)[kBlock]) {
+  if (qs.x != nullptr) {
+    for (int b = 0; b < kBlock; ++b) {
+      const float* xq = qs.x + std::min(first + b, end - 1) * D;
+      for (int i = 0; i < D; ++i) xs[i][b] = xq[i];
+    }
+    return;
+  }
+  for (int b = 0; b < kBlock; ++b) {
+    const int64_t q = std::min(first + b, end - 1);
+    const float* e = qs.ego + q * 4;
+    const float* o = qs.other + (q % qs.period) * 4;
+    const float c = qs.trig[2 * q], s = qs.trig[2 * q + 1];
+    const float dx = o[0] - e[0], dy = o[1] - e[1];
+    xs[0][b] = c * dx + s * dy;
+    xs[1][b] = -s * dx + c * dy;
+    float phi = std::fmod(o[2] - e[2], kTwoPi);  // as jnp.mod(θ_h − θ, 2π)
+    if (phi != 0.0f && phi < 0.0f) phi += kTwoPi;
+    xs[2][b] = phi;
+    xs[3][b] = e[3];
+    if (D == 5) xs[D - 1][b] = o[3];
+  }
+}
+
 template <int D>
 struct Block {
   int64_t first = 0;
@@ -54,13 +93,10 @@ struct Block {
 // of their rows. Every loop runs over the whole block, branch-free, so that it vectorises; a
 // short last block repeats its last query.
 template <int D>
-void Locate(const float* __restrict table, const Lattice& g, const float* __restrict x, int64_t end, Block<D>* blk) {
+void Locate(const float* __restrict table, const Lattice& g, const Queries& qs, int64_t end, Block<D>* blk) {
   constexpr int kLines = ((1 << D) * 4 + 63) / 64;  // cache lines per row
   alignas(64) float xs[D][kBlock];
-  for (int b = 0; b < kBlock; ++b) {
-    const float* xq = x + std::min(blk->first + b, end - 1) * D;
-    for (int i = 0; i < D; ++i) xs[i][b] = xq[i];
-  }
+  Load<D>(qs, blk->first, end, xs);
   for (int b = 0; b < kBlock; ++b) blk->row[b] = blk->outside[b] = 0;
   for (int i = 0; i < D; ++i) {
     const float n = g.nodes[i], lo = g.lo[i], inv = g.inv_spacing[i];
@@ -139,14 +175,14 @@ void Fold(const float* __restrict table, const Block<D>& blk, float* __restrict 
 }
 
 template <int D, bool kGrad>
-void Interpolate(const float* table, const Lattice& g, const float* x, float* value, float* grad,
+void Interpolate(const float* table, const Lattice& g, const Queries& qs, float* value, float* grad,
                  int64_t begin, int64_t end) {
   Block<D> blocks[2];
   int current = 0;
   auto locate = [&](Block<D>* blk, int64_t first) {
     blk->first = first;
     blk->count = static_cast<int>(std::min<int64_t>(kBlock, end - first));
-    if (blk->count > 0) Locate<D>(table, g, x, end, blk);
+    if (blk->count > 0) Locate<D>(table, g, qs, end, blk);
   };
   locate(&blocks[0], begin);
   for (int64_t first = begin; first < end; first += kBlock) {
@@ -157,7 +193,7 @@ void Interpolate(const float* table, const Lattice& g, const float* x, float* va
 }
 
 template <bool kGrad>
-void Dispatch(const float* table, const Lattice& g, const float* x, float* value, float* grad,
+void Dispatch(const float* table, const Lattice& g, const Queries& x, float* value, float* grad,
               int64_t begin, int64_t end) {
   switch (g.dims) {
     case 1: return Interpolate<1, kGrad>(table, g, x, value, grad, begin, end);
@@ -170,7 +206,7 @@ void Dispatch(const float* table, const Lattice& g, const float* x, float* value
 }
 
 template <bool kGrad>
-void Run(const float* table, const Lattice& g, const float* x, float* value, float* grad, int64_t n) {
+void Run(const float* table, const Lattice& g, const Queries& x, float* value, float* grad, int64_t n) {
   const int64_t hardware = std::max(1u, std::thread::hardware_concurrency());
   const int64_t threads = std::min<int64_t>(hardware, std::max<int64_t>(1, n / kQueriesPerThread));
   if (threads <= 1) return Dispatch<kGrad>(table, g, x, value, grad, 0, n);
@@ -178,7 +214,7 @@ void Run(const float* table, const Lattice& g, const float* x, float* value, flo
   const int64_t chunk = (n + threads - 1) / threads;
   for (int64_t t = 1; t < threads; ++t) {
     const int64_t begin = t * chunk, end = std::min(n, begin + chunk);
-    workers.emplace_back([=, &g] { Dispatch<kGrad>(table, g, x, value, grad, begin, end); });
+    workers.emplace_back([=, &g, &x] { Dispatch<kGrad>(table, g, x, value, grad, begin, end); });
   }
   Dispatch<kGrad>(table, g, x, value, grad, 0, std::min(n, chunk));
   for (auto& worker : workers) worker.join();
@@ -227,7 +263,9 @@ ffi::Error ValueImpl(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> x, ffi::
   if (static_cast<int64_t>(x.element_count()) != n * g.dims) {
     return ffi::Error::InvalidArgument("multilinear: x must be (n, d) for n values");
   }
-  Run<false>(table.typed_data(), g, x.typed_data(), value->typed_data(), nullptr, n);
+  Queries qs;
+  qs.x = x.typed_data();
+  Run<false>(table.typed_data(), g, qs, value->typed_data(), nullptr, n);
   return ffi::Error::Success();
 }
 
@@ -244,7 +282,35 @@ ffi::Error ValueAndGradImpl(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> x
       static_cast<int64_t>(grad->element_count()) != n * g.dims) {
     return ffi::Error::InvalidArgument("multilinear: x and grad must be (n, d) for n values");
   }
-  Run<true>(table.typed_data(), g, x.typed_data(), value->typed_data(), grad->typed_data(), n);
+  Queries qs;
+  qs.x = x.typed_data();
+  Run<true>(table.typed_data(), g, qs, value->typed_data(), grad->typed_data(), n);
+  return ffi::Error::Success();
+}
+
+ffi::Error RelativeValueImpl(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> ego, ffi::Buffer<ffi::F32> trig,
+                             ffi::Buffer<ffi::F32> other, ffi::Span<const int64_t> shape, ffi::Span<const float> lo,
+                             ffi::Span<const float> inv_spacing, ffi::Span<const int64_t> periodic,
+                             ffi::Span<const int64_t> position, ffi::ResultBuffer<ffi::F32> value) {
+  Lattice g;
+  if (ffi::Error error = MakeLattice(table, shape, lo, inv_spacing, periodic, position, &g); error.failure()) {
+    return error;
+  }
+  if (g.dims != 4 && g.dims != 5) {
+    return ffi::Error::InvalidArgument("multilinear: EV-HV pairs need the 4D or 5D EV-HV game");
+  }
+  const int64_t n = static_cast<int64_t>(value->element_count());
+  const int64_t period = static_cast<int64_t>(other.element_count()) / 4;
+  if (static_cast<int64_t>(ego.element_count()) != n * 4 || static_cast<int64_t>(trig.element_count()) != n * 2 ||
+      period < 1 || period * 4 != static_cast<int64_t>(other.element_count()) || n % period != 0) {
+    return ffi::Error::InvalidArgument("multilinear: need ego (n, 4), trig (n, 2), other (p, 4) with p | n");
+  }
+  Queries qs;
+  qs.ego = ego.typed_data();
+  qs.trig = trig.typed_data();
+  qs.other = other.typed_data();
+  qs.period = period;
+  Run<false>(table.typed_data(), g, qs, value->typed_data(), nullptr, n);
   return ffi::Error::Success();
 }
 
@@ -268,4 +334,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MultilinearValueAndGrad, ValueAndGradImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>() LATTICE_ATTRS
                                   .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(MultilinearRelativeValue, RelativeValueImpl,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>() LATTICE_ATTRS
                                   .Ret<ffi::Buffer<ffi::F32>>());

@@ -43,8 +43,16 @@ SOURCE = Path(__file__).with_name("multilinear.cc")
 # -march=native: the kernel's block loops are vectorised for this CPU; the library's cache
 # key carries the CPU's feature flags, so a cache shared between machines keeps one per CPU.
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-pthread")
-_TARGETS = {"value": "dualshield_multilinear_value", "value_and_grad": "dualshield_multilinear_value_and_grad"}
-_SYMBOLS = {"value": "MultilinearValue", "value_and_grad": "MultilinearValueAndGrad"}
+_TARGETS = {
+    "value": "dualshield_multilinear_value",
+    "value_and_grad": "dualshield_multilinear_value_and_grad",
+    "relative_value": "dualshield_multilinear_relative_value",
+}
+_SYMBOLS = {
+    "value": "MultilinearValue",
+    "value_and_grad": "MultilinearValueAndGrad",
+    "relative_value": "MultilinearRelativeValue",
+}
 ENV_SWITCH = "DUALSHIELD_NATIVE"  # "0" turns the kernel off
 
 
@@ -232,3 +240,52 @@ def value_and_grad(vf: "ValueFunction", x: Array) -> tuple[Array, Array]:
         return vf.replace_table(table)._value_and_grad_by_jax(s)
 
     return _batched("value_and_grad", vf, by_jax)(vf.table, jnp.asarray(x, jnp.float32))
+
+
+def relative_value(vf: "ValueFunction", ego: Array, other: Array) -> Array:
+    """``V (B)`` of the EV–HV relative state of ``other`` seen from ``ego``, by the kernel: the
+    same as ``vf.value(relative_state(ego, other)[..., :d])`` for the 4D (fixed HV speed) or 5D
+    EV–HV game, with the transform done in the kernel instead of an XLA array of relative states.
+
+    ``ego (B, 4)``; ``other`` broadcasts against it, and is passed as it is when its batch shape
+    is a suffix of ``B`` (the planner's HVs, one state per time step, against every sample's
+    states at those steps), else broadcast to ``B`` first. Differentiable (by the pure-JAX path).
+    """
+    from shield.relative import relative_state
+
+    ego, other = jnp.asarray(ego, jnp.float32), jnp.asarray(other, jnp.float32)
+    batch = jnp.broadcast_shapes(ego.shape[:-1], other.shape[:-1])
+    ego = jnp.broadcast_to(ego, batch + (4,))
+    suffix = other.shape[:-1]
+    if other.ndim - 1 > len(batch) or batch[len(batch) - len(suffix):] != suffix:
+        other = jnp.broadcast_to(other, batch + (4,))
+
+    def by_jax(table: Array, e: Array, o: Array) -> Array:
+        return vf.replace_table(table)._value_by_jax(relative_state(e, o)[..., : vf.ndim])
+
+    @jax.custom_batching.custom_vmap
+    def kernel(table: Array, e: Array, o: Array) -> Array:
+        heading = e[..., 2].reshape(-1)
+        trig = jnp.stack([jnp.cos(heading), jnp.sin(heading)], axis=-1)
+        call = jax.ffi.ffi_call(_TARGETS["relative_value"], jax.ShapeDtypeStruct((heading.shape[0],), jnp.float32))
+        return call(table, e.reshape(-1, 4), trig, o.reshape(-1, 4), **_attributes(vf)).reshape(e.shape[:-1])
+
+    @kernel.def_vmap
+    def rule(axis_size: int, in_batched: list[bool], table: Array, e: Array, o: Array) -> tuple[Array, bool]:
+        table_batched, e_batched, o_batched = in_batched
+        if table_batched or o_batched:
+            axes = (0 if table_batched else None, 0 if e_batched else None, 0 if o_batched else None)
+            return jax.vmap(by_jax, in_axes=axes)(table, e, o), True
+        return kernel(table, e, o), True  # a vmapped ego is a bigger batch; o stays its suffix
+
+    @jax.custom_jvp
+    def v(table: Array, e: Array, o: Array) -> Array:
+        return kernel(table, e, o)
+
+    @v.defjvp
+    def v_jvp(primals: tuple[Array, Array, Array], tangents: tuple[Array, Array, Array]) -> tuple[Array, Array]:
+        table, e, o = primals
+        _, e_dot, o_dot = tangents
+        return v(table, e, o), jax.jvp(lambda e_, o_: by_jax(table, e_, o_), (e, o), (e_dot, o_dot))[1]
+
+    return v(vf.table, ego, other)

@@ -228,9 +228,9 @@ class ValueFunction:
         """``(V (...), ∂V/∂x (..., d))`` at relative states ``x (..., d)``, one gather each."""
         return _value_and_grad(self, x)
 
-    def _native(self, x: Array) -> bool:
-        """Whether this query goes to the native kernel (checks ``x``'s last axis first)."""
-        if jnp.shape(x)[-1:] != (self.ndim,):
+    def _native(self, x: Array | None = None) -> bool:
+        """Whether a query goes to the native kernel (checks the last axis of ``x`` first)."""
+        if x is not None and jnp.shape(x)[-1:] != (self.ndim,):
             raise ValueError(f"relative states must have shape (..., {self.ndim}), got {jnp.shape(x)}")
         if self.kernel == "jax":
             return False
@@ -257,6 +257,22 @@ class ValueFunction:
 
             return native.value_and_grad(self, x)
         return self._value_and_grad_by_jax(x)
+
+    def value_between(self, ego: Array, other: Array) -> Array:
+        """``V (...)`` of the EV–HV relative state of ``other (..., 4)`` seen from ``ego (..., 4)``
+        (world states ``[px, py, θ, v]``, broadcast against each other), for the 5D EV–HV game or
+        a 4D section of it at a fixed HV speed: ``value(relative_state(ego, other)[..., :d])``.
+        The native kernel transforms in place, without an array of relative states."""
+        ego, other = jnp.asarray(ego), jnp.asarray(other)
+        if ego.shape[-1:] != (4,) or other.shape[-1:] != (4,):
+            raise ValueError(f"ego and other must be (..., 4) world states, got {ego.shape}, {other.shape}")
+        if self.ndim not in (4, 5) or self.periodic[:3] != (False, False, True):
+            raise ValueError(f"value_between needs the EV–HV game or a 4D section of it, got shape {self.shape}")
+        if self._native():
+            from shield import native
+
+            return native.relative_value(self, ego, other)
+        return self.value(relative_state(ego, other)[..., : self.ndim])
 
     def _value_by_jax(self, x: Array) -> Array:
         corners, fractions, _, _ = self._corners(x)
@@ -405,7 +421,7 @@ def world_values(vfs: SafetyValueFunctions, ego: Array, hvs: Array, posts: Array
         :class:`WorldValues`; ``min`` is over the ``M + P`` values (needs ``M + P ≥ 1``).
     """
     ego, hvs, posts = _world_arrays("world_values", ego, hvs, posts)
-    v_hv = vfs.hv.value(relative_state(ego[..., None, :], hvs))
+    v_hv = vfs.hv.value_between(ego[..., None, :], hvs)
     return _with_minimum(v_hv, vfs.post.value(post_relative_state(ego[..., None, :], posts)))
 
 
@@ -476,9 +492,8 @@ def fixed_speed_world_values(vfs: FixedSpeedValueFunctions, ego: Array, hvs: Arr
     ego, hvs, posts = _world_arrays("fixed_speed_world_values", ego, hvs, posts, extra=int(field is not None))
     if hvs.shape[-2] != len(vfs.hv):
         raise ValueError(f"hvs has {hvs.shape[-2]} rows, the value functions were fixed for {len(vfs.hv)} HVs")
-    x_h = relative_state(ego[..., None, :], hvs)  # (..., M, 5)
-    v_hv = [section.value(x_h[..., m, :4]) for m, section in enumerate(vfs.hv)]
-    v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(x_h.shape[:-1], x_h.dtype)
+    v_hv = [section.value_between(ego, hvs[..., m, :]) for m, section in enumerate(vfs.hv)]
+    v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(jnp.broadcast_shapes(ego.shape[:-1], hvs.shape[:-2]) + (0,))
     v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
     if field is not None:
         v_post = jnp.concatenate([v_post, field.value(ego)[..., None]], axis=-1)

@@ -115,3 +115,51 @@ def test_switched_off_the_queries_fall_back_to_jax_with_a_warning(tmp_path):
     first, second = out.splitlines()
     assert first == "7.0 False"  # (1.5, 1.0) on 4 columns: 1.5 * 4 + 1
     assert "native value-function kernel is off ($DUALSHIELD_NATIVE=0)" in second
+
+
+def _world_pairs(seed: int, batch: tuple[int, ...], other_batch: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
+    rng = np.random.default_rng(seed)
+
+    def states(shape):
+        return np.concatenate(
+            [rng.uniform(-6, 6, shape + (2,)), rng.uniform(-7, 7, shape + (1,)), rng.uniform(-0.5, 4.5, shape + (1,))], -1
+        )
+
+    return jnp.asarray(states(batch), jnp.float32), jnp.asarray(states(other_batch), jnp.float32)
+
+
+@pytest.mark.parametrize("other_batch", [(50,), (1, 50), (7, 1), ()])
+def test_value_between_equals_the_relative_state_query(tiny_value_functions, other_batch):
+    from shield.relative import relative_state
+
+    hv = tiny_value_functions.hv
+    section = jax.jit(lambda v: v.section(1.3))(hv)
+    ego, other = _world_pairs(4, (7, 50), other_batch)
+    for vf in (hv, section):
+        expected = vf.with_kernel("jax").value(relative_state(ego, other)[..., : vf.ndim])
+        got = jax.jit(lambda v, e, o: v.value_between(e, o))(vf.with_kernel("native"), ego, other)
+        assert got.shape == (7, 50)
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(vf.with_kernel("jax").value_between(ego, other), expected, atol=1e-6)
+
+
+def test_value_between_under_vmap_and_grad(tiny_value_functions):
+    from shield.relative import relative_state
+
+    hv = tiny_value_functions.hv.with_kernel("native")
+    ego, other = _world_pairs(5, (4, 30), (30,))
+    by_vmap = jax.vmap(hv.value_between, in_axes=(0, None))(ego, other)
+    np.testing.assert_allclose(by_vmap, hv.value_between(ego, other), atol=1e-6)
+    others = jnp.stack([other, other[::-1]])  # a batched HV: the pure-JAX path
+    both = jax.vmap(hv.value_between, in_axes=(None, 0))(ego, others)
+    np.testing.assert_allclose(both[1], hv.value_between(ego, other[::-1]), atol=1e-5)
+    grad = jax.grad(lambda e: jnp.sum(hv.value_between(e, other)))(ego)
+    expected = jax.grad(lambda e: jnp.sum(hv.with_kernel("jax").value(relative_state(e, other))))(ego)
+    np.testing.assert_allclose(grad, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_value_between_refuses_other_games(tiny_value_functions):
+    with pytest.raises(ValueError, match="EV–HV game"):
+        tiny_value_functions.post.value_between(jnp.zeros((2, 4)), jnp.zeros((2, 4)))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\) world states"):
+        tiny_value_functions.hv.value_between(jnp.zeros((2, 5)), jnp.zeros((2, 4)))
