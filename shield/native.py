@@ -20,6 +20,7 @@ under ``jit`` and ``vmap`` (a vmapped table falls back to the pure-JAX path for 
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import hashlib
 import os
@@ -119,15 +120,31 @@ def build(cache_dir: str | os.PathLike | None = None) -> Path:
     return path
 
 
+def open_library(cache_dir: str | os.PathLike | None = None) -> ctypes.CDLL:
+    """The compiled kernel, built first if needed; a cached library that does not load (a
+    corrupt file) is deleted and built again.
+
+    Raises:
+        NativeKernelUnavailable: it cannot be built, or the fresh build does not load either.
+    """
+    path = build(cache_dir)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError:
+        path.unlink(missing_ok=True)
+    try:
+        return ctypes.CDLL(str(build(cache_dir)))
+    except OSError as error:
+        raise NativeKernelUnavailable(f"the freshly built {path} does not load: {error}") from error
+
+
 @functools.lru_cache(maxsize=1)
 def _load() -> str | None:
     """Build, load and register the kernel once per process; ``None`` if it works, else why not."""
     if os.environ.get(ENV_SWITCH, "1") == "0":
         return f"${ENV_SWITCH}=0"
     try:
-        import ctypes
-
-        library = ctypes.CDLL(str(build()))
+        library = open_library()
         for kind, target in _TARGETS.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, _SYMBOLS[kind])), platform="cpu")
     except (NativeKernelUnavailable, OSError, AttributeError) as error:
@@ -141,6 +158,11 @@ def available() -> bool:
     if reason is not None:
         _warn_once(reason)
     return reason is None
+
+
+def unavailable_reason() -> str | None:
+    """Why the native kernel is off (``None`` if it is available)."""
+    return _load()
 
 
 @functools.lru_cache(maxsize=1)

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from shield import native
 from shield.grids import GameGrid, GridPreset
 from shield.relative import post_relative_state, relative_state
 
@@ -234,27 +235,21 @@ class ValueFunction:
             raise ValueError(f"relative states must have shape (..., {self.ndim}), got {jnp.shape(x)}")
         if self.kernel == "jax":
             return False
-        from shield import native
-
         if self.kernel == "native":
             if not native.supports(self):
                 raise ValueError(f"the native kernel needs the fully packed float32 layout, got packed_axes={self.packed_axes}")
             if not native.available():
-                raise native.NativeKernelUnavailable(f"the native kernel is off: {native._load()}")
+                raise native.NativeKernelUnavailable(f"the native kernel is off: {native.unavailable_reason()}")
             return True
         return native.supports(self) and native.available()
 
     def _value(self, x: Array) -> Array:
         if self._native(x):
-            from shield import native
-
             return native.value(self, x)
         return self._value_by_jax(x)
 
     def _value_and_grad(self, x: Array) -> tuple[Array, Array]:
         if self._native(x):
-            from shield import native
-
             return native.value_and_grad(self, x)
         return self._value_and_grad_by_jax(x)
 
@@ -262,17 +257,18 @@ class ValueFunction:
         """``V (...)`` of the EV–HV relative state of ``other (..., 4)`` seen from ``ego (..., 4)``
         (world states ``[px, py, θ, v]``, broadcast against each other), for the 5D EV–HV game or
         a 4D section of it at a fixed HV speed: ``value(relative_state(ego, other)[..., :d])``.
-        The native kernel transforms in place, without an array of relative states."""
+        The native kernel transforms in place, without an array of relative states (jitted)."""
+        return _value_between(self, ego, other)
+
+    def _value_between(self, ego: Array, other: Array) -> Array:
         ego, other = jnp.asarray(ego), jnp.asarray(other)
         if ego.shape[-1:] != (4,) or other.shape[-1:] != (4,):
             raise ValueError(f"ego and other must be (..., 4) world states, got {ego.shape}, {other.shape}")
         if self.ndim not in (4, 5) or self.periodic[:3] != (False, False, True):
             raise ValueError(f"value_between needs the EV–HV game or a 4D section of it, got shape {self.shape}")
         if self._native():
-            from shield import native
-
             return native.relative_value(self, ego, other)
-        return self.value(relative_state(ego, other)[..., : self.ndim])
+        return self._value(relative_state(ego, other)[..., : self.ndim])
 
     def _value_by_jax(self, x: Array) -> Array:
         corners, fractions, _, _ = self._corners(x)
@@ -388,6 +384,11 @@ def _value(vf: ValueFunction, x: Array) -> Array:
 @jax.jit
 def _value_and_grad(vf: ValueFunction, x: Array) -> tuple[Array, Array]:
     return vf._value_and_grad(x)
+
+
+@jax.jit
+def _value_between(vf: ValueFunction, ego: Array, other: Array) -> Array:
+    return vf._value_between(ego, other)
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["hv", "post"], meta_fields=[])

@@ -163,3 +163,11 @@ def test_value_between_refuses_other_games(tiny_value_functions):
         tiny_value_functions.post.value_between(jnp.zeros((2, 4)), jnp.zeros((2, 4)))
     with pytest.raises(ValueError, match=r"\(\.\.\., 4\) world states"):
         tiny_value_functions.hv.value_between(jnp.zeros((2, 5)), jnp.zeros((2, 4)))
+
+
+def test_a_corrupt_cached_library_is_built_again(tmp_path):
+    path = native.library_path(cache_dir=tmp_path)
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not a shared library")
+    library = native.open_library(cache_dir=tmp_path)
+    assert hasattr(library, "MultilinearValue") and path.read_bytes() != b"not a shared library"
