@@ -105,11 +105,12 @@ void Locate(const float* __restrict table, const Lattice& g, const Queries& qs, 
     float* __restrict scale = blk->scale[i];
     if (g.periodic[i]) {
       for (int b = 0; b < kBlock; ++b) {
-        float p = (xs[i][b] - lo) * inv;
-        p = p - n * std::floor(p / n);  // floor modulo into [0, n], as jnp.mod
-        p = p == p ? p : 0.0f;          // NaN: any cell will do (the value stays NaN below)
+        const float raw = (xs[i][b] - lo) * inv;
+        const float wrapped = raw - n * std::floor(raw / n);  // floor modulo into [0, n], as jnp.mod
+        const bool finite = wrapped == wrapped;                // NaN or ±inf in: NaN out, any cell
+        const float p = finite ? wrapped : 0.0f;
         const float c = std::min(static_cast<float>(static_cast<int32_t>(p)), n - 1.0f);
-        frac[b] = p - c;
+        frac[b] = finite ? p - c : wrapped;
         scale[b] = inv;
         blk->row[b] = blk->row[b] * cells + static_cast<int32_t>(c);
       }

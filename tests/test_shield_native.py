@@ -171,3 +171,14 @@ def test_a_corrupt_cached_library_is_built_again(tmp_path):
     path.write_bytes(b"not a shared library")
     library = native.open_library(cache_dir=tmp_path)
     assert hasattr(library, "MultilinearValue") and path.read_bytes() != b"not a shared library"
+
+
+def test_non_finite_states_give_what_the_jax_path_gives(vf):
+    x = np.tile(np.asarray(vf.grid.lo) * 0.5 + np.asarray(vf.grid.hi) * 0.5, (vf.ndim * 3, 1))
+    for i in range(vf.ndim):
+        x[3 * i : 3 * i + 3, i] = [np.nan, np.inf, -np.inf]
+    x = jnp.asarray(x, jnp.float32)
+    native_out = vf.with_kernel("native").value_and_grad(x)
+    jax_out = vf.with_kernel("jax").value_and_grad(x)
+    for got, expected in zip(native_out, jax_out):
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=2e-6)  # NaN where NaN
