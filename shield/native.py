@@ -6,16 +6,18 @@ contiguous row of ``2^d`` corners, value and gradient folded together. It is sev
 faster on a CPU than what XLA makes of the same interpolant in ``jax.numpy``
 (docs/value_functions.md, "Native kernel").
 
-It is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``/``g++``)
-against the FFI headers that ship with jaxlib, into the value-function cache directory
-(:func:`shield.cache.cache_directory`), keyed by the source, the jaxlib version and the
-compiler flags; the write is atomic. If there is no compiler, the build fails, or
+It is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``, ``g++``
+or ``clang++``) against the FFI headers that ship with jaxlib, into the value-function cache
+directory (:func:`shield.cache.cache_directory`), keyed by the source, the jaxlib version, the
+compiler flags and the CPU's feature flags; the write is atomic, and a cached library that does
+not load is built again. If there is no compiler, the build fails, or
 ``$DUALSHIELD_NATIVE=0``, :func:`available` is ``False`` with a warning (once) that says why,
 and every query uses the pure-JAX interpolant: the results agree to float32 rounding.
 
 Queries (:func:`value`, :func:`value_and_grad`) take relative states of any batch shape, work
 under ``jit`` and ``vmap`` (a vmapped table falls back to the pure-JAX path for that call), and
-:func:`value` is differentiable in ``x`` (its derivative is the kernel's exact gradient).
+:func:`value` is differentiable in ``x`` (its derivative is the kernel's exact gradient);
+:func:`relative_value` takes EV–HV pairs of world states and transforms them in the kernel.
 """
 
 from __future__ import annotations
