@@ -145,7 +145,7 @@ def post_field_report(planner: DiffusionPlanner) -> None:
 
     start = time.perf_counter()
     planner._post_field = None
-    field = planner._field_of(POSTS_XY)
+    field = planner.post_field(POSTS_XY)
     build = time.perf_counter() - start
     ego = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
     z = jax.random.uniform(jax.random.PRNGKey(1), (planner.config.n_samples, planner.config.horizon, 2), minval=-1, maxval=1)

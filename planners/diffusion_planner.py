@@ -158,7 +158,7 @@ class DiffusionPlanner:
             if self._fix_speeds:
                 from shield.value_function import fix_hv_speeds
 
-                field = self._field_of(posts)
+                field = self.post_field(posts)
                 value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32), field)
         # The field holds every post; without it the cost queries the nearest ones.
         scene_posts = np.zeros((0, 2)) if field is not None else nearest_posts(posts, ego, self.options.guidance_posts)
@@ -168,8 +168,10 @@ class DiffusionPlanner:
             value_functions=value_functions,
         )
 
-    def _field_of(self, posts: np.ndarray) -> Any:
-        """The post field of ``posts`` (``None`` without posts), built once per set of posts."""
+    def post_field(self, posts: np.ndarray) -> Any:
+        """The world-frame post field (:func:`shield.post_field.build_post_field`) that the HJ
+        guidance reads for ``posts (P, 2)`` (m): built on first use, again only when the posts
+        change; ``None`` without posts."""
         posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
         if len(posts) == 0:
             return None
