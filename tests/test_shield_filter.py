@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from _shield_helpers import (
@@ -253,6 +253,10 @@ def test_property_random_states(shield, ego, hv_offsets, u_nom):
     ego, u_nom = np.array(ego), np.array(u_nom)
     # HVs placed near the EV so that constraints bind often
     hvs = np.array([[ego[0] + o[0] / 3, o[1], o[2], o[3]] for o in hv_offsets]).reshape(-1, 4)
+    # The disk stand-ins' gradient |p_r|' has no direction at a centre: a float32 shield and
+    # the float64 reference may pick opposite ones there (hypothesis found ego 1e-15 m off a post).
+    centres = np.concatenate([POSTS_XY, hvs[:, :2]])
+    assume(np.min(np.linalg.norm(centres - ego[:2], axis=1), initial=np.inf) > 1e-3)
     result = shield(ego, hvs, POSTS_XY, u_nom)
     check_result(result, shield, ego, hvs, POSTS_XY, u_nom)
     if result.status == STATUS_NOMINAL:
