@@ -204,9 +204,13 @@ def _call(kind: str, vf: "ValueFunction", table: Array, x: Array) -> Any:
     return call(table, x, **_attributes(vf))
 
 
-def _batched(kind: str, vf: "ValueFunction", fallback: Callable[[Array], Any]) -> Callable[[Array, Array], Any]:
+def _batched(kind: str, vf: "ValueFunction") -> Callable[[Array, Array], Any]:
     """``f(table, x (..., d))`` on the kernel, with a vmap rule: batched states are one bigger
-    batch; a batched table (one per vmapped element) goes to ``fallback``'s pure-JAX path."""
+    batch; a batched table (one per vmapped element) takes ``vf``'s pure-JAX path."""
+
+    def by_jax(table: Array, x: Array) -> Any:
+        same_layout = vf.replace_table(table)
+        return same_layout._value_by_jax(x) if kind == "value" else same_layout._value_and_grad_by_jax(x)
 
     @jax.custom_batching.custom_vmap
     def f(table: Array, x: Array) -> Any:
@@ -220,7 +224,7 @@ def _batched(kind: str, vf: "ValueFunction", fallback: Callable[[Array], Any]) -
     def rule(axis_size: int, in_batched: list[bool], table: Array, x: Array) -> tuple[Any, Any]:
         table_batched, x_batched = in_batched
         if table_batched:
-            out = jax.vmap(lambda t, s: fallback(t, s), in_axes=(0, 0 if x_batched else None))(table, x)
+            out = jax.vmap(by_jax, in_axes=(0, 0 if x_batched else None))(table, x)
         else:
             out = f(table, x if x_batched else jnp.broadcast_to(x, (axis_size,) + x.shape))
         batched = True if kind == "value" else (True, True)
@@ -231,16 +235,7 @@ def _batched(kind: str, vf: "ValueFunction", fallback: Callable[[Array], Any]) -
 
 def value(vf: "ValueFunction", x: Array) -> Array:
     """``V (...)`` at ``x (..., d)`` by the kernel (differentiable in ``x``)."""
-    x = jnp.asarray(x, jnp.float32)
-
-    def by_jax(table: Array, s: Array) -> Array:
-        return vf.replace_table(table)._value_by_jax(s)
-
-    def by_jax_grad(table: Array, s: Array) -> Any:
-        return vf.replace_table(table)._value_and_grad_by_jax(s)
-
-    kernel_value = _batched("value", vf, by_jax)
-    kernel_value_and_grad = _batched("value_and_grad", vf, by_jax_grad)
+    kernel_value, kernel_value_and_grad = _batched("value", vf), _batched("value_and_grad", vf)
 
     @jax.custom_jvp
     def v(table: Array, s: Array) -> Array:
@@ -254,16 +249,12 @@ def value(vf: "ValueFunction", x: Array) -> Array:
         # the table is data, not a parameter: its tangent is not propagated
         return val, jnp.sum(grad * s_dot, axis=-1)
 
-    return v(vf.table, x)
+    return v(vf.table, jnp.asarray(x, jnp.float32))
 
 
 def value_and_grad(vf: "ValueFunction", x: Array) -> tuple[Array, Array]:
     """``(V (...), ∂V/∂x (..., d))`` at ``x (..., d)`` by the kernel."""
-
-    def by_jax(table: Array, s: Array) -> Any:
-        return vf.replace_table(table)._value_and_grad_by_jax(s)
-
-    return _batched("value_and_grad", vf, by_jax)(vf.table, jnp.asarray(x, jnp.float32))
+    return _batched("value_and_grad", vf)(vf.table, jnp.asarray(x, jnp.float32))
 
 
 def relative_value(vf: "ValueFunction", ego: Array, other: Array) -> Array:
