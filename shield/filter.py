@@ -45,7 +45,7 @@ import numpy as np
 import piqp
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
-from shield import small_qp
+from shield import native, small_qp
 from shield.relative import (
     hv_control_jacobian,
     hv_disturbance_jacobian,
@@ -56,6 +56,7 @@ from shield.relative import (
     relative_state,
 )
 from shield.validation import check_array
+from shield.value_function import ValueFunction
 
 # k_α (1/s), the linear part of α: the largest linear gain that saved every reckless-nominal
 # stress episode on the default grid (sweep in docs/shield_filter.md).
@@ -320,14 +321,11 @@ class CBVFQP:
         dual = np.concatenate([r.z_l, [r.z_bl[0], r.z_bu[0], r.z_bl[1], r.z_bu[1], r.z_bl[2]]])
         slack = np.concatenate([r.s_l, [r.s_bl[0], r.s_bu[0], r.s_bl[1], r.s_bu[1], r.s_bl[2]]])
         hint = tuple(int(i) for i in np.flatnonzero(dual > slack))
-        point = small_qp.polish(h, c, a, b, z, hint)
-        how = "kkt"
-        if point is None:
-            point, how = small_qp.solve_by_enumeration(h, c, a, b), "enumeration"
-        if point is None:  # cannot happen for a feasible QP; keep PIQP's answer, say so
+        exact = native.small_qp_solver()
+        found = exact(h, c, a, b, hint) if exact is not None else small_qp.exact_minimiser(h, c, a, b, z, hint)
+        if found is None:  # cannot happen for a feasible QP; keep PIQP's answer, say so
             return QPSolution(z, status_name, iterations, "", t1 - t0, time.perf_counter() - t1)
-        return QPSolution(point.z, status_name, iterations, how, t1 - t0,
-                          time.perf_counter() - t1)
+        return QPSolution(found[0], status_name, iterations, found[1], t1 - t0, time.perf_counter() - t1)
 
 
 _BOUND_ROWS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
@@ -363,6 +361,9 @@ class SafetyFilter:
     max_iter: int = 250
     _terms: Callable[..., jax.Array] = field(default=None, repr=False, compare=False)
     _qp: CBVFQP = field(default=None, repr=False, compare=False)
+    # The same terms as _terms from the native kernel without XLA (None: not built, or the
+    # value functions are not on the kernel); see shield.native.FilterTerms.
+    _native_terms: Callable[..., np.ndarray] | None = field(default=None, repr=False, compare=False)
     # The posts rarely change between calls: their device copy is kept (keyed by content).
     _posts_on_device: dict = field(default_factory=dict, repr=False, compare=False)
 
@@ -388,6 +389,9 @@ class SafetyFilter:
         if self._terms is None:
             object.__setattr__(self, "_terms",
                                jax.jit(_constraint_terms, static_argnames=("n_posts",)))
+        if self._native_terms is None and all(isinstance(vf, ValueFunction) for vf in (self.hv_vf, self.post_vf)):
+            object.__setattr__(self, "_native_terms", native.filter_terms(
+                self.hv_vf, self.post_vf, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high))
         if self._qp is None:
             object.__setattr__(self, "_qp", CBVFQP(float(self.c_eps), EV_CONTROL_BOX,
                                                    int(self.max_iter)))
@@ -446,10 +450,13 @@ class SafetyFilter:
 
     def _constraints(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, n_hv: int,
                      n_post: int) -> Constraints:
-        vehicles = np.empty((1 + n_hv, 4), dtype=np.float32)
-        vehicles[0], vehicles[1:] = ego, hvs
-        terms = np.asarray(self._terms(self.hv_vf, self.post_vf, vehicles,
-                                       self._device_posts(posts), n_posts=n_post), dtype=float)
+        if self._native_terms is not None:
+            terms = self._native_terms(ego, hvs, posts, n_post)
+        else:
+            vehicles = np.empty((1 + n_hv, 4), dtype=np.float32)
+            vehicles[0], vehicles[1:] = ego, hvs
+            terms = np.asarray(self._terms(self.hv_vf, self.post_vf, vehicles,
+                                           self._device_posts(posts), n_posts=n_post), dtype=float)
         rows = terms[:, 1:3]
         # Lie derivatives come from float32 JAX: entries below its resolution are noise, and
         # with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into 0.04 rad/s.

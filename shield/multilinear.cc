@@ -221,24 +221,16 @@ void Run(const float* table, const Lattice& g, const Queries& x, float* value, f
   for (auto& worker : workers) worker.join();
 }
 
-ffi::Error MakeLattice(const ffi::Buffer<ffi::F32>& table, ffi::Span<const int64_t> shape,
-                       ffi::Span<const float> lo, ffi::Span<const float> inv_spacing,
-                       ffi::Span<const int64_t> periodic, ffi::Span<const int64_t> position, Lattice* g) {
-  const int64_t d = static_cast<int64_t>(shape.size());
-  if (d < 1 || d > kMaxDims || static_cast<int64_t>(lo.size()) != d ||
-      static_cast<int64_t>(inv_spacing.size()) != d || static_cast<int64_t>(periodic.size()) != d ||
-      static_cast<int64_t>(position.size()) != d) {
-    return ffi::Error::InvalidArgument("multilinear: lattice attributes of inconsistent lengths");
-  }
-  const auto dims = table.dimensions();
-  if (dims.size() != 2 || dims[1] != (int64_t{1} << d)) {
-    return ffi::Error::InvalidArgument("multilinear: the table must be (rows, 2^d)");
-  }
+// The lattice of a (rows, cols) table from its attributes; nullptr if consistent, else why not.
+const char* FillLattice(int64_t rows, int64_t cols, int64_t d, const int64_t* shape, const float* lo,
+                        const float* inv_spacing, const int64_t* periodic, const int64_t* position, Lattice* g) {
+  if (d < 1 || d > kMaxDims) return "multilinear: 1 to 6 axes";
+  if (cols != (int64_t{1} << d)) return "multilinear: the table must be (rows, 2^d)";
   g->dims = static_cast<int>(d);
-  g->rows = dims[0];
+  g->rows = rows;
   int64_t cells = 1;
   for (int64_t i = 0; i < d; ++i) {
-    if (shape[i] < 2) return ffi::Error::InvalidArgument("multilinear: every axis needs >= 2 nodes");
+    if (shape[i] < 2) return "multilinear: every axis needs >= 2 nodes";
     g->nodes[i] = static_cast<float>(shape[i]);
     g->cells[i] = periodic[i] ? shape[i] : shape[i] - 1;
     g->lo[i] = lo[i];
@@ -247,9 +239,24 @@ ffi::Error MakeLattice(const ffi::Buffer<ffi::F32>& table, ffi::Span<const int64
     g->position[i] = position[i] != 0;
     cells *= g->cells[i];
   }
-  if (cells != g->rows) return ffi::Error::InvalidArgument("multilinear: table rows != cells of the lattice");
-  if (cells >= (int64_t{1} << 31)) return ffi::Error::InvalidArgument("multilinear: beyond int32 rows");
-  return ffi::Error::Success();
+  if (cells != g->rows) return "multilinear: table rows != cells of the lattice";
+  if (cells >= (int64_t{1} << 31)) return "multilinear: beyond int32 rows";
+  return nullptr;
+}
+
+ffi::Error MakeLattice(const ffi::Buffer<ffi::F32>& table, ffi::Span<const int64_t> shape,
+                       ffi::Span<const float> lo, ffi::Span<const float> inv_spacing,
+                       ffi::Span<const int64_t> periodic, ffi::Span<const int64_t> position, Lattice* g) {
+  const int64_t d = static_cast<int64_t>(shape.size());
+  if (static_cast<int64_t>(lo.size()) != d || static_cast<int64_t>(inv_spacing.size()) != d ||
+      static_cast<int64_t>(periodic.size()) != d || static_cast<int64_t>(position.size()) != d) {
+    return ffi::Error::InvalidArgument("multilinear: lattice attributes of inconsistent lengths");
+  }
+  const auto dims = table.dimensions();
+  if (dims.size() != 2) return ffi::Error::InvalidArgument("multilinear: the table must be (rows, 2^d)");
+  const char* error = FillLattice(dims[0], dims[1], d, shape.begin(), lo.begin(), inv_spacing.begin(),
+                                  periodic.begin(), position.begin(), g);
+  return error == nullptr ? ffi::Error::Success() : ffi::Error::InvalidArgument(error);
 }
 
 ffi::Error ValueImpl(ffi::Buffer<ffi::F32> table, ffi::Buffer<ffi::F32> x, ffi::Span<const int64_t> shape,
@@ -344,3 +351,113 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(MultilinearRelativeValue, RelativeValueImpl,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>() LATTICE_ATTRS
                                   .Ret<ffi::Buffer<ffi::F32>>());
+
+// ---------------------------------------------------------------------------------------------
+// The CBVF-QP shield's constraint terms, for a control loop: a plain C function that
+// shield/native.py calls through ctypes, so that one call of the filter costs no XLA dispatch.
+// It computes what shield/filter.py's _constraint_terms computes in JAX (the tests compare
+// them), in double precision around the float32 tables: relative states, the value and
+// gradient queries, the Lie derivatives of shield/relative.py's games and the closed-form
+// disturbance minimum.
+
+extern "C" {
+
+// One value function's table and lattice (mirrors shield/native.py's _CLattice).
+struct DualshieldLattice {
+  const float* table;
+  int64_t rows;
+  int64_t cols;
+  int64_t dims;
+  int64_t shape[kMaxDims];
+  float lo[kMaxDims];
+  float inv_spacing[kMaxDims];
+  int64_t periodic[kMaxDims];
+  int64_t position[kMaxDims];
+};
+
+// Rows ``[V, L_GA V (w), L_GA V (a), L_f0 V + min_{u_h} L_GB V u_h, index]`` of ``out``
+// ((n_hv + n_nearest) x 5, row-major): one per HV of ``hvs`` (n_hv x 4), then one per each of
+// the ``n_nearest`` posts of ``posts`` (n_posts x 2) nearest the EV centre, nearest first (ties:
+// lower index first). ``ego`` is [px, py, theta, v]; ``hv_box`` the HV control box
+// [w_min, a_min, w_max, a_max]. Returns nullptr, or why the inputs are inconsistent.
+const char* dualshield_filter_terms(const DualshieldLattice* hv, const DualshieldLattice* post,
+                                    const double* hv_box, const double* ego, const double* hvs,
+                                    int64_t n_hv, const double* posts, int64_t n_posts,
+                                    int64_t n_nearest, double* out) {
+  Lattice hv_lattice, post_lattice;
+  if (const char* e = FillLattice(hv->rows, hv->cols, hv->dims, hv->shape, hv->lo, hv->inv_spacing,
+                                  hv->periodic, hv->position, &hv_lattice)) {
+    return e;
+  }
+  if (const char* e = FillLattice(post->rows, post->cols, post->dims, post->shape, post->lo,
+                                  post->inv_spacing, post->periodic, post->position, &post_lattice)) {
+    return e;
+  }
+  if (hv_lattice.dims != 5 || post_lattice.dims != 3) return "filter terms: need the 5D HV and 3D post games";
+  if (n_hv < 0 || n_nearest < 0 || n_nearest > n_posts) return "filter terms: bad counts";
+  const double c = std::cos(ego[2]), s = std::sin(ego[2]), v = ego[3];
+  const double two_pi = 6.283185307179586476925;
+  std::vector<float> xs(5 * std::max<int64_t>(n_hv, n_nearest)), value(std::max<int64_t>(n_hv, n_nearest)),
+      grad(xs.size());
+  std::vector<double> rel(xs.size());
+  Queries qs;
+  qs.x = xs.data();
+  if (n_hv > 0) {
+    for (int64_t k = 0; k < n_hv; ++k) {
+      const double* h = hvs + 4 * k;
+      const double dx = h[0] - ego[0], dy = h[1] - ego[1];
+      double phi = std::fmod(h[2] - ego[2], two_pi);
+      if (phi < 0.0) phi += two_pi;
+      const double x[5] = {c * dx + s * dy, -s * dx + c * dy, phi, v, h[3]};
+      for (int i = 0; i < 5; ++i) rel[5 * k + i] = x[i], xs[5 * k + i] = static_cast<float>(x[i]);
+    }
+    Interpolate<5, true>(hv->table, hv_lattice, qs, value.data(), grad.data(), 0, n_hv);
+    const double mid[2] = {(hv_box[0] + hv_box[2]) / 2, (hv_box[1] + hv_box[3]) / 2};
+    const double half[2] = {(hv_box[2] - hv_box[0]) / 2, (hv_box[3] - hv_box[1]) / 2};
+    for (int64_t k = 0; k < n_hv; ++k) {
+      const double* x = &rel[5 * k];
+      const float* g = &grad[5 * k];
+      // f0 = [-v + v_h cos phi, v_h sin phi, 0, 0, 0]; G_A = [[py, 0], [-px, 0], [-1, 0], [0, 1], [0, 0]];
+      // G_B = [[0, 0], [0, 0], [1, 0], [0, 0], [0, 1]]
+      const double lf0 = g[0] * (-x[3] + x[4] * std::cos(x[2])) + g[1] * x[4] * std::sin(x[2]);
+      const double lgb[2] = {g[2], g[4]};
+      double dmin = 0.0;
+      for (int j = 0; j < 2; ++j) dmin += lgb[j] * mid[j] - std::abs(lgb[j]) * half[j];
+      double* row = out + 5 * k;
+      row[0] = value[k];
+      row[1] = g[0] * x[1] - g[1] * x[0] - g[2];
+      row[2] = g[3];
+      row[3] = lf0 + dmin;
+      row[4] = static_cast<double>(k);
+    }
+  }
+  if (n_nearest > 0) {
+    std::vector<std::pair<double, int64_t>> by_distance(n_posts);
+    for (int64_t j = 0; j < n_posts; ++j) {
+      const double dx = posts[2 * j] - ego[0], dy = posts[2 * j + 1] - ego[1];
+      by_distance[j] = {dx * dx + dy * dy, j};
+    }
+    std::partial_sort(by_distance.begin(), by_distance.begin() + n_nearest, by_distance.end());
+    for (int64_t k = 0; k < n_nearest; ++k) {
+      const double* p = posts + 2 * by_distance[k].second;
+      const double dx = p[0] - ego[0], dy = p[1] - ego[1];
+      const double x[3] = {c * dx + s * dy, -s * dx + c * dy, v};
+      for (int i = 0; i < 3; ++i) rel[3 * k + i] = x[i], xs[3 * k + i] = static_cast<float>(x[i]);
+    }
+    Interpolate<3, true>(post->table, post_lattice, qs, value.data(), grad.data(), 0, n_nearest);
+    for (int64_t k = 0; k < n_nearest; ++k) {
+      const double* x = &rel[3 * k];
+      const float* g = &grad[3 * k];
+      // f0 = [-v, 0, 0]; G_A = [[py, 0], [-px, 0], [0, 1]]; a post does not move
+      double* row = out + 5 * (n_hv + k);
+      row[0] = value[k];
+      row[1] = g[0] * x[1] - g[1] * x[0];
+      row[2] = g[2];
+      row[3] = -x[2] * g[0];
+      row[4] = static_cast<double>(by_distance[k].second);
+    }
+  }
+  return nullptr;
+}
+
+}  // extern "C"

@@ -30,6 +30,7 @@ import platform
 import shutil
 import subprocess
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
@@ -42,7 +43,8 @@ from jax import Array
 if TYPE_CHECKING:  # the value-function module imports this one
     from shield.value_function import ValueFunction
 
-SOURCE = Path(__file__).with_name("multilinear.cc")
+# the interpolant and the filter's terms; the filter's exact small-QP step
+SOURCES = (Path(__file__).with_name("multilinear.cc"), Path(__file__).with_name("small_qp.cc"))
 # -march=native: the kernel's block loops are vectorised for this CPU; the library's cache
 # key carries the CPU's feature flags, so a cache shared between machines keeps one per CPU.
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-pthread")
@@ -87,7 +89,7 @@ def library_path(cache_dir: str | os.PathLike | None = None) -> Path:
     import jaxlib
 
     digest = hashlib.sha256(
-        SOURCE.read_bytes() + jaxlib.__version__.encode() + " ".join(FLAGS).encode() + _cpu_signature().encode()
+        b"".join(source.read_bytes() for source in SOURCES) + jaxlib.__version__.encode() + " ".join(FLAGS).encode() + _cpu_signature().encode()
     ).hexdigest()[:16]
     return cache_directory(cache_dir) / "native" / f"multilinear-{digest}.so"
 
@@ -107,7 +109,7 @@ def build(cache_dir: str | os.PathLike | None = None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
-    command = [compiler, *FLAGS, "-isystem", jax.ffi.include_dir(), str(SOURCE), "-o", tmp]
+    command = [compiler, *FLAGS, "-isystem", jax.ffi.include_dir(), *map(str, SOURCES), "-o", tmp]
     try:
         result = subprocess.run(command, capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
@@ -304,3 +306,148 @@ def relative_value(vf: "ValueFunction", ego: Array, other: Array) -> Array:
         return v(table, e, o), jax.jvp(lambda e_, o_: by_jax(table, e_, o_), (e, o), (e_dot, o_dot))[1]
 
     return v(vf.table, ego, other)
+
+
+# -- the shield's constraint terms, called without XLA ---------------------------------------
+
+
+class _CLattice(ctypes.Structure):
+    """``DualshieldLattice`` of multilinear.cc: one value function's table and lattice."""
+
+    _fields_ = [
+        ("table", ctypes.c_void_p),
+        ("rows", ctypes.c_int64),
+        ("cols", ctypes.c_int64),
+        ("dims", ctypes.c_int64),
+        ("shape", ctypes.c_int64 * 6),
+        ("lo", ctypes.c_float * 6),
+        ("inv_spacing", ctypes.c_float * 6),
+        ("periodic", ctypes.c_int64 * 6),
+        ("position", ctypes.c_int64 * 6),
+    ]
+
+
+def _c_lattice(vf: "ValueFunction") -> tuple[_CLattice, np.ndarray]:
+    """The ctypes lattice of ``vf`` and the host array it points into (keep it alive)."""
+    table = np.asarray(vf.table)  # a view of the CPU buffer, not a copy
+    if table.dtype != np.float32 or not table.flags.c_contiguous:
+        table = np.ascontiguousarray(table, dtype=np.float32)
+    attributes = _attributes(vf)
+    lattice = _CLattice(table.ctypes.data, table.shape[0], table.shape[1], vf.ndim)
+    for name, values in attributes.items():
+        getattr(lattice, name)[: vf.ndim] = values.tolist()
+    return lattice, table
+
+
+class FilterTerms:
+    """The safety filter's constraint terms on the kernel, called from Python without XLA.
+
+    ``terms(ego (4,), hvs (M, 4), posts (P, 2), n_nearest) -> (M + n_nearest, 5)``: float64
+    rows ``[V, L_GA V (2), L_f0 V + min_{u_h} L_GB V · u_h, index]``, HVs first, then the
+    ``n_nearest`` posts nearest the EV, as :func:`shield.filter._constraint_terms` computes
+    them in JAX (they agree to float32 rounding). Build with :func:`filter_terms`.
+
+    One XLA dispatch costs more than the whole computation for a handful of constraints, so a
+    control loop's call goes to the C function directly (ctypes). Its inputs and output pass
+    through buffers allocated once; a lock makes concurrent calls safe.
+    """
+
+    def __init__(self, hv_vf: "ValueFunction", post_vf: "ValueFunction", hv_low: Any, hv_high: Any) -> None:
+        function = open_library().dualshield_filter_terms
+        pointer = ctypes.c_void_p
+        function.argtypes = [pointer, pointer, pointer, pointer, pointer, ctypes.c_int64, pointer,
+                             ctypes.c_int64, ctypes.c_int64, pointer]
+        function.restype = ctypes.c_char_p
+        self._function = function
+        # the lattices point into the tables and the box: they live as long as this object
+        (self._hv, self._hv_table), (self._post, self._post_table) = _c_lattice(hv_vf), _c_lattice(post_vf)
+        self._box = np.concatenate([np.asarray(hv_low, float), np.asarray(hv_high, float)])
+        self._constants = (ctypes.addressof(self._hv), ctypes.addressof(self._post), self._box.ctypes.data)
+        self._lock = threading.Lock()
+        self._grow(4 + 4 * 8 + 2 * 64, 16)
+
+    def _grow(self, size: int, rows: int) -> None:
+        self._in, self._out = np.empty(size), np.empty((rows, 5))
+        # taking an array's address costs microseconds: once per buffer, not per call
+        self._in_at, self._out_at = self._in.ctypes.data, self._out.ctypes.data
+
+    def __call__(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, n_nearest: int) -> np.ndarray:
+        n_hv, n_posts = hvs.shape[0], posts.shape[0]
+        hvs_at, posts_at = 4, 4 + 4 * n_hv
+        size, rows = posts_at + 2 * n_posts, n_hv + n_nearest
+        with self._lock:
+            if size > self._in.size or rows > self._out.shape[0]:
+                self._grow(2 * size, 2 * rows)
+            self._in[:4] = ego
+            self._in[hvs_at:posts_at] = hvs.reshape(-1)
+            self._in[posts_at:size] = posts.reshape(-1)
+            base = self._in_at
+            error = self._function(*self._constants, base, base + 8 * hvs_at, n_hv, base + 8 * posts_at,
+                                   n_posts, n_nearest, self._out_at)
+            if error is not None:
+                raise ValueError(error.decode())
+            return self._out[:rows].copy()
+
+
+def filter_terms(hv_vf: "ValueFunction", post_vf: "ValueFunction", hv_low: Any,
+                 hv_high: Any) -> FilterTerms | None:
+    """The filter's :class:`FilterTerms` for the 5D EV–HV and 3D EV–post games and the HV control
+    box ``hv_low``/``hv_high`` (2,), or ``None`` when the kernel is off or does not cover either
+    value function (the filter then uses its jitted JAX function)."""
+    if not (hv_vf._native() and post_vf._native()) or (hv_vf.ndim, post_vf.ndim) != (5, 3):
+        return None
+    return FilterTerms(hv_vf, post_vf, hv_low, hv_high)
+
+
+class SmallQP:
+    """The exact minimiser of ``min ½ zᵀ diag(h) z + qᵀ z`` s.t. ``A z ≥ b`` (n ≤ 4, m ≤ 32) by
+    active sets in C (``shield/small_qp.cc``, the twin of :mod:`shield.small_qp`): the hint
+    first, then every set of at most ``n`` rows. Build with :func:`small_qp_solver`.
+
+    ``solver(h (n,), q (n,), a (m, n), b (m,), hint) -> (z (n,), how)`` with ``how`` ``"kkt"``
+    (the hint was the active set) or ``"enumeration"``, or ``None`` if no set passes the KKT
+    check. Its buffers are allocated once; a lock makes concurrent calls safe.
+    """
+
+    MAX_VARS, MAX_ROWS = 4, 32
+
+    def __init__(self) -> None:
+        function = open_library().dualshield_small_qp
+        pointer = ctypes.c_void_p
+        function.argtypes = [ctypes.c_int, ctypes.c_int, pointer, pointer, pointer, pointer, pointer,
+                             ctypes.c_int, pointer]
+        function.restype = ctypes.c_int
+        self._function = function
+        n, m = self.MAX_VARS, self.MAX_ROWS
+        self._data = np.zeros(3 * n + m * n + m)  # h, q, z, a, b
+        self._hint = np.zeros(n, np.int32)
+        base = self._data.ctypes.data
+        self._at = {"h": base, "q": base + 8 * n, "z": base + 16 * n, "a": base + 24 * n}
+        self._hint_at = self._hint.ctypes.data
+        self._lock = threading.Lock()
+
+    def __call__(self, h: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray,
+                 hint: tuple[int, ...] = ()) -> tuple[np.ndarray, str] | None:
+        m, n = a.shape
+        if not (1 <= n <= self.MAX_VARS and m <= self.MAX_ROWS):
+            raise ValueError(f"the native small QP takes n <= {self.MAX_VARS} and m <= {self.MAX_ROWS}, got {(m, n)}")
+        data, at = self._data, 3 * self.MAX_VARS
+        with self._lock:
+            data[:n] = h
+            data[self.MAX_VARS : self.MAX_VARS + n] = q
+            data[at : at + m * n] = a.reshape(-1)
+            data[at + m * n : at + m * n + m] = b
+            usable = len(hint) <= n
+            if usable:
+                self._hint[: len(hint)] = hint
+            found = self._function(n, m, self._at["h"], self._at["q"], self._at["a"], self._at["a"] + 8 * m * n,
+                                   self._hint_at, len(hint) if usable else n + 1, self._at["z"])
+            if found <= 0:
+                return None
+            return data[2 * self.MAX_VARS : 2 * self.MAX_VARS + n].copy(), ("kkt" if found == 1 else "enumeration")
+
+
+@functools.lru_cache(maxsize=1)
+def small_qp_solver() -> SmallQP | None:
+    """The process's :class:`SmallQP`, or ``None`` when the native library is off."""
+    return SmallQP() if available() else None

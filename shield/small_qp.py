@@ -230,3 +230,15 @@ def solve_by_enumeration(h: np.ndarray, q: np.ndarray, a: np.ndarray,
             if point is not None:
                 return point
     return None
+
+
+def exact_minimiser(h: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, guess: np.ndarray,
+                    hint: tuple[int, ...] | None = None) -> tuple[np.ndarray, str] | None:
+    """The minimiser ``z`` and how it was found: ``"kkt"`` (:func:`polish` from ``guess`` and
+    ``hint``) or ``"enumeration"`` (:func:`solve_by_enumeration`); ``None`` if neither finds one.
+    (``shield.native.SmallQP`` is the same in C, without the near-active tiers.)"""
+    point = polish(h, q, a, b, guess, hint)
+    if point is not None:
+        return point.z, "kkt"
+    point = solve_by_enumeration(h, q, a, b)
+    return None if point is None else (point.z, "enumeration")

@@ -182,3 +182,129 @@ def test_non_finite_states_give_what_the_jax_path_gives(vf):
     jax_out = vf.with_kernel("jax").value_and_grad(x)
     for got, expected in zip(native_out, jax_out):
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=2e-6)  # NaN where NaN
+
+
+# -- the shield's constraint terms and exact small QP, called without XLA ---------------------
+
+
+def _scenes(seed: int, n: int, n_hv: int = 2) -> list[tuple[np.ndarray, np.ndarray]]:
+    """EV and HV states near the posts, some beyond the tiny grid."""
+    rng = np.random.default_rng(seed)
+    scenes = []
+    for _ in range(n):
+        ego = np.array([rng.uniform(-2, 5), rng.uniform(-1.5, 1.5), rng.uniform(-7, 7), rng.uniform(0, 1.6)])
+        hvs = np.column_stack([ego[0] + rng.uniform(-4, 4, n_hv), rng.uniform(-1.5, 1.5, n_hv),
+                               rng.uniform(-4, 4, n_hv), rng.uniform(0, 2.0, n_hv)])
+        scenes.append((ego, hvs))
+    return scenes
+
+
+@pytest.mark.parametrize("n_hv, n_nearest", [(2, 3), (0, 3), (3, 0), (1, 5)])
+def test_native_filter_terms_equal_the_jitted_jax_terms(tiny_value_functions, n_hv, n_nearest):
+    from highway_uturn.constants import HV_CONTROL_BOX, POSTS_XY
+    from shield.filter import _constraint_terms
+
+    vfs = tiny_value_functions
+    terms = native.filter_terms(vfs.hv, vfs.post, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high)
+    assert isinstance(terms, native.FilterTerms)
+    jax_hv, jax_post = vfs.hv.with_kernel("jax"), vfs.post.with_kernel("jax")
+    by_jax = jax.jit(_constraint_terms, static_argnames=("n_posts",))
+    posts = np.asarray(POSTS_XY, float)
+    for ego, hvs in _scenes(n_hv + 10 * n_nearest, 60, n_hv):
+        got = terms(ego, hvs, posts, n_nearest)
+        vehicles = np.vstack([ego, hvs]).astype(np.float32)
+        want = np.asarray(by_jax(jax_hv, jax_post, vehicles, jnp.asarray(posts, jnp.float32), n_posts=n_nearest))
+        assert got.shape == (n_hv + n_nearest, 5)
+        np.testing.assert_array_equal(got[:, 4], want[:, 4])  # the same posts, nearest first
+        np.testing.assert_allclose(got[:, :4], want[:, :4], rtol=2e-5, atol=2e-5)
+
+
+def test_native_filter_terms_buffers_grow_and_results_are_fresh(tiny_value_functions):
+    from highway_uturn.constants import HV_CONTROL_BOX, POSTS_XY
+
+    vfs = tiny_value_functions
+    terms = native.filter_terms(vfs.hv, vfs.post, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high)
+    posts = np.asarray(POSTS_XY, float)
+    ego, hvs = _scenes(0, 1)[0]
+    first = terms(ego, hvs, posts, 3)
+    many = np.tile(hvs, (20, 1))  # 40 HVs and 300 posts: beyond the first buffers
+    big = terms(ego, many, np.tile(posts, (10, 1)), 3)
+    np.testing.assert_array_equal(big[:2], first[:2])
+    again = terms(ego, hvs, posts, 3)
+    np.testing.assert_array_equal(again, first)
+    assert not np.shares_memory(again, first)
+    with pytest.raises(ValueError, match="bad counts"):
+        terms(ego, hvs, posts, posts.shape[0] + 1)
+
+
+def test_filter_terms_follow_the_kernel_choice(tiny_value_functions):
+    from highway_uturn.constants import HV_CONTROL_BOX
+    from shield.filter import SafetyFilter
+
+    vfs = tiny_value_functions
+    assert native.filter_terms(vfs.hv.with_kernel("jax"), vfs.post, HV_CONTROL_BOX.low, HV_CONTROL_BOX.high) is None
+    assert SafetyFilter(vfs.hv, vfs.post)._native_terms is not None
+    assert SafetyFilter(vfs.hv.with_kernel("jax"), vfs.post.with_kernel("jax"))._native_terms is None
+
+
+def test_the_filter_gives_the_same_answer_with_and_without_the_native_path(tiny_value_functions):
+    from highway_uturn.constants import EV_CONTROL_BOX, POSTS_XY
+    from shield.filter import SafetyFilter
+
+    vfs = tiny_value_functions
+    fast = SafetyFilter(vfs.hv, vfs.post)
+    slow = SafetyFilter(vfs.hv.with_kernel("jax"), vfs.post.with_kernel("jax"))
+    rng = np.random.default_rng(3)
+    statuses = set()
+    for ego, hvs in _scenes(3, 80):
+        u_nom = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+        a, b = fast(ego, hvs, POSTS_XY, u_nom), slow(ego, hvs, POSTS_XY, u_nom)
+        assert a.labels == b.labels
+        np.testing.assert_allclose(a.values, b.values, rtol=2e-5, atol=2e-5)
+        if a.status == b.status:  # a constraint within float32 rounding of binding may flip it
+            np.testing.assert_allclose(a.control, b.control, atol=1e-3)
+        statuses.add(a.status)
+    assert {"NOMINAL_FEASIBLE", "PIQP_SOLVED"} <= statuses
+
+
+def _random_qp(rng: np.random.Generator, m: int) -> tuple[np.ndarray, ...]:
+    """A CBVF-QP-like problem over ``z = [w, a, ε]``: rows, slack column, bounds as rows."""
+    rows = rng.normal(size=(m, 2)) * rng.choice([0.0, 0.05, 1.0, 5.0], size=(m, 1))
+    if rng.random() < 0.3:
+        rows[:, rng.integers(2)] = 0.0
+    a = np.vstack([np.column_stack([rows, np.ones(m)]),
+                   [[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]]])
+    b = np.concatenate([rng.normal(size=m) * rng.choice([0.1, 1.0, 10.0]), [-1.0, -1.0, -2.0, -1.0, 0.0]])
+    u_nom = rng.uniform(-2, 2, 2)
+    return np.array([2.0, 2.0, 2e8]), np.array([-2 * u_nom[0], -2 * u_nom[1], 0.0]), a, b
+
+
+def test_native_small_qp_equals_the_python_solver():
+    from shield import small_qp
+
+    solver = native.small_qp_solver()
+    assert solver is not None
+    rng = np.random.default_rng(0)
+    hows = set()
+    for trial in range(300):
+        h, q, a, b = _random_qp(rng, int(rng.integers(1, 6)))
+        reference = small_qp.solve_by_enumeration(h, q, a, b)
+        assert reference is not None
+        for hint in (reference.active, (), tuple(range(min(3, b.size)))):
+            z, how = solver(h, q, a, b, hint)
+            # another set may pass the same KKT check (feasibility to 1e-9 of the row's scale)
+            np.testing.assert_allclose(z, reference.z, rtol=1e-8, atol=1e-8)
+            if hint == reference.active:
+                assert how == "kkt"
+            hows.add(how)
+    assert hows == {"kkt", "enumeration"}
+
+
+def test_native_small_qp_refuses_what_it_cannot_hold_and_reports_infeasible():
+    solver = native.small_qp_solver()
+    with pytest.raises(ValueError, match="n <= 4"):
+        solver(np.ones(5), np.zeros(5), np.zeros((2, 5)), np.zeros(2))
+    with pytest.raises(ValueError, match="m <= 32"):
+        solver(np.ones(2), np.zeros(2), np.zeros((33, 2)), np.zeros(33))
+    # z >= 1 and -z >= 0: infeasible
+    assert solver(np.ones(1), np.zeros(1), np.array([[1.0], [-1.0]]), np.array([1.0, 0.0])) is None

@@ -7,6 +7,7 @@ import pytest
 
 from _shield_helpers import best_margin, exact_qp
 from highway_uturn.constants import EV_CONTROL_BOX
+from shield import native
 from shield.filter import CBVFQP, DEFAULT_C_EPS
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
@@ -43,8 +44,13 @@ def _instance(rng, k):
     return rows, rhs, u_nom
 
 
+@pytest.mark.parametrize("exact", ["native", "python"])
 @pytest.mark.parametrize("k", [1, 3, 5])
-def test_piqp_matches_exact_solver(k):
+def test_piqp_matches_exact_solver(k, exact, monkeypatch):
+    if exact == "python":  # the polish without the native library (shield.small_qp)
+        monkeypatch.setattr(native, "small_qp_solver", lambda: None)
+    else:
+        assert native.small_qp_solver() is not None
     rng = np.random.default_rng(k)
     qp = CBVFQP(DEFAULT_C_EPS)
     n_infeasible = 0
