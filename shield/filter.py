@@ -34,6 +34,7 @@ Units: states ``[px, py, θ, v]`` (m, m, rad, m/s), controls ``[w, a]`` (rad/s, 
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -314,13 +315,15 @@ class CBVFQP:
             return QPSolution(z, status_name, iterations, "none", t1 - t0)
         # the same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows
         h = np.array([2.0, 2.0, 2.0 * self.c_eps])
-        a = np.vstack([g, _BOUND_ROWS])
-        b = np.concatenate([rhs, [low[0], -high[0], low[1], -high[1], 0.0]])
+        a = np.concatenate([g, _BOUND_ROWS])
+        b = np.concatenate([rhs, (low[0], -high[0], low[1], -high[1], 0.0)])
         r = solver.result
-        # PIQP's own active-set guess: multiplier larger than slack (rows, then bounds)
-        dual = np.concatenate([r.z_l, [r.z_bl[0], r.z_bu[0], r.z_bl[1], r.z_bu[1], r.z_bl[2]]])
-        slack = np.concatenate([r.s_l, [r.s_bl[0], r.s_bu[0], r.s_bl[1], r.s_bu[1], r.s_bl[2]]])
-        hint = tuple(int(i) for i in np.flatnonzero(dual > slack))
+        # PIQP's own active-set guess: multiplier larger than slack (rows, then bounds); each
+        # attribute of PIQP's result is a fresh array: read once
+        z_bl, z_bu, s_bl, s_bu = r.z_bl, r.z_bu, r.s_bl, r.s_bu
+        dual = np.concatenate([r.z_l, [z_bl[0], z_bu[0], z_bl[1], z_bu[1], z_bl[2]]])
+        slack = np.concatenate([r.s_l, [s_bl[0], s_bu[0], s_bl[1], s_bu[1], s_bl[2]]])
+        hint = tuple(np.flatnonzero(dual > slack).tolist())
         exact = native.small_qp_solver()
         found = exact(h, c, a, b, hint) if exact is not None else small_qp.exact_minimiser(h, c, a, b, z, hint)
         if found is None:  # cannot happen for a feasible QP; keep PIQP's answer, say so
@@ -438,7 +441,7 @@ class SafetyFilter:
 
     def alpha(self, h: np.ndarray) -> np.ndarray:
         """The extended class-K function ``α(h) = k_α h + k_cubic h³`` (units of V per s)."""
-        return self.k_alpha * h + self.k_cubic * h**3
+        return h * (self.k_alpha + self.k_cubic * h * h)
 
     def constraints(self, ego: Any, hvs: Any, posts: Any) -> Constraints:
         """The constraints the filter would impose at this state (validated inputs, as
@@ -457,12 +460,13 @@ class SafetyFilter:
             vehicles[0], vehicles[1:] = ego, hvs
             terms = np.asarray(self._terms(self.hv_vf, self.post_vf, vehicles,
                                            self._device_posts(posts), n_posts=n_post), dtype=float)
-        rows = terms[:, 1:3]
-        # Lie derivatives come from float32 JAX: entries below its resolution are noise, and
-        # with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into 0.04 rad/s.
-        rows = np.where(np.abs(rows) < ROW_NOISE, 0.0, rows)
-        return Constraints(_kinds(n_hv, n_post), _labels(n_hv, terms[n_hv:, 4]), terms[:, 0],
-                           rows, terms[:, 3] + self.alpha(terms[:, 0] - self.value_margin))
+        rows, values = terms[:, 1:3], terms[:, 0]
+        # Lie derivatives come from float32 tables: entries below their resolution are noise,
+        # and with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into
+        # 0.04 rad/s. (In place: ``terms`` is this call's own array.)
+        rows[np.abs(rows) < ROW_NOISE] = 0.0
+        return Constraints(_kinds(n_hv, n_post), _labels(n_hv, terms[n_hv:, 4]), values, rows,
+                           terms[:, 3] + self.alpha(values - self.value_margin))
 
     def _device_posts(self, posts: np.ndarray) -> jax.Array:
         key = (posts.shape, posts.tobytes())
@@ -478,18 +482,20 @@ class SafetyFilter:
         t1 = time.perf_counter()
         kinds, labels, values, rows, offset = (cons.kinds, cons.labels, cons.values, cons.rows,
                                                cons.offsets)
-        rhs = -offset  # constraint form: rows · u + ε ≥ rhs
         low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
-        if not (np.isfinite(values).all() and np.isfinite(rows).all() and np.isfinite(offset).all()):
+        # the offsets carry α(V): a non-finite value makes them non-finite too
+        if not (np.isfinite(offset).all() and np.isfinite(rows).all()):
             return self._fallback(t0, u_nom, values, rows, offset, kinds, labels,
                                   "non-finite value or gradient", t1 - t0, 0.0, 0.0,
                                   STATUS_FALLBACK, 0)
 
-        clipped = np.clip(u_nom, low, high)
-        if (rows @ clipped >= rhs).all():
+        clipped = np.minimum(np.maximum(u_nom, low), high)
+        margins = rows @ clipped + offset
+        if np.minimum.reduce(margins) >= 0.0:  # the sign of a float sum is exact: rows·u ≥ −offset
             t2 = time.perf_counter()
             return self._result(t0, clipped, u_nom, values, rows, offset, 0.0, kinds, labels,
-                                STATUS_NOMINAL, 0, t1 - t0, t2 - t1, 0.0)
+                                STATUS_NOMINAL, 0, t1 - t0, t2 - t1, 0.0, margins=margins)
+        rhs = -offset  # constraint form: rows · u + ε ≥ rhs
 
         t2 = time.perf_counter()
         solution = self._qp.solve(rows, rhs, u_nom)
@@ -500,7 +506,7 @@ class SafetyFilter:
                                   t1 - t0, t2 - t1, solution.solve_time_s, solution.status,
                                   solution.iterations)
         z = solution.z
-        control = np.clip(z[:2], low, high)  # exact to ~1e-9 already; make the box exact
+        control = np.minimum(np.maximum(z[:2], low), high)  # exact to ~1e-9 already; make the box exact
         return self._result(t0, control, u_nom, values, rows, offset, max(float(z[2]), 0.0),
                             kinds, labels, solution.status, solution.iterations, t1 - t0,
                             t2 - t1, solution.solve_time_s, polish=solution.polish,
@@ -512,13 +518,14 @@ class SafetyFilter:
                 rows: np.ndarray, offset: np.ndarray, slack: float, kinds: tuple[str, ...],
                 labels: tuple[str, ...], status: str, iterations: int, query: float,
                 build: float, solve: float, fallback: bool = False,
-                reason: str = "", polish: str = "", polish_time: float = 0.0) -> FilterResult:
+                reason: str = "", polish: str = "", polish_time: float = 0.0,
+                margins: np.ndarray | None = None) -> FilterResult:
         if fallback:  # inputs may be non-finite here; elsewhere they were checked
             with np.errstate(invalid="ignore"):
                 margins = rows @ control + offset
             margins = np.where(np.isfinite(margins), margins, -np.inf)
             values = np.where(np.isfinite(values), values, -np.inf)
-        else:
+        elif margins is None:  # else the caller computed them at this control
             margins = rows @ control + offset
         active = margins + slack <= ACTIVE_TOL
         return FilterResult(control, u_nom, kinds, labels, values, margins, active, float(slack),
@@ -542,7 +549,7 @@ class SafetyFilter:
 
 
 def _modified(control: np.ndarray, u_nom: np.ndarray) -> bool:
-    return bool((np.abs(control - u_nom) > MODIFIED_TOL).any())
+    return bool(np.maximum.reduce(np.abs(control - u_nom)) > MODIFIED_TOL)
 
 
 def _kinds(n_hv: int, n_post: int) -> tuple[str, ...]:
@@ -550,5 +557,10 @@ def _kinds(n_hv: int, n_post: int) -> tuple[str, ...]:
 
 
 def _labels(n_hv: int, post_index: np.ndarray) -> tuple[str, ...]:
+    return _labels_of(n_hv, tuple(post_index.tolist()))
+
+
+@functools.lru_cache(maxsize=1024)  # a control loop meets the same few labels again and again
+def _labels_of(n_hv: int, post_index: tuple[float, ...]) -> tuple[str, ...]:
     posts = tuple(f"post{int(j)}" if j >= 0 else "post?" for j in post_index)
     return tuple(f"hv{i}" for i in range(n_hv)) + posts
