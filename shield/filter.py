@@ -38,7 +38,7 @@ import functools
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -283,28 +283,22 @@ class CBVFQP:
     def solve(self, rows: np.ndarray, rhs: np.ndarray, u_nom: np.ndarray) -> QPSolution:
         """Solve for constraint rows ``(K, 2)``, right-hand sides ``(K,)`` and ``u_nom (2,)``."""
         k = rows.shape[0]
-        g = np.empty((k, 3), order="F")
-        g[:, :2] = rows
-        g[:, 2] = 1.0
         rhs = np.ascontiguousarray(rhs, dtype=float)
-        c = np.array([-2.0 * u_nom[0], -2.0 * u_nom[1], 0.0])
-        low, high = self.box.low, self.box.high
+        work = self._solvers.get(k)
+        if work is None:
+            work = self._setup(k)
+        # PIQP copies what it is given: the workspace's arrays are reused call after call
+        work.g[:, :2] = rows
+        work.c[:2] = u_nom
+        work.c[:2] *= -2.0
         t0 = time.perf_counter()
-        solver = self._solvers.get(k)
-        if solver is None:
-            solver = piqp.DenseSolver()
-            solver.settings.verbose = False
-            solver.settings.max_iter = self.max_iter
-            solver.setup(P=np.diag([2.0, 2.0, 2.0 * self.c_eps]), c=c, G=g, h_l=rhs,
-                         h_u=np.full(k, np.inf), x_l=np.array([low[0], low[1], 0.0]),
-                         x_u=np.array([high[0], high[1], np.inf]))
-            self._solvers[k] = solver
-        else:
-            solver.update(c=c, G=g, h_l=rhs)
+        solver = work.solver
+        solver.update(c=work.c, G=work.g, h_l=rhs)
         status = solver.solve()
-        z = np.array(solver.result.x, dtype=float)
+        result = solver.result
+        z = np.array(result.x, dtype=float)
         status_name = getattr(status, "name", str(status))
-        iterations = int(solver.result.info.iter)
+        iterations = int(result.info.iter)
         t1 = time.perf_counter()
         if status != piqp.PIQP_SOLVED or not np.isfinite(z).all():
             self._solvers.pop(k, None)  # start the next call from a fresh setup
@@ -313,22 +307,51 @@ class CBVFQP:
             # No real slack: every term is O(1) and PIQP's 1e-8 tolerances hold (measured
             # ≤ 3e-8 against the exact solver); polishing would only cost time.
             return QPSolution(z, status_name, iterations, "none", t1 - t0)
-        # the same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows
-        h = np.array([2.0, 2.0, 2.0 * self.c_eps])
-        a = np.concatenate([g, _BOUND_ROWS])
-        b = np.concatenate([rhs, (low[0], -high[0], low[1], -high[1], 0.0)])
-        r = solver.result
-        # PIQP's own active-set guess: multiplier larger than slack (rows, then bounds); each
-        # attribute of PIQP's result is a fresh array: read once
-        z_bl, z_bu, s_bl, s_bu = r.z_bl, r.z_bu, r.s_bl, r.s_bu
-        dual = np.concatenate([r.z_l, [z_bl[0], z_bu[0], z_bl[1], z_bu[1], z_bl[2]]])
-        slack = np.concatenate([r.s_l, [s_bl[0], s_bu[0], s_bl[1], s_bu[1], s_bl[2]]])
+        # The same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows, and PIQP's own
+        # active-set guess: multiplier larger than slack (rows, then bounds). Each attribute
+        # of PIQP's result is a fresh array: read once.
+        work.a[:k] = work.g
+        work.b[:k] = rhs
+        z_bl, z_bu, s_bl, s_bu = result.z_bl, result.z_bu, result.s_bl, result.s_bu
+        dual = np.concatenate([result.z_l, (z_bl[0], z_bu[0], z_bl[1], z_bu[1], z_bl[2])])
+        slack = np.concatenate([result.s_l, (s_bl[0], s_bu[0], s_bl[1], s_bu[1], s_bl[2])])
         hint = tuple(np.flatnonzero(dual > slack).tolist())
         exact = native.small_qp_solver()
-        found = exact(h, c, a, b, hint) if exact is not None else small_qp.exact_minimiser(h, c, a, b, z, hint)
+        found = (exact(work.h, work.c, work.a, work.b, hint) if exact is not None
+                 else small_qp.exact_minimiser(work.h, work.c, work.a, work.b, z, hint))
         if found is None:  # cannot happen for a feasible QP; keep PIQP's answer, say so
             return QPSolution(z, status_name, iterations, "", t1 - t0, time.perf_counter() - t1)
         return QPSolution(found[0], status_name, iterations, found[1], t1 - t0, time.perf_counter() - t1)
+
+    def _setup(self, k: int) -> "_Workspace":
+        """PIQP's dense solver for ``k`` constraints (``P`` and the bounds never change) and
+        the arrays one call fills in."""
+        low, high = self.box.low, self.box.high
+        h = np.array([2.0, 2.0, 2.0 * self.c_eps])
+        g = np.ones((k, 3), order="F")  # [rows | 1]: the slack's column
+        c = np.zeros(3)
+        solver = piqp.DenseSolver()
+        solver.settings.verbose = False
+        solver.settings.max_iter = self.max_iter
+        solver.setup(P=np.diag(h), c=c, G=g, h_l=np.zeros(k), h_u=np.full(k, np.inf),
+                     x_l=np.array([low[0], low[1], 0.0]), x_u=np.array([high[0], high[1], np.inf]))
+        work = _Workspace(solver, h, g, c, np.concatenate([g, _BOUND_ROWS]),
+                          np.concatenate([np.zeros(k), (low[0], -high[0], low[1], -high[1], 0.0)]))
+        self._solvers[k] = work
+        return work
+
+
+class _Workspace(NamedTuple):
+    """One constraint count's PIQP solver and arrays: ``h`` the Hessian's diagonal, ``g`` the
+    constraint matrix ``[rows | 1]``, ``c`` the linear cost, ``a``/``b`` the polish's ``A z ≥ b``
+    (the bounds as the last rows)."""
+
+    solver: Any
+    h: np.ndarray
+    g: np.ndarray
+    c: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
 
 
 _BOUND_ROWS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
