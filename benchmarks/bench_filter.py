@@ -14,10 +14,13 @@ constraints bind) and random nominal controls are sorted by what the filter had 
 - ``qp``: PIQP solves a QP that needs no slack (its own answer is exact);
 - ``qp+polish``: the QP needs slack; PIQP's answer is polished by the exact active-set step.
 
-For each class it prints the median and mean wall time per call, value and gradient queries
-included, and the split: JAX (relative states, values, gradients, Lie derivatives, one host
-copy), QP build (numpy), PIQP (update + solve), polish. It also times PIQP alone on the same
-QPs and the jitted JAX function alone. Timings on a shared 2-core machine are noisy: the
+For each class it prints the median and minimum wall time per call, value and gradient
+queries included, and the split: terms (input checks, relative states, values, gradients, Lie
+derivatives), QP build (numpy), PIQP (update + solve), polish. It does so for the default
+filter (the constraint terms and the exact polish in the native library, called without XLA)
+and, in the same run, for the reference without it (the jitted JAX terms, the pure-Python
+polish), with the ratio of the medians. It also times PIQP alone on the same QPs and both
+kinds of constraint terms alone. Timings on a shared 2-core machine are noisy: the
 medians are what a loaded machine gives, the minima what it gives when it is momentarily free.
 
 Back-to-back calls are the optimistic case. A control loop calls the shield once per step,
@@ -29,11 +32,13 @@ pure-Python loop of similar length the same way, for the machine's share.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, POSTS_XY, SPEED_MAX
+from shield import native
 from shield.filter import SafetyFilter
 from shield.value_function import load_value_functions
 
@@ -75,10 +80,15 @@ def main() -> None:
 
     vfs = load_value_functions(args.preset, progress=True)
     shield = SafetyFilter.from_value_functions(vfs)
+    # The same filter without the native library: the constraint terms from the jitted JAX
+    # function, the exact polish in pure Python (shield.small_qp). Timed in the same run.
+    reference = SafetyFilter(vfs.hv.with_kernel("jax"), vfs.post.with_kernel("jax"))
     rng = np.random.default_rng(args.seed)
     scenes = random_scenes(rng, args.states)
-    for ego, hvs, u_nom in scenes[:20]:  # compile every shape, build the PIQP solver
+    for ego, hvs, u_nom in scenes[:20]:  # compile every shape, build the PIQP solvers
         shield(ego, hvs, POSTS_XY, u_nom)
+        with _without_native_polish():
+            reference(ego, hvs, POSTS_XY, u_nom)
 
     by_class: dict[str, list] = {}
     for scene in scenes:
@@ -88,26 +98,16 @@ def main() -> None:
           f"{'synchronous' if args.sync else 'asynchronous (JAX default)'} CPU dispatch, "
           f"{args.repeats} calls per scene; times in microseconds (median / min: the min approximates "
           f"an unloaded machine)")
-    header = f"{'class':<10} {'scenes':>6} {'total':>15} {'JAX':>13} {'build':>11} {'PIQP':>11} {'polish':>11}"
-    print(header)
-    for name in ("nominal", "qp", "qp+polish", "fallback"):
-        group = by_class.get(name, [])
-        if not group:
-            print(f"{name:<10} {0:>6}")
-            continue
-        parts = {k: [] for k in ("total", "query", "build", "solve", "polish")}
-        for ego, hvs, u_nom in group:
-            for _ in range(args.repeats):
-                started = time.perf_counter()
-                result = shield(ego, hvs, POSTS_XY, u_nom)
-                parts["total"].append(time.perf_counter() - started)
-                parts["query"].append(result.query_time_s)
-                parts["build"].append(result.build_time_s)
-                parts["solve"].append(result.solve_time_s)
-                parts["polish"].append(result.polish_time_s)
-        cells = [f"{np.median(v) * 1e6:6.1f}/{np.min(v) * 1e6:6.1f}" for v in parts.values()]
-        print(f"{name:<10} {len(group):>6} {cells[0]:>15} {cells[1]:>13} {cells[2]:>11} "
-              f"{cells[3]:>11} {cells[4]:>11}")
+    medians = {}
+    for label, filt in (("native (the default)", shield), ("reference: jitted JAX terms, pure-Python polish", reference)):
+        if filt._native_terms is None and filt is shield:
+            label = "the default, native library off"
+        print(f"-- {label}")
+        with _without_native_polish() if filt is reference else contextlib.nullcontext():
+            medians[filt is shield] = time_classes(filt, by_class, args.repeats)
+    ratios = ", ".join(f"{name} {medians[False][name] / medians[True][name]:.2f}x"
+                       for name in medians[True] if name in medians[False])
+    print(f"median total, reference / default: {ratios}")
 
     # The parts alone: the jitted JAX function, and PIQP on the QPs of the "qp" class.
     ego, hvs, _ = scenes[0]
@@ -120,6 +120,15 @@ def main() -> None:
         times.append(time.perf_counter() - started)
     print(f"JAX constraint terms alone (5 queries + Lie derivatives + host copy): "
           f"median {np.median(times) * 1e6:.1f} us, min {np.min(times) * 1e6:.1f} us")
+    if shield._native_terms is not None:
+        posts_host = np.asarray(POSTS_XY, float)
+        times = []
+        for _ in range(500):
+            started = time.perf_counter()
+            shield._native_terms(ego, hvs, posts_host, 3)
+            times.append(time.perf_counter() - started)
+        print(f"native constraint terms alone (the same, one C call): "
+              f"median {np.median(times) * 1e6:.1f} us, min {np.min(times) * 1e6:.1f} us")
     group = by_class.get("qp", []) + by_class.get("qp+polish", [])
     if group:
         times, iterations = [], []
@@ -136,6 +145,43 @@ def main() -> None:
     idle_timing(shield, by_class.get("nominal", [])[:30], args.idle_ms / 1e3)
 
 
+def time_classes(shield: SafetyFilter, by_class: dict[str, list], repeats: int) -> dict[str, float]:
+    """Print the per-class table for ``shield``; return each class's median total (s)."""
+    print(f"{'class':<10} {'scenes':>6} {'total':>15} {'terms':>13} {'build':>11} {'PIQP':>11} {'polish':>11}")
+    medians = {}
+    for name in ("nominal", "qp", "qp+polish", "fallback"):
+        group = by_class.get(name, [])
+        if not group:
+            print(f"{name:<10} {0:>6}")
+            continue
+        parts = {k: [] for k in ("total", "query", "build", "solve", "polish")}
+        for ego, hvs, u_nom in group:
+            for _ in range(repeats):
+                started = time.perf_counter()
+                result = shield(ego, hvs, POSTS_XY, u_nom)
+                parts["total"].append(time.perf_counter() - started)
+                parts["query"].append(result.query_time_s)
+                parts["build"].append(result.build_time_s)
+                parts["solve"].append(result.solve_time_s)
+                parts["polish"].append(result.polish_time_s)
+        cells = [f"{np.median(v) * 1e6:6.1f}/{np.min(v) * 1e6:6.1f}" for v in parts.values()]
+        print(f"{name:<10} {len(group):>6} {cells[0]:>15} {cells[1]:>13} {cells[2]:>11} "
+              f"{cells[3]:>11} {cells[4]:>11}")
+        medians[name] = float(np.median(parts["total"]))
+    return medians
+
+
+@contextlib.contextmanager
+def _without_native_polish():
+    """The filter's exact small-QP step in pure Python for the duration."""
+    solver = native.small_qp_solver
+    native.small_qp_solver = lambda: None
+    try:
+        yield
+    finally:
+        native.small_qp_solver = solver
+
+
 def _python_work() -> None:
     total = 0
     for i in range(4000):
@@ -149,7 +195,7 @@ def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
         return
 
     def timed(call) -> tuple[float, float | None]:
-        """Wall time of ``call()`` and, for a shield call, its JAX part."""
+        """Wall time of ``call()`` and, for a shield call, its terms part."""
         started = time.perf_counter()
         result = call()
         return time.perf_counter() - started, (None if result is None else result.query_time_s)
@@ -168,7 +214,7 @@ def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
         jax_part = [[j for _, j in runs if j is not None] for runs in (back_to_back, after_idle)]
         split = ""
         if jax_part[0]:
-            split = f" (JAX part {np.median(jax_part[0]) * 1e6:.0f} us and {np.median(jax_part[1]) * 1e6:.0f} us)"
+            split = f" (terms part {np.median(jax_part[0]) * 1e6:.0f} us and {np.median(jax_part[1]) * 1e6:.0f} us)"
         print(f"{label}: back to back median {wall[0]:.0f} us, after {idle_s * 1e3:.0f} ms "
               f"of sleep {wall[1]:.0f} us{split}")
 

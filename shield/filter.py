@@ -12,14 +12,18 @@ posts (3D value function, no disturbance term). The disturbance minimum over the
 has the closed form ``g · mid − |g| · half`` with ``g = L_GB V``, ``mid``/``half`` the box's
 centre and half-widths.
 
-Time per call is split into three parts (all reported in :class:`FilterResult`):
+Time per call is split into four parts (all reported in :class:`FilterResult`):
 
-1. one jitted JAX function: relative states, the value and gradient queries of every
+1. the constraint terms: relative states, the value and gradient queries of every
    constraint, the Lie derivatives and the disturbance minimum (the 3 nearest posts are
-   chosen inside it too), packed into one ``(K, 5)`` array so that one device-to-host copy
-   suffices;
+   chosen there too), as one ``(K, 5)`` array. On the native library they come from one C
+   function called through ctypes (:class:`shield.native.FilterTerms`): an XLA dispatch
+   costs more than the arithmetic of five queries. Without it (no compiler, value functions
+   on ``kernel="jax"``, stand-ins), from one jitted JAX function and one host copy;
 2. a numpy build of the dense QP over ``z = [w, a, ε]``;
-3. PIQP's dense solver, set up once per constraint count and then only updated.
+3. PIQP's dense solver, set up once per constraint count and then only updated;
+4. when the QP needs slack, the exact polish of PIQP's answer (:mod:`shield.small_qp`; its
+   C twin in the native library).
 
 If the (box-clipped) nominal control already satisfies every constraint with ``ε = 0`` it is
 the QP's exact minimiser, and the solver is skipped (status ``"NOMINAL_FEASIBLE"``). If PIQP
@@ -117,7 +121,8 @@ class FilterResult:
         status: PIQP's status name (e.g. ``"PIQP_SOLVED"``), ``"NOMINAL_FEASIBLE"``,
             ``"NO_CONSTRAINTS"`` or ``"FALLBACK"`` when nothing was solved.
         iterations: PIQP iterations (0 when it was not called).
-        query_time_s: time of the jitted JAX part, host copy included.
+        query_time_s: time of the input checks and the constraint terms (the native library's
+            C function, or the jitted JAX function and its host copy).
         build_time_s: time to build the QP in numpy.
         solve_time_s: time of PIQP's update + solve.
         polish_time_s: time of making PIQP's answer exact (:mod:`shield.small_qp`).
@@ -373,8 +378,10 @@ class SafetyFilter:
     Control bounds are the scenario's ``EV_CONTROL_BOX``; the disturbance bounds
     ``HV_CONTROL_BOX``.
 
-    The filter keeps one PIQP solver per constraint count (set up once, then updated, see
-    :class:`CBVFQP`); that cache is the only mutable state and does not change results.
+    The filter keeps one PIQP solver and its arrays per constraint count (set up once, then
+    updated, see :class:`CBVFQP`); that cache is the only mutable state and does not change
+    results. One filter serves one control loop: it is not meant to be called from several
+    threads at once.
     """
 
     hv_vf: Any
@@ -481,8 +488,9 @@ class SafetyFilter:
         else:
             vehicles = np.empty((1 + n_hv, 4), dtype=np.float32)
             vehicles[0], vehicles[1:] = ego, hvs
-            terms = np.asarray(self._terms(self.hv_vf, self.post_vf, vehicles,
-                                           self._device_posts(posts), n_posts=n_post), dtype=float)
+            # a copy (np.array): a float64 host view of a JAX buffer would be read-only
+            terms = np.array(self._terms(self.hv_vf, self.post_vf, vehicles,
+                                         self._device_posts(posts), n_posts=n_post), dtype=float)
         rows, values = terms[:, 1:3], terms[:, 0]
         # Lie derivatives come from float32 tables: entries below their resolution are noise,
         # and with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into
