@@ -18,6 +18,11 @@ Queries (:func:`value`, :func:`value_and_grad`) take relative states of any batc
 under ``jit`` and ``vmap`` (a vmapped table falls back to the pure-JAX path for that call), and
 :func:`value` is differentiable in ``x`` (its derivative is the kernel's exact gradient);
 :func:`relative_value` takes EV–HV pairs of world states and transforms them in the kernel.
+
+The library also has two plain C functions for the safety filter's control loop, called
+through ctypes so that a call costs no XLA dispatch: :class:`FilterTerms` (the filter's
+constraint terms on the kernel's interpolant) and :class:`SmallQP` (``shield/small_qp.cc``, the
+exact small-QP step of :mod:`shield.small_qp`).
 """
 
 from __future__ import annotations
