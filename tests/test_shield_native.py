@@ -109,12 +109,14 @@ def test_switched_off_the_queries_fall_back_to_jax_with_a_warning(tmp_path):
         "    warnings.simplefilter('always')\n"
         "    print(float(vf.value(jnp.array([1.5, 1.0]))), native.available())\n"
         "print([str(w.message) for w in caught])\n"
+        "print(native.small_qp_solver() is None)\n"
     )
     env = dict(os.environ, DUALSHIELD_NATIVE="0", DUALSHIELD_CACHE_DIR=str(tmp_path))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
-    first, second = out.splitlines()
+    first, second, third = out.splitlines()
     assert first == "7.0 False"  # (1.5, 1.0) on 4 columns: 1.5 * 4 + 1
     assert "native value-function kernel is off ($DUALSHIELD_NATIVE=0)" in second
+    assert third == "True"  # the filter's exact small QP takes the Python path too
 
 
 def _world_pairs(seed: int, batch: tuple[int, ...], other_batch: tuple[int, ...]) -> tuple[jax.Array, jax.Array]:
