@@ -369,7 +369,7 @@ class FilterTerms:
         self._box = np.concatenate([np.asarray(hv_low, float), np.asarray(hv_high, float)])
         self._constants = (ctypes.addressof(self._hv), ctypes.addressof(self._post), self._box.ctypes.data)
         self._lock = threading.Lock()
-        self._grow(4 + 4 * 8 + 2 * 64, 16)
+        self._grow(4 + 4 * 8 + 2 * 64, 16)  # room for 8 HVs and 64 posts; grown on demand
 
     def _grow(self, size: int, rows: int) -> None:
         self._in, self._out = np.empty(size), np.empty((rows, 5))
