@@ -148,22 +148,23 @@ def open_library(cache_dir: str | os.PathLike | None = None) -> ctypes.CDLL:
 
 
 @functools.lru_cache(maxsize=1)
-def _load() -> str | None:
-    """Build, load and register the kernel once per process; ``None`` if it works, else why not."""
+def _load() -> tuple[ctypes.CDLL | None, str | None]:
+    """Build, load and register the kernel once per process: ``(library, None)`` if it works,
+    else ``(None, why not)``."""
     if os.environ.get(ENV_SWITCH, "1") == "0":
-        return f"${ENV_SWITCH}=0"
+        return None, f"${ENV_SWITCH}=0"
     try:
         library = open_library()
         for kind, target in _TARGETS.items():
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, _SYMBOLS[kind])), platform="cpu")
     except (NativeKernelUnavailable, OSError, AttributeError) as error:
-        return str(error)
-    return None
+        return None, str(error)
+    return library, None
 
 
 def available() -> bool:
     """Whether the native kernel is built and registered (builds it on the first call)."""
-    reason = _load()
+    reason = _load()[1]
     if reason is not None:
         _warn_once(reason)
     return reason is None
@@ -171,7 +172,21 @@ def available() -> bool:
 
 def unavailable_reason() -> str | None:
     """Why the native kernel is off (``None`` if it is available)."""
-    return _load()
+    return _load()[1]
+
+
+def _c_function(name: str, argtypes: list[Any], restype: Any) -> Any:
+    """The plain C function ``name`` of the process's loaded library, typed for ctypes.
+
+    Raises:
+        NativeKernelUnavailable: the library is off (see :func:`unavailable_reason`).
+    """
+    library, reason = _load()
+    if library is None:
+        raise NativeKernelUnavailable(f"the native library is off: {reason}")
+    function = getattr(library, name)
+    function.argtypes, function.restype = argtypes, restype
+    return function
 
 
 @functools.lru_cache(maxsize=1)
@@ -358,12 +373,12 @@ class FilterTerms:
     """
 
     def __init__(self, hv_vf: "ValueFunction", post_vf: "ValueFunction", hv_low: Any, hv_high: Any) -> None:
-        function = open_library().dualshield_filter_terms
         pointer = ctypes.c_void_p
-        function.argtypes = [pointer, pointer, pointer, pointer, pointer, ctypes.c_int64, pointer,
-                             ctypes.c_int64, ctypes.c_int64, pointer]
-        function.restype = ctypes.c_char_p
-        self._function = function
+        self._function = _c_function(
+            "dualshield_filter_terms",
+            [pointer, pointer, pointer, pointer, pointer, ctypes.c_int64, pointer, ctypes.c_int64, ctypes.c_int64, pointer],
+            ctypes.c_char_p,
+        )
         # the lattices point into the tables and the box: they live as long as this object
         (self._hv, self._hv_table), (self._post, self._post_table) = _c_lattice(hv_vf), _c_lattice(post_vf)
         self._box = np.concatenate([np.asarray(hv_low, float), np.asarray(hv_high, float)])
@@ -417,18 +432,18 @@ class SmallQP:
     MAX_VARS, MAX_ROWS = 4, 32
 
     def __init__(self) -> None:
-        function = open_library().dualshield_small_qp
         pointer = ctypes.c_void_p
-        function.argtypes = [ctypes.c_int, ctypes.c_int, pointer, pointer, pointer, pointer, pointer,
-                             ctypes.c_int, pointer]
-        function.restype = ctypes.c_int
-        self._function = function
+        self._function = _c_function(
+            "dualshield_small_qp",
+            [ctypes.c_int, ctypes.c_int, pointer, pointer, pointer, pointer, pointer, ctypes.c_int, pointer],
+            ctypes.c_int,
+        )
         n, m = self.MAX_VARS, self.MAX_ROWS
-        self._data = np.zeros(3 * n + m * n + m)  # h, q, z, a, b
+        self._h, self._q, self._z = np.zeros(n), np.zeros(n), np.zeros(n)
+        self._a, self._b = np.zeros(m * n), np.zeros(m)  # a: row-major (m, n)
         self._hint = np.zeros(n, np.int32)
-        base = self._data.ctypes.data
-        self._at = {"h": base, "q": base + 8 * n, "z": base + 16 * n, "a": base + 24 * n}
-        self._hint_at = self._hint.ctypes.data
+        # taking an array's address costs microseconds: once per buffer, not per call
+        self._at = {name: getattr(self, f"_{name}").ctypes.data for name in ("h", "q", "z", "a", "b", "hint")}
         self._lock = threading.Lock()
 
     def __call__(self, h: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray,
@@ -436,20 +451,17 @@ class SmallQP:
         m, n = a.shape
         if not (1 <= n <= self.MAX_VARS and m <= self.MAX_ROWS):
             raise ValueError(f"the native small QP takes n <= {self.MAX_VARS} and m <= {self.MAX_ROWS}, got {(m, n)}")
-        data, at = self._data, 3 * self.MAX_VARS
+        at = self._at
         with self._lock:
-            data[:n] = h
-            data[self.MAX_VARS : self.MAX_VARS + n] = q
-            data[at : at + m * n] = a.reshape(-1)
-            data[at + m * n : at + m * n + m] = b
-            usable = len(hint) <= n
+            self._h[:n], self._q[:n], self._a[: m * n], self._b[:m] = h, q, a.reshape(-1), b
+            usable = len(hint) <= n  # a longer hint cannot be an active set: skip to the enumeration
             if usable:
                 self._hint[: len(hint)] = hint
-            found = self._function(n, m, self._at["h"], self._at["q"], self._at["a"], self._at["a"] + 8 * m * n,
-                                   self._hint_at, len(hint) if usable else n + 1, self._at["z"])
+            found = self._function(n, m, at["h"], at["q"], at["a"], at["b"], at["hint"],
+                                   len(hint) if usable else n + 1, at["z"])
             if found <= 0:
                 return None
-            return data[2 * self.MAX_VARS : 2 * self.MAX_VARS + n].copy(), ("kkt" if found == 1 else "enumeration")
+            return self._z[:n].copy(), ("kkt" if found == 1 else "enumeration")
 
 
 @functools.lru_cache(maxsize=1)
