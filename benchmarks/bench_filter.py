@@ -98,15 +98,16 @@ def main() -> None:
           f"{'synchronous' if args.sync else 'asynchronous (JAX default)'} CPU dispatch, "
           f"{args.repeats} calls per scene; times in microseconds (median / min: the min approximates "
           f"an unloaded machine)")
-    medians = {}
-    for label, filt in (("native (the default)", shield), ("reference: jitted JAX terms, pure-Python polish", reference)):
-        if filt._native_terms is None and filt is shield:
-            label = "the default, native library off"
-        print(f"-- {label}")
-        with _without_native_polish() if filt is reference else contextlib.nullcontext():
-            medians[filt is shield] = time_classes(filt, by_class, args.repeats)
-    ratios = ", ".join(f"{name} {medians[False][name] / medians[True][name]:.2f}x"
-                       for name in medians[True] if name in medians[False])
+    default_title = "native (the default)" if shield._native_terms is not None else "the default, native library off"
+    runs = ((default_title, shield, contextlib.nullcontext),
+            ("reference: jitted JAX terms, pure-Python polish", reference, _without_native_polish))
+    medians = []
+    for title, filt, context in runs:
+        print(f"-- {title}")
+        with context():
+            medians.append(time_classes(filt, by_class, args.repeats))
+    default, slower = medians
+    ratios = ", ".join(f"{name} {slower[name] / default[name]:.2f}x" for name in default if name in slower)
     print(f"median total, reference / default: {ratios}")
 
     # The parts alone: the jitted JAX function, and PIQP on the QPs of the "qp" class.
