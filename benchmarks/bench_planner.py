@@ -9,7 +9,9 @@ Breakdown: the parts of one denoising step are jitted and timed on their own at 
 batch size (rollout of ``N_m`` sequences, the batched value queries — on the 4D sections at
 the HVs' fixed speeds, and the 5D queries they replace as the baseline of the same run — the
 rest of the cost, the weights and weighted mean), times ``N_ws``; the shield's time comes from the planner's
-record. The parts do not add up exactly to the fused step (XLA fuses across them).
+record. The parts do not add up exactly to the fused step (XLA fuses across them). First,
+the noise of one denoising step under JAX's own CPU lowering of threefry and under the
+straight-line one the planners register (``planners/threefry.py``), with their ratio.
 
 Usage: ``python benchmarks/bench_planner.py [--samples 2000] [--steps 20] [--grid default]``.
 """
@@ -29,6 +31,7 @@ from highway_uturn.kinematics import unicycle_step
 from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
 from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, nearest_posts, unicycle_rollout
+from planners.threefry import unroll_threefry_on_cpu
 
 HVS = np.array([[-4.0, -0.75, 0.0, 1.4], [-9.0, -0.75, 0.0, 0.9]])
 
@@ -165,6 +168,21 @@ def post_field_report(planner: DiffusionPlanner) -> None:
           f" outside: max overestimate {max(0.0, float(error[~inside].max(initial=0.0))):.3f}")
 
 
+def threefry_report(config: DiffusionConfig) -> None:
+    """One denoising step's noise under JAX's own CPU lowering of threefry and under the
+    straight-line one the planners register (:mod:`planners.threefry`), in this run."""
+    shape = (config.n_samples - 1, config.horizon, 2)
+    key = jax.random.PRNGKey(0)
+    rolled = jax.jit(lambda k: jax.random.normal(k, shape))
+    rolled_time, rolled_bits = _time(rolled, key), np.asarray(rolled(key))
+    applied = unroll_threefry_on_cpu()
+    straight = jax.jit(lambda k: jax.random.normal(k, shape))
+    straight_time, same = _time(straight, key), np.array_equal(rolled_bits, np.asarray(straight(key)))
+    second = "straight-line" if applied else "no straight-line rule found, JAX's again"
+    print(f"noise of one denoising step {shape}: JAX's CPU lowering {rolled_time * 1e3:.2f} ms, "
+          f"{second} {straight_time * 1e3:.2f} ms ({rolled_time / straight_time:.2f}x), same bits: {same}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=2000)
@@ -175,6 +193,7 @@ def main() -> None:
     config = DiffusionConfig(n_samples=args.samples)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; N_m={config.n_samples}, N={config.horizon}, "
           f"N_d={config.n_denoise}, N_ws={config.n_warm}, 2 HVs, {3} shield posts")
+    threefry_report(config)  # before any planner registers the straight-line lowering
     for name in args.planners.split(","):
         if name == "dualshield":
             from shield.value_function import load_value_functions

@@ -34,6 +34,7 @@ import numpy as np
 from jax import Array
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, ControlBox
+from planners.threefry import unroll_threefry_on_cpu
 
 
 @dataclass(frozen=True)
@@ -248,8 +249,10 @@ def make_denoiser(
     warm starts share one compilation. ``params`` is any pytree the cost reads (HV
     predictions, posts, value functions); it is an argument, not a constant, so a new scene
     does not recompile. Cached on ``(config, rollout, cost)``: pass module-level or cached
-    functions to share compilations between planners.
+    functions to share compilations between planners. Calls
+    :func:`planners.threefry.unroll_threefry_on_cpu`.
     """
+    unroll_threefry_on_cpu()  # the same draws, 15 ms less per control step on a CPU
     impl = functools.partial(_denoise_impl, config, rollout, cost)
 
     @jax.jit

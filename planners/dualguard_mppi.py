@@ -47,6 +47,7 @@ from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
+from planners.threefry import unroll_threefry_on_cpu
 from shield.relative import (
     hv_control_jacobian,
     post_control_jacobian,
@@ -344,8 +345,10 @@ def make_mppi_step(
     ``n_iterations`` is traced, so cold and warm steps share one compilation (one per
     ``(M, P)``). ``vfs`` is a :class:`shield.value_function.SafetyValueFunctions` (an
     argument, so new value functions do not recompile). ``safety`` says whether ``cost``
-    reads the value functions from the scene (``"hj"``). Cached on its arguments.
+    reads the value functions from the scene (``"hj"``). Cached on its arguments. Calls
+    :func:`planners.threefry.unroll_threefry_on_cpu`.
     """
+    unroll_threefry_on_cpu()  # the same draws, faster on a CPU
     impl = functools.partial(_mppi_step_impl, config, cost, safety)
 
     @jax.jit
