@@ -95,6 +95,10 @@ _FALLBACK_GRAD_TOL = 1e-9
 # the 2 c_ε ε term dominates PIQP's relative stopping test and the control can be off.
 POLISH_ABOVE_SLACK = 1e-6
 
+# The EV box as arrays, built once: ControlBox.low/.high build a new array on every access.
+_EV_LOW, _EV_HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
+_EV_LOW.flags.writeable = _EV_HIGH.flags.writeable = False
+
 STATUS_NOMINAL = "NOMINAL_FEASIBLE"
 STATUS_NO_CONSTRAINTS = "NO_CONSTRAINTS"
 STATUS_FALLBACK = "FALLBACK"
@@ -294,36 +298,34 @@ class CBVFQP:
             work = self._setup(k)
         # PIQP copies what it is given: the workspace's arrays are reused call after call
         work.g[:, :2] = rows
-        work.c[:2] = u_nom
-        work.c[:2] *= -2.0
+        np.multiply(u_nom, -2.0, out=work.c[:2])
         t0 = time.perf_counter()
         solver = work.solver
         solver.update(c=work.c, G=work.g, h_l=rhs)
-        status = solver.solve()
+        status_name = solver.solve().name
         result = solver.result
         z = np.array(result.x, dtype=float)
-        status_name = getattr(status, "name", str(status))
         iterations = int(result.info.iter)
         t1 = time.perf_counter()
-        if status != piqp.PIQP_SOLVED or not np.isfinite(z).all():
+        z_list = z.tolist()  # three numbers: Python's math is cheaper than numpy's here
+        if status_name != "PIQP_SOLVED" or not all(map(math.isfinite, z_list)):
             self._solvers.pop(k, None)  # start the next call from a fresh setup
             return QPSolution(z, status_name, iterations, "", t1 - t0)
-        if z[2] <= POLISH_ABOVE_SLACK:
+        if z_list[2] <= POLISH_ABOVE_SLACK:
             # No real slack: every term is O(1) and PIQP's 1e-8 tolerances hold (measured
             # ≤ 3e-8 against the exact solver); polishing would only cost time.
             return QPSolution(z, status_name, iterations, "none", t1 - t0)
-        # The same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows, and PIQP's own
-        # active-set guess: multiplier larger than slack (rows, then bounds). Each attribute
-        # of PIQP's result is a fresh array: read once.
+        # The same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows (the lower bounds,
+        # then the finite upper ones: PIQP's order), and PIQP's own active-set guess:
+        # multiplier larger than slack. Each attribute of PIQP's result is a fresh array.
         work.a[:k] = work.g
         work.b[:k] = rhs
-        z_bl, z_bu, s_bl, s_bu = result.z_bl, result.z_bu, result.s_bl, result.s_bu
-        dual = np.concatenate([result.z_l, (z_bl[0], z_bu[0], z_bl[1], z_bu[1], z_bl[2])])
-        slack = np.concatenate([result.s_l, (s_bl[0], s_bu[0], s_bl[1], s_bu[1], s_bl[2])])
-        hint = tuple(np.flatnonzero(dual > slack).tolist())
+        dual = np.concatenate((result.z_l, result.z_bl, result.z_bu[:2]))
+        slack = np.concatenate((result.s_l, result.s_bl, result.s_bu[:2]))
+        hint = np.flatnonzero(dual > slack)
         exact = native.small_qp_solver()
         found = (exact(work.h, work.c, work.a, work.b, hint) if exact is not None
-                 else small_qp.exact_minimiser(work.h, work.c, work.a, work.b, z, hint))
+                 else small_qp.exact_minimiser(work.h, work.c, work.a, work.b, z, tuple(hint.tolist())))
         if found is None:  # cannot happen for a feasible QP; keep PIQP's answer, say so
             return QPSolution(z, status_name, iterations, "", t1 - t0, time.perf_counter() - t1)
         return QPSolution(found[0], status_name, iterations, found[1], t1 - t0, time.perf_counter() - t1)
@@ -341,7 +343,7 @@ class CBVFQP:
         solver.setup(P=np.diag(h), c=c, G=g, h_l=np.zeros(k), h_u=np.full(k, np.inf),
                      x_l=np.array([low[0], low[1], 0.0]), x_u=np.array([high[0], high[1], np.inf]))
         work = _Workspace(solver, h, g, c, np.concatenate([g, _BOUND_ROWS]),
-                          np.concatenate([np.zeros(k), (low[0], -high[0], low[1], -high[1], 0.0)]))
+                          np.concatenate([np.zeros(k), (low[0], low[1], 0.0, -high[0], -high[1])]))
         self._solvers[k] = work
         return work
 
@@ -359,7 +361,8 @@ class _Workspace(NamedTuple):
     b: np.ndarray
 
 
-_BOUND_ROWS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0]])
+# z ≥ [w_min, a_min, 0] and −z[:2] ≥ −[w_max, a_max] (ε has no upper bound)
+_BOUND_ROWS = np.array([[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]])
 
 @dataclass(frozen=True)
 class SafetyFilter:
@@ -455,7 +458,7 @@ class SafetyFilter:
         u_nom = check_array("u_nom", u_nom, (2,))
         n_hv, n_post = hvs.shape[0], min(self.n_posts, posts.shape[0])
         if n_hv + n_post == 0:
-            control = np.clip(u_nom, EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+            control = np.minimum(np.maximum(u_nom, _EV_LOW), _EV_HIGH)
             empty = np.zeros(0)
             return FilterResult(control, u_nom, (), (), empty, empty, np.zeros(0, bool), 0.0,
                                 _modified(control, u_nom), STATUS_NO_CONSTRAINTS, 0, 0.0, 0.0,
@@ -479,10 +482,14 @@ class SafetyFilter:
         ego = check_array("ego", ego, (4,))
         hvs = check_array("hvs", hvs, (None, 4))
         posts = check_array("posts", posts, (None, 2))
-        return self._constraints(ego, hvs, posts, hvs.shape[0], min(self.n_posts, posts.shape[0]))
+        n_hv, n_post = hvs.shape[0], min(self.n_posts, posts.shape[0])
+        terms, labels = self._constraints(ego, hvs, posts, n_hv, n_post)
+        return Constraints(_kinds(n_hv, n_post), labels, terms[:, 0], terms[:, 1:3], terms[:, 3])
 
     def _constraints(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, n_hv: int,
-                     n_post: int) -> Constraints:
+                     n_post: int) -> tuple[np.ndarray, tuple[str, ...]]:
+        """``(K, 4)`` columns ``[V, L_GA V (2), offset]`` (see :class:`Constraints`) and the
+        labels; the control loop reads the columns as views of one array."""
         if self._native_terms is not None:
             terms = self._native_terms(ego, hvs, posts, n_post)
         else:
@@ -491,13 +498,14 @@ class SafetyFilter:
             # a copy (np.array): a float64 host view of a JAX buffer would be read-only
             terms = np.array(self._terms(self.hv_vf, self.post_vf, vehicles,
                                          self._device_posts(posts), n_posts=n_post), dtype=float)
+        # In place: ``terms`` is this call's own array.
         rows, values = terms[:, 1:3], terms[:, 0]
         # Lie derivatives come from float32 tables: entries below their resolution are noise,
         # and with ε > 0 the multiplier 2 c_ε ε (~1e7) would turn 1e-8 of noise into
-        # 0.04 rad/s. (In place: ``terms`` is this call's own array.)
+        # 0.04 rad/s.
         rows[np.abs(rows) < ROW_NOISE] = 0.0
-        return Constraints(_kinds(n_hv, n_post), _labels(n_hv, terms[n_hv:, 4]), values, rows,
-                           terms[:, 3] + self.alpha(values - self.value_margin))
+        terms[:, 3] += self.alpha(values - self.value_margin)
+        return terms[:, :4], _labels(n_hv, terms[n_hv:, 4])
 
     def _device_posts(self, posts: np.ndarray) -> jax.Array:
         key = (posts.shape, posts.tobytes())
@@ -509,18 +517,17 @@ class SafetyFilter:
 
     def _filter(self, t0: float, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray,
                 u_nom: np.ndarray, n_hv: int, n_post: int) -> FilterResult:
-        cons = self._constraints(ego, hvs, posts, n_hv, n_post)
+        terms, labels = self._constraints(ego, hvs, posts, n_hv, n_post)
         t1 = time.perf_counter()
-        kinds, labels, values, rows, offset = (cons.kinds, cons.labels, cons.values, cons.rows,
-                                               cons.offsets)
-        low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
+        kinds = _kinds(n_hv, n_post)
+        values, rows, offset = terms[:, 0], terms[:, 1:3], terms[:, 3]
         # the offsets carry α(V): a non-finite value makes them non-finite too
-        if not (np.isfinite(offset).all() and np.isfinite(rows).all()):
+        if not np.isfinite(terms).all():
             return self._fallback(t0, u_nom, values, rows, offset, kinds, labels,
                                   "non-finite value or gradient", t1 - t0, 0.0, 0.0,
                                   STATUS_FALLBACK, 0)
 
-        clipped = np.minimum(np.maximum(u_nom, low), high)
+        clipped = np.minimum(np.maximum(u_nom, _EV_LOW), _EV_HIGH)
         margins = rows @ clipped + offset
         if np.minimum.reduce(margins) >= 0.0:  # the sign of a float sum is exact: rows·u ≥ −offset
             t2 = time.perf_counter()
@@ -537,7 +544,7 @@ class SafetyFilter:
                                   t1 - t0, t2 - t1, solution.solve_time_s, solution.status,
                                   solution.iterations)
         z = solution.z
-        control = np.minimum(np.maximum(z[:2], low), high)  # exact to ~1e-9 already; make the box exact
+        control = np.minimum(np.maximum(z[:2], _EV_LOW), _EV_HIGH)  # exact to ~1e-9 already; make the box exact
         return self._result(t0, control, u_nom, values, rows, offset, max(float(z[2]), 0.0),
                             kinds, labels, solution.status, solution.iterations, t1 - t0,
                             t2 - t1, solution.solve_time_s, polish=solution.polish,
@@ -567,8 +574,7 @@ class SafetyFilter:
                   offset: np.ndarray, kinds: tuple[str, ...], labels: tuple[str, ...],
                   why: str, query: float, build: float, solve: float, status: str,
                   iterations: int) -> FilterResult:
-        low, high = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
-        control, critical = fallback_control(values, rows, u_nom, low, high)
+        control, critical = fallback_control(values, rows, u_nom, _EV_LOW, _EV_HIGH)
         used = labels[critical] if critical >= 0 else "none usable: brake straight"
         with np.errstate(invalid="ignore"):
             margins = rows @ control + offset
@@ -580,7 +586,8 @@ class SafetyFilter:
 
 
 def _modified(control: np.ndarray, u_nom: np.ndarray) -> bool:
-    return bool(np.maximum.reduce(np.abs(control - u_nom)) > MODIFIED_TOL)
+    (w, a), (w_nom, a_nom) = control.tolist(), u_nom.tolist()  # two numbers: Python's math
+    return abs(w - w_nom) > MODIFIED_TOL or abs(a - a_nom) > MODIFIED_TOL
 
 
 def _kinds(n_hv: int, n_post: int) -> tuple[str, ...]:

@@ -38,7 +38,7 @@ import tempfile
 import threading
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -447,7 +447,7 @@ class SmallQP:
         self._lock = threading.Lock()
 
     def __call__(self, h: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray,
-                 hint: tuple[int, ...] = ()) -> tuple[np.ndarray, str] | None:
+                 hint: Sequence[int] = ()) -> tuple[np.ndarray, str] | None:
         m, n = a.shape
         if not (1 <= n <= self.MAX_VARS and m <= self.MAX_ROWS):
             raise ValueError(f"the native small QP takes n <= {self.MAX_VARS} and m <= {self.MAX_ROWS}, got {(m, n)}")

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
+
+# Up to this many elements the finiteness check runs on Python floats: for the control loop's
+# handful of numbers it is 5x cheaper than a numpy ufunc and its reduction (0.3 against 1.7 µs).
+_SMALL = 64
 
 
 def check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -14,9 +19,13 @@ def check_array(name: str, value: Any, shape: tuple[int | None, ...]) -> np.ndar
         ValueError: naming ``name``, when the shape differs or a value is NaN or infinite.
     """
     array = np.asarray(value, dtype=float)
-    if array.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, array.shape)):
+    if array.shape != shape and (
+        array.ndim != len(shape) or not all(s is None or s == n for s, n in zip(shape, array.shape))
+    ):
         wanted = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {wanted}, got {array.shape}")
-    if not np.isfinite(array).all():  # the method: np.all's dispatch costs µs per call
+    finite = (all(map(math.isfinite, array.ravel().tolist())) if array.size <= _SMALL
+              else np.isfinite(array).all())
+    if not finite:
         raise ValueError(f"{name} must be finite, got {array!r}")
     return array
