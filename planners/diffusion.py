@@ -252,7 +252,7 @@ def make_denoiser(
     functions to share compilations between planners. Calls
     :func:`planners.threefry.unroll_threefry_on_cpu`.
     """
-    unroll_threefry_on_cpu()  # the same draws, 15 ms less per control step on a CPU
+    unroll_threefry_on_cpu()  # the same draws, faster on a CPU
     impl = functools.partial(_denoise_impl, config, rollout, cost)
 
     @jax.jit

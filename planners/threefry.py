@@ -1,17 +1,19 @@
-"""JAX's threefry hash lowered as straight-line code on the CPU: the same bits, 2.5× faster.
+"""JAX's threefry hash lowered as straight-line code on the CPU: the same bits, 2.5–5× faster.
 
 JAX lowers its ``threefry2x32`` primitive, the hash behind ``jax.random`` with the default
 key, as straight-line code on every platform but the CPU. There it lowers it as a rolled loop
 over the hash's five key injections, to keep compile times short. Each trip of that loop
 writes the two ``uint32`` counter arrays to memory and reads them back. For the diffusion
-planners' 199 900 normals per denoising step (``(N_m − 1) × N × 2``), a draw takes 2.9 ms that
-way and 1.2 ms straight-line on the 2-core development machine. That is about 15 ms of
-DualShield's 100 ms control step (``benchmarks/bench_planner.py`` prints which lowering ran).
+planners' 199 900 normals per denoising step (``(N_m − 1) × N × 2``), a draw took 2.9–5.4 ms
+that way and 1.1–1.7 ms straight-line on the 2-core development machine, and DualShield's
+warm control step fell from 101–105 ms to 88–97 ms (``benchmarks/bench_planner.py`` times
+both lowerings in one run; docs/planners.md).
 
 :func:`unroll_threefry_on_cpu` registers JAX's own straight-line lowering for the CPU as well.
 The arithmetic is the same, so every draw keeps its bits. Only computations lowered after
 the call are affected, in this process, for every caller of ``jax.random``: the price is
-JAX's, a longer compile for programs with many distinct random draws. The planner factories
+JAX's reason for the loop, a longer compile for programs with many distinct random draws
+(the planners' first call was not slower). The planner factories
 (:func:`planners.diffusion.make_denoiser`, :func:`planners.dualguard_mppi.make_mppi_step`)
 call it.
 
