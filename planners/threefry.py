@@ -31,7 +31,7 @@ import importlib
 _THREEFRY_MODULES = ("jax._src.random.threefry2x32", "jax._src.prng")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def unroll_threefry_on_cpu() -> bool:
     """Lower ``threefry2x32`` on the CPU with JAX's straight-line rule; ``True`` if it did.
 
