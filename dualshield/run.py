@@ -98,7 +98,9 @@ def main(args: argparse.Namespace) -> int:
     steps = len(log.actions)
     outcome = f"collision with {log.collided_with}" if log.collision else ("success" if metrics.success else "no success")
     which = f"trial {args.trial[0]},{args.trial[1]} (seed {seed})" if args.trial is not None else f"seed {seed}"
-    print(f"{args.planner}, {which}, HVs {', '.join(log.hv_modes)}: {outcome} after {steps} steps")
+    # A successful episode still runs its full length (success is judged over the episode):
+    # the step count says how long the episode ran, the completion time when it succeeded.
+    print(f"{args.planner}, {which}, HVs {', '.join(log.hv_modes)}: {outcome}; the episode ran {steps} steps")
     completion = metrics.completion_time
     print(f"completion time {completion:.1f} s" if not math.isnan(completion) else "completion time -")
     print(f"min clearance paper {metrics.min_clearance_paper:.3f} m, footprint {metrics.min_clearance_footprint:.3f} m")

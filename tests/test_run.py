@@ -17,7 +17,7 @@ def test_run_writes_a_gif_of_the_episode(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "cooperative, cooperative" in printed and "wrote" in printed
     frames = iio.imread(out, index=None)
-    steps = int(printed.split(" after ")[1].split()[0])
+    steps = int(printed.split("the episode ran ")[1].split()[0])
     assert frames.shape[0] == steps + 1 and frames.shape[-1] == 3
     assert not np.array_equal(frames[0], frames[-1])  # things moved
 
