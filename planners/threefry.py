@@ -6,7 +6,7 @@ over the hash's five key injections, to keep compile times short. Each trip of t
 writes the two ``uint32`` counter arrays to memory and reads them back. For the diffusion
 planners' 199 900 normals per denoising step (``(N_m − 1) × N × 2``), a draw took 2.9–5.4 ms
 that way and 1.1–1.7 ms straight-line on the 2-core development machine, and DualShield's
-warm control step fell from 101–105 ms to 88–97 ms (``benchmarks/bench_planner.py`` times
+warm control step fell from 101–105 ms to 86–97 ms (``benchmarks/bench_planner.py`` times
 both lowerings in one run; docs/planners.md).
 
 :func:`unroll_threefry_on_cpu` registers JAX's own straight-line lowering for the CPU as well.
