@@ -16,12 +16,10 @@ constraints bind) and random nominal controls are sorted by what the filter had 
 
 For each class it prints the median and minimum wall time per call, value and gradient
 queries included, and the split: terms (input checks, relative states, values, gradients, Lie
-derivatives), QP build (numpy), PIQP (update + solve), polish. It does so for the default
-filter (the constraint terms and the exact polish in the native library, called without XLA)
-and, in the same run, for the reference without it (the jitted JAX terms, the pure-Python
-polish), with the ratio of the medians. It also times PIQP alone on the same QPs and both
-kinds of constraint terms alone. Timings on a shared 2-core machine are noisy: the
-medians are what a loaded machine gives, the minima what it gives when it is momentarily free.
+derivatives), QP build (numpy), PIQP (update + solve), polish. It also times the parts alone
+in the same run: the jitted constraint terms and PIQP on the same QPs. Timings on a shared
+2-core machine are noisy: the medians are what a loaded machine gives, the minima what it
+gives when it is momentarily free.
 
 Back-to-back calls are the optimistic case. A control loop calls the shield once per step,
 after idling or planning; the last lines time the nominal class after ``--idle-ms`` of sleep
@@ -32,15 +30,13 @@ pure-Python loop of similar length the same way, for the machine's share.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import time
 
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, POSTS_XY, SPEED_MAX
-from shield import native
-from shield.filter import SafetyFilter
-from shield.value_function import load_value_functions
+from shield import load_value_functions
+from shield.filter import SafetyFilter, _jitted_terms
 
 
 def random_scenes(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, ...]]:
@@ -80,15 +76,10 @@ def main() -> None:
 
     vfs = load_value_functions(args.preset, progress=True)
     shield = SafetyFilter.from_value_functions(vfs)
-    # The same filter without the native library: the constraint terms from the jitted JAX
-    # function, the exact polish in pure Python (shield.small_qp). Timed in the same run.
-    reference = SafetyFilter(vfs.hv.with_kernel("jax"), vfs.post.with_kernel("jax"))
     rng = np.random.default_rng(args.seed)
     scenes = random_scenes(rng, args.states)
     for ego, hvs, u_nom in scenes[:20]:  # compile every shape, build the PIQP solvers
         shield(ego, hvs, POSTS_XY, u_nom)
-        with _without_native_polish():
-            reference(ego, hvs, POSTS_XY, u_nom)
 
     by_class: dict[str, list] = {}
     for scene in scenes:
@@ -98,38 +89,19 @@ def main() -> None:
           f"{'synchronous' if args.sync else 'asynchronous (JAX default)'} CPU dispatch, "
           f"{args.repeats} calls per scene; times in microseconds (median / min: the min approximates "
           f"an unloaded machine)")
-    default_title = "native (the default)" if shield._native_terms is not None else "the default, native library off"
-    runs = ((default_title, shield, contextlib.nullcontext),
-            ("reference: jitted JAX terms, pure-Python polish", reference, _without_native_polish))
-    medians = []
-    for title, filt, context in runs:
-        print(f"-- {title}")
-        with context():
-            medians.append(time_classes(filt, by_class, args.repeats))
-    default, slower = medians
-    ratios = ", ".join(f"{name} {slower[name] / default[name]:.2f}x" for name in default if name in slower)
-    print(f"median total, reference / default: {ratios}")
+    time_classes(shield, by_class, args.repeats)
 
-    # The parts alone: the jitted JAX function, and PIQP on the QPs of the "qp" class.
+    # The parts alone: the jitted constraint terms, and PIQP on the QPs of the "qp" classes.
     ego, hvs, _ = scenes[0]
     vehicles = np.vstack([ego, hvs]).astype(np.float32)
     posts = shield._device_posts(POSTS_XY)
     times = []
     for _ in range(500):
         started = time.perf_counter()
-        np.asarray(shield._terms(shield.hv_vf, shield.post_vf, vehicles, posts, n_posts=3))
+        np.asarray(_jitted_terms(shield.hv_vf, shield.post_vf, vehicles, posts, n_posts=3))
         times.append(time.perf_counter() - started)
-    print(f"JAX constraint terms alone (5 queries + Lie derivatives + host copy): "
+    print(f"constraint terms alone (5 queries + Lie derivatives + host copy): "
           f"median {np.median(times) * 1e6:.1f} us, min {np.min(times) * 1e6:.1f} us")
-    if shield._native_terms is not None:
-        posts_host = np.asarray(POSTS_XY, float)
-        times = []
-        for _ in range(500):
-            started = time.perf_counter()
-            shield._native_terms(ego, hvs, posts_host, 3)
-            times.append(time.perf_counter() - started)
-        print(f"native constraint terms alone (the same, one C call): "
-              f"median {np.median(times) * 1e6:.1f} us, min {np.min(times) * 1e6:.1f} us")
     group = by_class.get("qp", []) + by_class.get("qp+polish", [])
     if group:
         times, iterations = [], []
@@ -146,10 +118,9 @@ def main() -> None:
     idle_timing(shield, by_class.get("nominal", [])[:30], args.idle_ms / 1e3)
 
 
-def time_classes(shield: SafetyFilter, by_class: dict[str, list], repeats: int) -> dict[str, float]:
-    """Print the per-class table for ``shield``; return each class's median total (s)."""
+def time_classes(shield: SafetyFilter, by_class: dict[str, list], repeats: int) -> None:
+    """Print the per-class table for ``shield``."""
     print(f"{'class':<10} {'scenes':>6} {'total':>15} {'terms':>13} {'build':>11} {'PIQP':>11} {'polish':>11}")
-    medians = {}
     for name in ("nominal", "qp", "qp+polish", "fallback"):
         group = by_class.get(name, [])
         if not group:
@@ -161,26 +132,13 @@ def time_classes(shield: SafetyFilter, by_class: dict[str, list], repeats: int) 
                 started = time.perf_counter()
                 result = shield(ego, hvs, POSTS_XY, u_nom)
                 parts["total"].append(time.perf_counter() - started)
-                parts["query"].append(result.query_time_s)
-                parts["build"].append(result.build_time_s)
-                parts["solve"].append(result.solve_time_s)
-                parts["polish"].append(result.polish_time_s)
+                parts["query"].append(result.timings.query)
+                parts["build"].append(result.timings.build)
+                parts["solve"].append(result.timings.solve)
+                parts["polish"].append(result.timings.polish)
         cells = [f"{np.median(v) * 1e6:6.1f}/{np.min(v) * 1e6:6.1f}" for v in parts.values()]
         print(f"{name:<10} {len(group):>6} {cells[0]:>15} {cells[1]:>13} {cells[2]:>11} "
               f"{cells[3]:>11} {cells[4]:>11}")
-        medians[name] = float(np.median(parts["total"]))
-    return medians
-
-
-@contextlib.contextmanager
-def _without_native_polish():
-    """The filter's exact small-QP step in pure Python for the duration."""
-    solver = native.small_qp_solver
-    native.small_qp_solver = lambda: None
-    try:
-        yield
-    finally:
-        native.small_qp_solver = solver
 
 
 def _python_work() -> None:
@@ -199,7 +157,7 @@ def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
         """Wall time of ``call()`` and, for a shield call, its terms part."""
         started = time.perf_counter()
         result = call()
-        return time.perf_counter() - started, (None if result is None else result.query_time_s)
+        return time.perf_counter() - started, (None if result is None else result.timings.query)
 
     calls = {
         "shield, nominal class": [lambda scene=scene: shield(scene[0], scene[1], POSTS_XY, scene[2]) for scene in scenes],

@@ -27,16 +27,21 @@ from highway_uturn.constants import (
 )
 
 
-def _centre_components(state: Any, xp: Any) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
-    """``((front_x, front_y), (rear_x, rear_y))``, each ``(...)``.
+def circle_centres(px: Any, py: Any, theta: Any, xp: Any = np) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
+    """Centres ``((front_x, front_y), (rear_x, rear_y))`` of a vehicle's two footprint circles,
+    for its position ``px, py`` (m) and heading ``theta`` (rad), each of any shape ``xp``
+    broadcasts (numpy, jax.numpy or CasADi symbols).
 
     The clearances below work on these components rather than on stacked ``(..., 2)``
     points: under ``jit`` on a CPU, XLA vectorises contiguous per-component arrays far better
-    than strided slices (2.7x faster for the MBD planner's batch, benchmarks/bench_planner.py).
+    than strided slices.
     """
-    cos, sin = xp.cos(state[..., 2]), xp.sin(state[..., 2])
-    x, y = state[..., 0], state[..., 1]
-    return (x + CIRCLE_OFFSET * cos, y + CIRCLE_OFFSET * sin), (x - CIRCLE_OFFSET * cos, y - CIRCLE_OFFSET * sin)
+    cos, sin = xp.cos(theta), xp.sin(theta)
+    return (px + CIRCLE_OFFSET * cos, py + CIRCLE_OFFSET * sin), (px - CIRCLE_OFFSET * cos, py - CIRCLE_OFFSET * sin)
+
+
+def _centre_components(state: Any, xp: Any) -> tuple[tuple[Any, Any], tuple[Any, Any]]:
+    return circle_centres(state[..., 0], state[..., 1], state[..., 2], xp)
 
 
 def _squared_distance(a: tuple[Any, Any], b: tuple[Any, Any]) -> Any:
@@ -72,3 +77,16 @@ def post_clearance_footprint(ego: Any, post_xy: Any, xp: Any = np) -> Any:
     front, rear = _centre_components(ego, xp)
     post = (post_xy[..., 0], post_xy[..., 1])
     return xp.sqrt(xp.minimum(_squared_distance(front, post), _squared_distance(rear, post))) - FOOTPRINT_POST_RADIUS
+
+
+def nearest_posts(positions: Any, posts: Any, count: int, xp: Any = np) -> Any:
+    """Indices ``(..., min(count, P))`` of the posts ``posts (P, 2)`` nearest (centre to
+    centre) to each of ``positions (..., 2)`` (m), nearest first; ``xp`` numpy or jax.numpy
+    (jittable, ``count`` static)."""
+    count = min(int(count), posts.shape[0])
+    dist2 = xp.sum((posts - positions[..., None, :2]) ** 2, axis=-1)  # (..., P)
+    if xp is np:
+        return np.argsort(dist2, axis=-1, kind="stable")[..., :count]
+    from jax import lax  # the environment itself never needs JAX
+
+    return lax.top_k(-dist2, count)[1]

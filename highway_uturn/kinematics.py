@@ -93,3 +93,15 @@ def unicycle_step(
     control = clip_control(control, box, xp)
     accel = effective_acceleration(state[..., 3], control[..., 1], dt, xp)
     return unicycle_flow(state, control[..., 0], accel, dt, xp)
+
+
+def constant_velocity(states: Any, times: Any, xp: Any = np) -> Any:
+    """States ``(T, M, 4)`` of vehicles ``states (M, 4)`` after ``times (T,)`` (s) of driving
+    straight at constant speed: the unicycle with zero controls, and the planners' HV
+    prediction. Heading and speed are held; positions move ``t · v`` along the heading (m)."""
+    states = xp.asarray(states)
+    t = xp.asarray(times, dtype=states.dtype)[:, None]
+    heading = xp.stack([xp.cos(states[:, 2]), xp.sin(states[:, 2])], axis=-1)  # (M, 2)
+    xy = states[None, :, :2] + t[..., None] * states[None, :, 3:4] * heading[None]
+    rest = xp.broadcast_to(states[None, :, 2:], (t.shape[0],) + states[:, 2:].shape)
+    return xp.concatenate([xy, rest], axis=-1)

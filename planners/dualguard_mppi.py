@@ -42,23 +42,13 @@ import numpy as np
 from jax import Array
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, ControlBox
-from highway_uturn.kinematics import unicycle_step
+from highway_uturn.kinematics import constant_velocity, unicycle_step
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
-from planners.threefry import unroll_threefry_on_cpu
-from shield.relative import (
-    hv_control_jacobian,
-    post_control_jacobian,
-    post_relative_state,
-    relative_state,
-)
-
-# |L_GA V| below this (value units per control unit per s) means the value does not depend
-# on that control component: the safe control keeps the sampled component there (least
-# restrictive), as shield.filter.fallback_control does.
-GRAD_TOL = 1e-6
+from shield.constraints import constraint_terms, critical_constraint
+from shield.control import box_maximiser
 
 
 @dataclass(frozen=True)
@@ -80,7 +70,8 @@ class MPPIConfig:
         n_posts: how many posts, nearest to each rollout state (and to the current state in
             the switching filter), the guard considers; every post of the observation is a
             candidate.
-        n_record: sampled rollouts of the last iteration returned for drawing.
+        n_record: sampled rollouts of the last iteration returned for drawing (default:
+            ``min(32, n_samples)``, see :attr:`record_count`).
         control_box: EV control bounds.
     """
 
@@ -94,8 +85,14 @@ class MPPIConfig:
     n_iterations: int = 1
     n_iterations_cold: int = 1
     n_posts: int = 4
-    n_record: int = 32
+    n_record: int | None = None
     control_box: ControlBox = EV_CONTROL_BOX
+
+    @property
+    def record_count(self) -> int:
+        """Rollouts returned for drawing: ``n_record``, or ``min(32, n_samples)`` by default
+        (derived, so that any legal ``n_samples`` keeps a legal default)."""
+        return min(32, self.n_samples) if self.n_record is None else self.n_record
 
     def __post_init__(self) -> None:
         for name in ("horizon", "n_iterations", "n_iterations_cold"):
@@ -113,8 +110,8 @@ class MPPIConfig:
             raise ValueError(f"MPPIConfig.threshold must be finite, got {self.threshold}")
         if int(self.n_posts) != self.n_posts or self.n_posts < 0:
             raise ValueError(f"MPPIConfig.n_posts must be an integer >= 0, got {self.n_posts}")
-        if not 0 <= self.n_record <= self.n_samples:
-            raise ValueError(f"MPPIConfig.n_record must be in [0, n_samples], got {self.n_record}")
+        if self.n_record is not None and not 0 <= self.n_record <= self.n_samples:
+            raise ValueError(f"MPPIConfig.n_record must be in [0, n_samples = {self.n_samples}], got {self.n_record}")
         box = self.control_box
         if not (box.w_min < box.w_max and box.a_min < box.a_max):
             raise ValueError(f"control box must have low < high, got {box}")
@@ -123,59 +120,25 @@ class MPPIConfig:
 # --- the HJ guard --------------------------------------------------------------------------
 
 
-def nearest_post_positions(ego: Array, posts: Array, count: int) -> Array:
-    """The ``count`` posts ``(..., count, 2)`` nearest (centre to centre) to each ``ego (..., 4)``."""
-    if count >= posts.shape[0]:
-        return jnp.broadcast_to(posts, ego.shape[:-1] + posts.shape)
-    dist2 = jnp.sum((posts - ego[..., None, :2]) ** 2, axis=-1)  # (..., P)
-    _, nearest = jax.lax.top_k(-dist2, count)
-    return posts[nearest]
-
-
-def critical_constraint(
+def guard_constraint(
     vfs: Any, ego: Array, hvs: Array, posts: Array, n_posts: int | None = None
 ) -> tuple[Array, Array]:
     """The most critical constraint at EV states ``ego (..., 4)``: ``(V_min (...), L_GA V (..., 2))``.
 
-    ``V_min`` is the minimum HJ value over every HV of ``hvs (M, 4)`` (5D EV–HV game) and
-    the posts of ``posts (P, 2)`` (3D EV–post game) — all of them, or with ``n_posts`` (static)
-    the ``n_posts`` nearest to each state; ``L_GA V = ∇V · G_A`` is that constraint's
+    ``V_min`` is the minimum HJ value over every HV of ``hvs (M, 4)`` and the posts of
+    ``posts (P, 2)`` — all of them, or with ``n_posts`` (static) the ``n_posts`` nearest to
+    each state (:func:`shield.constraints.constraint_terms`); ``L_GA V`` is that constraint's
     sensitivity to ``[w, a]``. With no HV and no post: ``(+inf, 0)``.
     """
-    ego = jnp.asarray(ego)
-    values, lie = [], []
-    if hvs.shape[0]:
-        x_h = relative_state(ego[..., None, :], hvs)  # (..., M, 5)
-        v_h, dv_h = vfs.hv.value_and_grad(x_h)
-        values.append(v_h)
-        lie.append(jnp.einsum("...d,...dk->...k", dv_h, hv_control_jacobian(x_h)))
-    if posts.shape[0] and n_posts != 0:
-        near = posts if n_posts is None else nearest_post_positions(ego, posts, n_posts)
-        x_p = post_relative_state(ego[..., None, :], near)  # (..., P', 3)
-        v_p, dv_p = vfs.post.value_and_grad(x_p)
-        values.append(v_p)
-        lie.append(jnp.einsum("...d,...dk->...k", dv_p, post_control_jacobian(x_p)))
-    if not values:
-        return jnp.full(ego.shape[:-1], jnp.inf, ego.dtype), jnp.zeros(ego.shape[:-1] + (2,), ego.dtype)
-    batch = ego.shape[:-1]
-    values = jnp.concatenate([jnp.broadcast_to(v, batch + v.shape[-1:]) for v in values], axis=-1)
-    lie = jnp.concatenate([jnp.broadcast_to(g, batch + g.shape[-2:]) for g in lie], axis=-2)
-    critical = jnp.argmin(values, axis=-1)
-    v_min = jnp.take_along_axis(values, critical[..., None], axis=-1)[..., 0]
-    lga = jnp.take_along_axis(lie, critical[..., None, None], axis=-2)[..., 0, :]
+    terms = constraint_terms(vfs.hv, vfs.post, ego, hvs, posts, n_posts)
+    v_min, lga, _ = critical_constraint(terms.values, terms.lga)
     return v_min, lga
 
 
-def safe_control(lga: Array, fallback: Array, box: ControlBox = EV_CONTROL_BOX) -> Array:
-    """``argmax_{u ∈ box} L_GA V · u`` ``(..., 2)`` for sensitivities ``lga (..., 2)``.
-
-    Bang-bang per component: the upper bound where ``L_GA V > 0``, the lower where ``< 0``;
-    where the value does not depend on a component (``|L_GA V| ≤ GRAD_TOL``) every control
-    is optimal and the component of ``fallback`` (clipped to the box) is kept.
-    """
-    low, high = jnp.asarray(box.low, lga.dtype), jnp.asarray(box.high, lga.dtype)
-    keep = jnp.clip(fallback, low, high)
-    return jnp.where(lga > GRAD_TOL, high, jnp.where(lga < -GRAD_TOL, low, keep))
+def safe_control(lga: Array, keep: Array, box: ControlBox = EV_CONTROL_BOX) -> Array:
+    """The HJ-optimal safe control ``argmax_{u ∈ box} L_GA V · u`` ``(..., 2)``, keeping the
+    component of ``keep`` where the value is insensitive (:func:`shield.control.box_maximiser`)."""
+    return box_maximiser(lga, box.low, box.high, keep=keep, xp=jnp)
 
 
 class GuardedRollouts(NamedTuple):
@@ -219,7 +182,7 @@ def guarded_rollouts(
 
     def step(state: Array, inputs: tuple[Array, Array]):
         u_sampled, hvs_t = inputs  # (K, 2), (M, 4)
-        v_min, lga = critical_constraint(vfs, state, hvs_t, posts, n_posts)
+        v_min, lga = guard_constraint(vfs, state, hvs_t, posts, n_posts)
         unsafe = v_min < threshold
         u = jnp.where(unsafe[:, None], safe_control(lga, u_sampled, box), u_sampled)
         nxt = unicycle_step(state, u, dt, box, xp=jnp)
@@ -240,8 +203,7 @@ def guarded_rollouts(
 
 def hv_states_over_horizon(hvs: Array, horizon: int, dt: float = DT) -> Array:
     """HV states ``(horizon, M, 4)`` at ``t = 0, dt, …``: now, then constant velocity."""
-    hvs = jnp.asarray(hvs)
-    return jnp.concatenate([hvs[None], predict_constant_velocity(hvs, horizon - 1, dt)], axis=0)
+    return constant_velocity(jnp.asarray(hvs), dt * jnp.arange(horizon), xp=jnp)
 
 
 # --- one planning step -------------------------------------------------------------------
@@ -318,7 +280,7 @@ def _mppi_step_impl(
 
     controls = to_physical(z_new, box)
     states = unicycle_rollout(x0, controls)
-    v_now, lga_now = critical_constraint(vfs, x0, hvs, posts, config.n_posts)
+    v_now, lga_now = guard_constraint(vfs, x0, hvs, posts, config.n_posts)
     active = v_now < config.threshold
     executed = jnp.where(active, safe_control(lga_now, controls[0], box), controls[0])
     return MPPIStep(
@@ -345,10 +307,8 @@ def make_mppi_step(
     ``n_iterations`` is traced, so cold and warm steps share one compilation (one per
     ``(M, P)``). ``vfs`` is a :class:`shield.value_function.SafetyValueFunctions` (an
     argument, so new value functions do not recompile). ``safety`` says whether ``cost``
-    reads the value functions from the scene (``"hj"``). Cached on its arguments. Calls
-    :func:`planners.threefry.unroll_threefry_on_cpu`.
+    reads the value functions from the scene (``"hj"``). Cached on its arguments.
     """
-    unroll_threefry_on_cpu()  # the same draws, faster on a CPU
     impl = functools.partial(_mppi_step_impl, config, cost, safety)
 
     @jax.jit
@@ -434,7 +394,7 @@ class DualGuardMPPIPlanner:
         record = PlanRecord(
             nominal_controls=nominal,
             nominal_states=np.asarray(out.states, dtype=float),
-            candidate_states=np.asarray(out.rollouts.states[: self.config.n_record], dtype=float),
+            candidate_states=np.asarray(out.rollouts.states[: self.config.record_count], dtype=float),
             executed_control=action.copy(),
             shield=None,
             timings={"mppi": t_plan - t_start, "total": time.perf_counter() - t_start},
@@ -475,7 +435,7 @@ def make_dualguard_mppi(
     if config_overrides:
         config = replace(config, **config_overrides)
     if value_functions is None:
-        from shield.value_function import load_value_functions
+        from shield import load_value_functions
 
         value_functions = load_value_functions(preset=grid, t_hj=t_hj)
     return DualGuardMPPIPlanner(value_functions, config, weights, safety, values_fn)

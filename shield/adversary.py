@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import HV_CONTROL_BOX, ControlBox
+from shield.control import box_maximiser
 from shield.relative import hv_disturbance_jacobian, relative_state
 from shield.validation import check_array
 
@@ -34,9 +35,9 @@ def worst_case_disturbance(vf: Any, hv_state: jax.Array, ev_state: jax.Array,
     """
     x_r = relative_state(ev_state, hv_state)
     _, grad = vf.value_and_grad(x_r)
-    g = jnp.einsum("...d,...dk->...k", grad, hv_disturbance_jacobian(x_r))
-    low, high = jnp.asarray(box.low, dtype=g.dtype), jnp.asarray(box.high, dtype=g.dtype)
-    return (low + high) / 2 - jnp.sign(g) * (high - low) / 2
+    g = jnp.sum(grad[..., :, None] * hv_disturbance_jacobian(x_r), axis=-2)  # L_GB V, (..., 2)
+    centre = (jnp.asarray(box.low, g.dtype) + jnp.asarray(box.high, g.dtype)) / 2
+    return box_maximiser(-g, box.low, box.high, keep=centre, tol=0.0, xp=jnp)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from planners.diffusion import to_normalised
 from planners.dualguard_mppi import (
     DualGuardMPPIPlanner,
     MPPIConfig,
-    critical_constraint,
+    guard_constraint,
     hv_states_over_horizon,
     make_dualguard_mppi,
     safe_control,
@@ -119,7 +119,7 @@ def test_critical_constraint_is_the_minimum_over_hvs_and_posts(tiny_value_functi
     vfs = tiny_value_functions
     ego = _ego_samples(300, 1)
     posts = POSTS_XY[8:14]
-    v_min, lga = jax.jit(critical_constraint)(vfs, jnp.asarray(ego), jnp.asarray(HVS_NEAR), jnp.asarray(posts))
+    v_min, lga = jax.jit(guard_constraint)(vfs, jnp.asarray(ego), jnp.asarray(HVS_NEAR), jnp.asarray(posts))
     reference = world_values(vfs, ego, HVS_NEAR, posts)
     np.testing.assert_allclose(np.asarray(v_min), np.asarray(reference.min), atol=1e-5)
     # L_GA V of the argmin constraint, recomputed from the value functions' gradients.
@@ -133,7 +133,7 @@ def test_critical_constraint_is_the_minimum_over_hvs_and_posts(tiny_value_functi
     expected = lie[np.arange(len(ego)), np.argmin(values, axis=1)]
     np.testing.assert_allclose(np.asarray(lga), expected, atol=1e-4)
     # Without HVs and posts nothing constrains the EV.
-    v_none, lga_none = critical_constraint(vfs, jnp.asarray(ego), jnp.zeros((0, 4)), jnp.zeros((0, 2)))
+    v_none, lga_none = guard_constraint(vfs, jnp.asarray(ego), jnp.zeros((0, 4)), jnp.zeros((0, 2)))
     assert np.all(np.isinf(np.asarray(v_none))) and np.all(np.asarray(lga_none) == 0)
 
 
@@ -152,7 +152,7 @@ _values_per_state = jax.jit(
 def test_critical_constraint_selects_the_nearest_posts_of_each_state(tiny_value_functions):
     ego = _ego_samples(200, 2)
     posts = np.asarray(POSTS_XY)
-    v_min, _ = jax.jit(critical_constraint, static_argnums=4)(
+    v_min, _ = jax.jit(guard_constraint, static_argnums=4)(
         tiny_value_functions, jnp.asarray(ego), jnp.asarray(HVS_NEAR), jnp.asarray(posts), 4)
     expected = _values_per_state(tiny_value_functions, ego, HVS_NEAR, _nearest(ego, posts, 4))
     np.testing.assert_allclose(np.asarray(v_min), np.asarray(expected), atol=1e-5)
@@ -204,7 +204,7 @@ def test_rollouts_never_keep_a_sampled_control_below_the_threshold(planner, tiny
     # Above the threshold the sampled control is kept exactly ...
     np.testing.assert_array_equal(roll.controls[~below], roll.sampled[~below])
     # ... below it, the control is the safe control of the critical constraint at that state.
-    lga = jax.jit(jax.vmap(critical_constraint, in_axes=(None, 0, 0, None, None)), static_argnums=4)(
+    lga = jax.jit(jax.vmap(guard_constraint, in_axes=(None, 0, 0, None, None)), static_argnums=4)(
         tiny_value_functions, jnp.asarray(starts), hv_t, jnp.asarray(posts), planner.config.n_posts)[1]
     expected = np.swapaxes(np.asarray(safe_control(lga, jnp.swapaxes(jnp.asarray(roll.sampled), 0, 1))), 0, 1)
     np.testing.assert_allclose(roll.controls[below], expected[below], atol=1e-6)
@@ -234,7 +234,7 @@ def test_switching_filter_executes_the_safe_control_below_the_threshold(planner,
     action, record = planner.act(obs)
     assert record.info["filter_active"] and record.info["value_now"] < planner.config.threshold
     posts = np.asarray(planner.last_posts)
-    _, lga = jax.jit(critical_constraint, static_argnums=4)(
+    _, lga = jax.jit(guard_constraint, static_argnums=4)(
         tiny_value_functions, jnp.asarray(ego), jnp.asarray(hvs), jnp.asarray(posts), planner.config.n_posts)
     expected = np.asarray(safe_control(lga, jnp.asarray(record.nominal_controls[0])))
     np.testing.assert_allclose(action, expected, atol=1e-6)

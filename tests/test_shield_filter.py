@@ -30,9 +30,9 @@ from shield.filter import (
     DEFAULT_C_EPS,
     STATUS_NOMINAL,
     SafetyFilter,
-    disturbance_minimum,
     fallback_control,
 )
+from shield.control import box_minimum
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 HV_VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)
@@ -118,7 +118,7 @@ def test_disturbance_minimum_closed_form():
     low, high = HV_CONTROL_BOX.low, HV_CONTROL_BOX.high
     vertices = np.array([[w, a] for w in (low[0], high[0]) for a in (low[1], high[1])])
     brute = (g @ vertices.T).min(axis=1)
-    np.testing.assert_allclose(np.asarray(disturbance_minimum(g, low, high, xp=np)), brute, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(box_minimum(g, low, high, xp=np)), brute, atol=1e-12)
 
 
 def test_nominal_unchanged_when_constraints_hold_with_margin(shield):
@@ -235,7 +235,7 @@ def test_fallback_when_piqp_fails():
 def test_fallback_control_directions():
     values = np.array([0.5, -0.2, np.nan])
     rows = np.array([[1.0, 1.0], [-2.0, 0.0], [1.0, 1.0]])
-    control, used = fallback_control(values, rows, np.array([0.1, 0.4]), LOW, HIGH)
+    control, used = fallback_control(values, rows, np.array([0.1, 0.4]))
     assert used == 1
     np.testing.assert_array_equal(control, [LOW[0], 0.4])  # a insensitive: keeps the nominal
 

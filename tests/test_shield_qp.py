@@ -7,8 +7,7 @@ import pytest
 
 from _shield_helpers import best_margin, exact_qp
 from highway_uturn.constants import EV_CONTROL_BOX
-from shield import native
-from shield.filter import CBVFQP, DEFAULT_C_EPS
+from shield.qp import CBVFQP, DEFAULT_C_EPS, POLISH_ABOVE_SLACK
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 
@@ -44,13 +43,8 @@ def _instance(rng, k):
     return rows, rhs, u_nom
 
 
-@pytest.mark.parametrize("exact", ["native", "python"])
 @pytest.mark.parametrize("k", [1, 3, 5])
-def test_piqp_matches_exact_solver(k, exact, monkeypatch):
-    if exact == "python":  # the polish without the native library (shield.small_qp)
-        monkeypatch.setattr(native, "small_qp_solver", lambda: None)
-    else:
-        assert native.small_qp_solver() is not None
+def test_piqp_matches_exact_solver(k):
     rng = np.random.default_rng(k)
     qp = CBVFQP(DEFAULT_C_EPS)
     n_infeasible = 0
@@ -61,8 +55,11 @@ def test_piqp_matches_exact_solver(k, exact, monkeypatch):
         z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
         np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-7)
         np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-8, rtol=1e-9)
-        assert solution.polish == ("none" if solution.z[2] <= 1e-6 else solution.polish)
-        assert solution.polish in ("none", "kkt", "enumeration")
+        # PIQP's own answer is kept exactly when it needs no slack, and polished otherwise
+        if solution.z[2] <= POLISH_ABOVE_SLACK:
+            assert solution.polish == "none"
+        else:
+            assert solution.polish in ("kkt", "enumeration")
         n_infeasible += z_exact[2] > 1e-6
     # the instances exercise both regimes
     assert 10 < n_infeasible < 140
@@ -93,22 +90,14 @@ def test_solver_reused_and_resized():
     assert sorted(qp._solvers) == [2, 3]
 
 
-def test_raw_piqp_is_not_accurate_enough():
-    """Why the polish exists: on this instance PIQP alone stops with w off by ~0.07 rad/s."""
-    import piqp
-
+def test_polish_makes_a_slack_instance_exact():
+    """An instance where the ε term dominates PIQP's stopping test (ε = 0.55): the returned
+    control is the exact minimiser, not only close to it."""
     rows, rhs, u_nom = np.array([[0.0, -0.25]] * 3), np.array([0.8, -1.2, -3.2]), np.array([1.0, 0.0])
-    solver = piqp.DenseSolver()
-    solver.settings.verbose = False
-    solver.setup(P=np.diag([2.0, 2.0, 2e8]), c=np.array([-2.0, 0.0, 0.0]),
-                 G=np.asfortranarray(np.column_stack([rows, np.ones(3)])), h_l=rhs,
-                 h_u=np.full(3, np.inf), x_l=np.array([LOW[0], LOW[1], 0.0]),
-                 x_u=np.array([HIGH[0], HIGH[1], np.inf]))
-    assert solver.solve() == piqp.PIQP_SOLVED
     exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
     np.testing.assert_allclose(exact, [1.0, -1.0, 0.55], atol=1e-9)
-    assert abs(solver.result.x[0] - exact[0]) > 1e-3  # raw PIQP: inaccurate
     polished = CBVFQP(DEFAULT_C_EPS).solve(rows, rhs, u_nom)
+    assert polished.polish in ("kkt", "enumeration")
     np.testing.assert_allclose(polished.z, exact, atol=1e-9)
 
 
