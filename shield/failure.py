@@ -17,6 +17,8 @@ Shapes: HV states ``(..., 5)`` → ``(...)``; post states ``(..., 3)`` → ``(..
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax.numpy as jnp
 from jax import Array
 
@@ -31,29 +33,26 @@ def _check(failure: str) -> None:
         raise ValueError(f"unknown failure set {failure!r}; choose one of {FAILURE_SETS}")
 
 
-def _ego_at_origin(like: Array) -> Array:
-    return jnp.zeros(like.shape[:-1] + (3,), dtype=like.dtype)
+def _failure(x: Array, n_coords: int, footprint: Any, point: Any, radius: float, failure: str) -> Array:
+    """``l`` of the object whose first ``n_coords`` relative coordinates are its pose, seen
+    from the EV at the origin with heading 0."""
+    _check(failure)
+    x = jnp.asarray(x)
+    ego = jnp.zeros(x.shape[:-1] + (3,), dtype=x.dtype)
+    other = x[..., :n_coords]
+    if failure == "footprint":
+        return footprint(ego, other, xp=jnp)
+    distance = point(ego, other, xp=jnp) + radius
+    return distance**2 - radius**2
 
 
 def hv_failure(x_r: Array, failure: str = "footprint") -> Array:
     """``l(x_r)`` of the EV–HV game for relative states ``x_r (..., 5)`` (m or m², see module)."""
-    _check(failure)
-    x_r = jnp.asarray(x_r)
-    ego = _ego_at_origin(x_r)
-    other = x_r[..., :3]
-    if failure == "footprint":
-        return geometry.hv_clearance_footprint(ego, other, xp=jnp)
-    distance = geometry.hv_clearance_point(ego, other, xp=jnp) + POINT_MODEL_HV_RADIUS
-    return distance**2 - POINT_MODEL_HV_RADIUS**2
+    return _failure(x_r, 3, geometry.hv_clearance_footprint, geometry.hv_clearance_point,
+                    POINT_MODEL_HV_RADIUS, failure)
 
 
 def post_failure(x_p: Array, failure: str = "footprint") -> Array:
     """``l(x_p)`` of the EV–post game for relative states ``x_p (..., 3)`` (m or m², see module)."""
-    _check(failure)
-    x_p = jnp.asarray(x_p)
-    ego = _ego_at_origin(x_p)
-    post = x_p[..., :2]
-    if failure == "footprint":
-        return geometry.post_clearance_footprint(ego, post, xp=jnp)
-    distance = geometry.post_clearance_point(ego, post, xp=jnp) + POINT_MODEL_POST_RADIUS
-    return distance**2 - POINT_MODEL_POST_RADIUS**2
+    return _failure(x_p, 2, geometry.post_clearance_footprint, geometry.post_clearance_point,
+                    POINT_MODEL_POST_RADIUS, failure)

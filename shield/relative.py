@@ -26,16 +26,20 @@ HV_STATE_DIM = 5
 POST_STATE_DIM = 3
 
 
+def _in_body_frame(ego: Array, xy: Array) -> tuple[Array, Array]:
+    """``R(θ)ᵀ (xy − p)``: positions ``xy (..., 2)`` in the body frame of ``ego (..., 4)``."""
+    theta = ego[..., 2]
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    dx = xy[..., 0] - ego[..., 0]
+    dy = xy[..., 1] - ego[..., 1]
+    return c * dx + s * dy, -s * dx + c * dy
+
+
 def relative_state(ego: Array, other: Array) -> Array:
     """Relative state ``(..., 5)`` of a vehicle ``other (..., 4)`` seen from ``ego (..., 4)``."""
     ego, other = jnp.asarray(ego), jnp.asarray(other)
-    theta = ego[..., 2]
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    dx = other[..., 0] - ego[..., 0]
-    dy = other[..., 1] - ego[..., 1]
-    px_r = c * dx + s * dy
-    py_r = -s * dx + c * dy
-    phi_r = jnp.mod(other[..., 2] - theta, 2 * jnp.pi)
+    px_r, py_r = _in_body_frame(ego, other)
+    phi_r = jnp.mod(other[..., 2] - ego[..., 2], 2 * jnp.pi)
     v = jnp.broadcast_to(ego[..., 3], px_r.shape)
     v_h = jnp.broadcast_to(other[..., 3], px_r.shape)
     return jnp.stack([px_r, py_r, phi_r, v, v_h], axis=-1)
@@ -44,12 +48,7 @@ def relative_state(ego: Array, other: Array) -> Array:
 def post_relative_state(ego: Array, post_xy: Array) -> Array:
     """Relative state ``(..., 3)`` of a post at ``post_xy (..., 2)`` seen from ``ego (..., 4)``."""
     ego, post_xy = jnp.asarray(ego), jnp.asarray(post_xy)
-    theta = ego[..., 2]
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    dx = post_xy[..., 0] - ego[..., 0]
-    dy = post_xy[..., 1] - ego[..., 1]
-    px_r = c * dx + s * dy
-    py_r = -s * dx + c * dy
+    px_r, py_r = _in_body_frame(ego, post_xy)
     v = jnp.broadcast_to(ego[..., 3], px_r.shape)
     return jnp.stack([px_r, py_r, v], axis=-1)
 
