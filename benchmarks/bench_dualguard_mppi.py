@@ -26,6 +26,7 @@ import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
+from planners import enable_fast_noise
 from planners.costs import Scene, make_cost, predict_constant_velocity
 from planners.diffusion_planner import unicycle_rollout
 from planners.dualguard_mppi import (
@@ -103,8 +104,9 @@ def main() -> None:
     parser.add_argument("--grid", default="default", help="value-function preset")
     parser.add_argument("--cache-dir", default=None, help="value-function cache directory")
     args = parser.parse_args()
+    print(f"fast noise (planners.enable_fast_noise, as the CLI): {'on' if enable_fast_noise() else 'unavailable'}")
 
-    from shield.value_function import load_value_functions
+    from shield import load_value_functions
 
     print(f"machine: {platform.processor() or platform.machine()}, {jax.devices()[0].platform}, "
           f"python {platform.python_version()}, jax {jax.__version__}")

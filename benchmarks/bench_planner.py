@@ -11,7 +11,8 @@ the HVs' fixed speeds, and the 5D queries they replace as the baseline of the sa
 rest of the cost, the weights and weighted mean), times ``N_ws``; the shield's time comes from the planner's
 record. The parts do not add up exactly to the fused step (XLA fuses across them). First,
 the noise of one denoising step under JAX's own CPU lowering of threefry and under the
-straight-line one the planners register (``planners/threefry.py``), with their ratio.
+straight-line one of :func:`planners.enable_fast_noise`, with their ratio; the planners are
+then timed with fast noise enabled, as the ``dualshield`` command line runs them.
 
 Usage: ``python benchmarks/bench_planner.py [--samples 2000] [--steps 20] [--grid default]``.
 """
@@ -27,11 +28,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import EV_INITIAL_STATE, POSTS_XY
+from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import unicycle_step
+from planners import enable_fast_noise
 from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
-from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, nearest_posts, unicycle_rollout
-from planners.threefry import unroll_threefry_on_cpu
+from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, unicycle_rollout
 
 HVS = np.array([[-4.0, -0.75, 0.0, 1.4], [-9.0, -0.75, 0.0, 0.9]])
 
@@ -110,7 +112,7 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
         parts["value queries (HVs + post field)"] = _time(values, states, scene)
         # Baselines of the same run: the posts one by one (the nearest ones, exact), and
         # that without fixing the HV speeds (5D queries).
-        nearest = jnp.asarray(nearest_posts(POSTS_XY, ego, planner.options.guidance_posts), jnp.float32)
+        nearest = jnp.asarray(POSTS_XY[nearest_posts(ego, POSTS_XY, planner.options.guidance_posts)], jnp.float32)
         by_post = scene._replace(posts=nearest, value_functions=replace(scene.value_functions, post_field=None))
         parts["  same, 4 nearest posts one by one"] = _time(values, states, by_post)
         full_scene = scene._replace(posts=nearest, value_functions=planner.value_functions)
@@ -136,7 +138,7 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
         from shield.value_function import fix_hv_speeds
 
         hv_speeds = jnp.asarray(HVS[:, 3], jnp.float32)
-        per_step = _time(fix_hv_speeds, planner.value_functions, hv_speeds) / config.n_warm
+        per_step = _time(fix_hv_speeds, planner.value_functions, hv_speeds) / config.warm_steps
         parts["fixing HV speeds (per step / N_ws)"] = per_step
     return parts
 
@@ -170,12 +172,13 @@ def post_field_report(planner: DiffusionPlanner) -> None:
 
 def threefry_report(config: DiffusionConfig) -> None:
     """One denoising step's noise under JAX's own CPU lowering of threefry and under the
-    straight-line one the planners register (:mod:`planners.threefry`), in this run."""
+    straight-line one of :func:`planners.enable_fast_noise`, in this run; fast noise stays
+    enabled (where this JAX has the rule)."""
     shape = (config.n_samples - 1, config.horizon, 2)
     key = jax.random.PRNGKey(0)
     rolled = jax.jit(lambda k: jax.random.normal(k, shape))
     rolled_time, rolled_bits = _time(rolled, key), np.asarray(rolled(key))
-    applied = unroll_threefry_on_cpu()
+    applied = enable_fast_noise()
     straight = jax.jit(lambda k: jax.random.normal(k, shape))
     straight_time, same = _time(straight, key), np.array_equal(rolled_bits, np.asarray(straight(key)))
     second = "straight-line" if applied else "no straight-line rule found, JAX's again"
@@ -192,11 +195,13 @@ def main() -> None:
     args = parser.parse_args()
     config = DiffusionConfig(n_samples=args.samples)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; N_m={config.n_samples}, N={config.horizon}, "
-          f"N_d={config.n_denoise}, N_ws={config.n_warm}, 2 HVs, {3} shield posts")
-    threefry_report(config)  # before any planner registers the straight-line lowering
+          f"N_d={config.n_denoise}, N_ws={config.warm_steps}, 2 HVs, {3} shield posts")
+    threefry_report(config)  # first: it needs JAX's own lowering for its baseline
+    fast = enable_fast_noise()  # the planners run as the dualshield command line runs them
+    print(f"planners timed with fast noise {'enabled' if fast else 'unavailable (JAX moved its rule)'}")
     for name in args.planners.split(","):
         if name == "dualshield":
-            from shield.value_function import load_value_functions
+            from shield import load_value_functions
 
             planner = make_dualshield(load_value_functions(preset=args.grid), config=config, weights=CostWeights())
         else:
@@ -204,9 +209,9 @@ def main() -> None:
         print(f"\n== {name} ==")
         for label, seconds in closed_loop(planner, args.steps).items():
             print(f"  {label:36s} {seconds * 1e3:9.1f} ms")
-        print(f"  -- one denoising step, parts timed apart (x N_ws = {config.n_warm} per control step) --")
+        print(f"  -- one denoising step, parts timed apart (x N_ws = {config.warm_steps} per control step) --")
         for label, seconds in breakdown(planner).items():
-            print(f"  {label:36s} {seconds * 1e3:9.1f} ms   x{config.n_warm}: {seconds * config.n_warm * 1e3:7.1f} ms")
+            print(f"  {label:36s} {seconds * 1e3:9.1f} ms   x{config.warm_steps}: {seconds * config.warm_steps * 1e3:7.1f} ms")
         if planner.safety == "hj":
             post_field_report(planner)
 

@@ -1,6 +1,8 @@
 """Figures from a benchmark's results file: outcome bars, clearance and planning-time spreads.
 
-Each figure is written as PNG and PDF next to the results.
+Each figure is written as PNG and PDF next to the results. The figures are plain
+``matplotlib.figure.Figure`` objects, outside pyplot: they need no display and leave
+matplotlib's backend and pyplot's figure list as the caller has them.
 """
 
 from __future__ import annotations
@@ -8,13 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # files only; never needs a display
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from dualshield.results import ResultsFile, read_sidecar  # noqa: E402
+from dualshield.results import ResultsFile, read_sidecar
 
 
 def behaviour_mix(hv_modes: str) -> str:
@@ -39,13 +38,13 @@ def draw_figures(out: Path) -> list[Path]:
             path = out / f"{name}.{suffix}"
             figure.savefig(path, dpi=150, bbox_inches="tight")
             written.append(path)
-        plt.close(figure)
     return written
 
 
-def _outcome_bars(rows: list[dict[str, Any]], planners: list[str]) -> plt.Figure:
+def _outcome_bars(rows: list[dict[str, Any]], planners: list[str]) -> Figure:
     mixes = sorted({behaviour_mix(r["hv_modes"]) for r in rows})
-    figure, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    figure = Figure(figsize=(11, 3.8))
+    axes = figure.subplots(1, 2, sharey=True)
     width = 0.8 / len(planners)
     for axis, column, title in ((axes[0], "success", "success rate"), (axes[1], "collision", "collision rate")):
         for i, planner in enumerate(planners):
@@ -62,8 +61,9 @@ def _outcome_bars(rows: list[dict[str, Any]], planners: list[str]) -> plt.Figure
     return figure
 
 
-def _distribution(rows: list[dict[str, Any]], planners: list[str], column: str, label: str) -> plt.Figure:
-    figure, axis = plt.subplots(figsize=(5.5, 3.8))
+def _distribution(rows: list[dict[str, Any]], planners: list[str], column: str, label: str) -> Figure:
+    figure = Figure(figsize=(5.5, 3.8))
+    axis = figure.subplots()
     data = [[r[column] for r in rows if r["planner"] == p and np.isfinite(r[column])] for p in planners]
     axis.boxplot(data, showmeans=True)
     axis.set_xticks(range(1, len(planners) + 1), planners)

@@ -20,10 +20,6 @@ approach from the west. See ``docs/environment.md`` for the full description; in
 from __future__ import annotations
 
 import math
-import os
-
-# highway-env imports pygame, which otherwise prints a banner into every run's output.
-os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 from collections.abc import Mapping, Sequence
 from typing import Any
 

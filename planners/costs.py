@@ -28,7 +28,7 @@ from jax import Array
 
 from highway_uturn.constants import DT, GOAL_STATE, Y_MAX, Y_MIN
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
-from highway_uturn.kinematics import wrap_angle
+from highway_uturn.kinematics import constant_velocity, wrap_angle
 from planners.diffusion import CostOutput
 
 
@@ -122,13 +122,10 @@ def safety_penalty(margins: Array, weights: CostWeights) -> Array:
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "dt"))
 def predict_constant_velocity(hvs: Array, n_steps: int, dt: float = DT) -> Array:
-    """HV states ``(n_steps, M, 4)`` at ``t = dt, 2 dt, …``: straight lines at constant speed."""
-    hvs = jnp.asarray(hvs)
-    t = dt * jnp.arange(1, n_steps + 1)[:, None]
-    heading = jnp.stack([jnp.cos(hvs[:, 2]), jnp.sin(hvs[:, 2])], axis=-1)  # (M, 2)
-    xy = hvs[None, :, :2] + t[..., None] * hvs[None, :, 3:4] * heading[None]
-    rest = jnp.broadcast_to(hvs[None, :, 2:], (n_steps,) + hvs[:, 2:].shape)
-    return jnp.concatenate([xy, rest], axis=-1)
+    """HV states ``(n_steps, M, 4)`` at ``t = dt, 2 dt, …`` (s) from ``hvs (M, 4)``: the shared
+    :func:`highway_uturn.kinematics.constant_velocity`, jitted (eager, it costs a planner step
+    several milliseconds)."""
+    return constant_velocity(hvs, dt * jnp.arange(1, n_steps + 1), xp=jnp)
 
 
 class Scene(NamedTuple):

@@ -34,7 +34,9 @@ import numpy as np
 from jax import Array
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, ControlBox
-from planners.threefry import unroll_threefry_on_cpu
+
+DEFAULT_N_WARM = 5  # N_ws, the paper's
+DEFAULT_N_RECORD = 32  # candidates returned for drawing
 
 
 @dataclass(frozen=True)
@@ -45,44 +47,60 @@ class DiffusionConfig:
         horizon: ``N``, control steps per sequence.
         n_samples: ``N_m``, Monte-Carlo candidates per denoising step (includes the centre).
         n_denoise: ``N_d``, denoising steps of a cold start; also the schedule's length.
-        n_warm: ``N_ws``, denoising steps of a warm start (noise level it starts from).
+        n_warm: ``N_ws``, denoising steps of a warm start (noise level it starts from), in
+            ``1..n_denoise``; ``None``: ``min(DEFAULT_N_WARM, n_denoise)`` (:attr:`warm_steps`).
         dt: control period (s).
         beta_start, beta_end: linear ``β`` schedule over levels ``1..N_d`` (ours, as MBD's
             reference implementation); ``α_i = 1 − β_i``, ``ᾱ_i = Π_{j≤i} α_j``.
         temperature: ``λ`` applied to the *normalised* costs.
         std_floor: lower bound on the cost standard deviation in the normalisation.
-        n_record: candidates of the final step whose rollouts are returned (for drawing).
+        n_record: candidates of the final step whose rollouts are returned (for drawing), in
+            ``0..n_samples``; ``None``: ``min(DEFAULT_N_RECORD, n_samples)`` (:attr:`record_count`).
         control_box: physical control bounds ``[w, a]``.
     """
 
     horizon: int = 50
     n_samples: int = 2000
     n_denoise: int = 100
-    n_warm: int = 5
+    n_warm: int | None = None
     dt: float = DT
     beta_start: float = 1e-4
     beta_end: float = 1e-2
     temperature: float = 0.1
     std_floor: float = 1e-6
-    n_record: int = 32
+    n_record: int | None = None
     control_box: ControlBox = EV_CONTROL_BOX
 
+    # Derived, not stored: a default bounded by another option must fit its every legal value,
+    # also after ``dataclasses.replace`` changes that option.
+    @property
+    def warm_steps(self) -> int:
+        """``N_ws``: ``n_warm``, or ``min(DEFAULT_N_WARM, n_denoise)`` by default."""
+        return min(DEFAULT_N_WARM, self.n_denoise) if self.n_warm is None else self.n_warm
+
+    @property
+    def record_count(self) -> int:
+        """Candidates returned for drawing: ``n_record``, or ``min(DEFAULT_N_RECORD, n_samples)``."""
+        return min(DEFAULT_N_RECORD, self.n_samples) if self.n_record is None else self.n_record
+
     def __post_init__(self) -> None:
-        for name in ("horizon", "n_samples", "n_denoise", "n_warm"):
+        for name in ("horizon", "n_samples", "n_denoise"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"DiffusionConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.n_samples < 2:
             raise ValueError(f"DiffusionConfig.n_samples must be >= 2, got {self.n_samples}")
-        if self.n_warm > self.n_denoise:
-            raise ValueError(f"n_warm ({self.n_warm}) must not exceed n_denoise ({self.n_denoise})")
+        if self.n_warm is not None and not 1 <= self.n_warm <= self.n_denoise:
+            raise ValueError(f"DiffusionConfig.n_warm must be in [1, n_denoise = {self.n_denoise}], got {self.n_warm}")
+        if self.n_record is not None and not 0 <= self.n_record <= self.n_samples:
+            raise ValueError(
+                f"DiffusionConfig.n_record must be in [0, n_samples = {self.n_samples}], got {self.n_record}"
+            )
         if not 0.0 < self.beta_start <= self.beta_end < 1.0:
             raise ValueError(
                 f"need 0 < beta_start <= beta_end < 1, got {self.beta_start}, {self.beta_end}"
             )
         if self.dt <= 0 or self.temperature <= 0 or self.std_floor <= 0:
             raise ValueError("dt, temperature and std_floor must be positive")
-        if not 0 <= self.n_record <= self.n_samples:
-            raise ValueError(f"n_record must be in [0, n_samples], got {self.n_record}")
         box = self.control_box
         if not (box.w_min < box.w_max and box.a_min < box.a_max):
             raise ValueError(f"control box must have low < high, got {box}")
@@ -135,7 +153,7 @@ class DenoiseResult(NamedTuple):
         states: ``(N + 1, d)`` its rollout.
         cost: scalar cost of the nominal sequence.
         safety: scalar safety margin of the nominal sequence.
-        candidate_states: ``(n_record, N + 1, d)`` rollouts of final-step candidates.
+        candidate_states: ``(record_count, N + 1, d)`` rollouts of final-step candidates.
         step_cost: ``(N_d,)`` cost of the denoised mean after each step (NaN past ``n_steps``).
         step_unsafe_share: ``(N_d,)`` share of each step's candidates with ``safety < 0``.
     """
@@ -215,11 +233,11 @@ def _denoise_impl(
         _, mean_out = evaluate(z_bar[None])
         step_cost = step_cost.at[j].set(mean_out.total[0])
         step_unsafe = step_unsafe.at[j].set(jnp.mean(out.safety < 0))
-        return jnp.sqrt(ab_prev) * z_bar, key, step_cost, step_unsafe, states[: config.n_record]
+        return jnp.sqrt(ab_prev) * z_bar, key, step_cost, step_unsafe, states[: config.record_count]
 
     nan = jnp.full((config.n_denoise,), jnp.nan, z_start.dtype)
     d = jnp.shape(x0)[-1]
-    cand0 = jnp.zeros((config.n_record, config.horizon + 1, d), z_start.dtype)
+    cand0 = jnp.zeros((config.record_count, config.horizon + 1, d), z_start.dtype)
     z, _, step_cost, step_unsafe, cand = jax.lax.fori_loop(
         0, n_steps, body, (z_start, key, nan, nan, cand0)
     )
@@ -249,10 +267,8 @@ def make_denoiser(
     warm starts share one compilation. ``params`` is any pytree the cost reads (HV
     predictions, posts, value functions); it is an argument, not a constant, so a new scene
     does not recompile. Cached on ``(config, rollout, cost)``: pass module-level or cached
-    functions to share compilations between planners. Calls
-    :func:`planners.threefry.unroll_threefry_on_cpu`.
+    functions to share compilations between planners.
     """
-    unroll_threefry_on_cpu()  # the same draws, faster on a CPU
     impl = functools.partial(_denoise_impl, config, rollout, cost)
 
     @jax.jit
@@ -273,5 +289,5 @@ def warm_start(config: DiffusionConfig, z_prev: Array, key: Array) -> Array:
     z_prev = jnp.asarray(z_prev)
     if z_prev.shape != (config.horizon, 2):
         raise ValueError(f"previous sequence must have shape {(config.horizon, 2)}, got {z_prev.shape}")
-    alpha_bar = noise_schedule(config).alpha_bar[config.n_warm]
+    alpha_bar = noise_schedule(config).alpha_bar[config.warm_steps]
     return forward_noise(warm_start_shift(z_prev), float(alpha_bar), key)

@@ -12,7 +12,7 @@ nominal control goes through the shield (DualShield) or straight to the environm
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any, Callable, Mapping
 
 import jax
@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX
+from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import clip_control, effective_acceleration, speed_after, unicycle_flow, wrap_angle
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
@@ -83,13 +84,6 @@ class PlannerOptions:
                 f"need post_field_spacing > 0 and post_field_headings >= 4, got "
                 f"{self.post_field_spacing}, {self.post_field_headings}"
             )
-
-
-def nearest_posts(posts: np.ndarray, position: np.ndarray, count: int) -> np.ndarray:
-    """The ``count`` posts ``(count, 2)`` nearest to ``position (2,)``, nearest first."""
-    posts = np.asarray(posts, dtype=float).reshape(-1, 2)
-    order = np.argsort(np.linalg.norm(posts - np.asarray(position)[:2], axis=1), kind="stable")
-    return posts[order[: min(count, len(posts))]]
 
 
 class DiffusionPlanner:
@@ -161,7 +155,11 @@ class DiffusionPlanner:
                 field = self.post_field(posts)
                 value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32), field)
         # The field holds every post; without it the cost queries the nearest ones.
-        scene_posts = np.zeros((0, 2)) if field is not None else nearest_posts(posts, ego, self.options.guidance_posts)
+        if field is not None:
+            scene_posts = np.zeros((0, 2))
+        else:
+            posts = np.asarray(posts, dtype=float).reshape(-1, 2)
+            scene_posts = posts[nearest_posts(ego, posts, self.options.guidance_posts)]
         return Scene(
             hv_predictions=predict_constant_velocity(jnp.asarray(hvs), self.config.horizon, self.config.dt),
             posts=jnp.asarray(scene_posts, jnp.float32),
@@ -204,7 +202,7 @@ class DiffusionPlanner:
         if self._z_prev is None:
             z_start, n_steps = cold_start(self.config, k_init), self.config.n_denoise
         else:
-            z_start, n_steps = warm_start(self.config, self._z_prev, k_init), self.config.n_warm
+            z_start, n_steps = warm_start(self.config, self._z_prev, k_init), self.config.warm_steps
         result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps)
         result = jax.block_until_ready(result)
         self._z_prev = result.z
@@ -237,7 +235,11 @@ class DiffusionPlanner:
 
 
 def _config_with(config: DiffusionConfig | None, overrides: Mapping[str, Any]) -> DiffusionConfig:
+    """``config`` (default: ``DiffusionConfig()``) with ``overrides``; an unknown name raises ``ValueError``."""
     config = config or DiffusionConfig()
+    unknown = sorted(set(overrides) - {f.name for f in fields(DiffusionConfig)})
+    if unknown:
+        raise ValueError(f"unknown diffusion option(s) {unknown}")
     return replace(config, **overrides) if overrides else config
 
 
@@ -259,10 +261,11 @@ def make_dualshield(
     ``value_functions`` default to ``shield.value_function.load_value_functions(preset=grid,
     t_hj=t_hj)`` (built and cached on first use; ``t_hj=None`` is the paper's 1 s horizon); ``shield`` defaults to
     ``SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts)``.
-    ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``.
+    ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``; an unknown name
+    raises ``ValueError``.
     """
     if value_functions is None:
-        from shield.value_function import load_value_functions
+        from shield import load_value_functions
 
         value_functions = load_value_functions(preset=grid, t_hj=t_hj)
     if shield is None:
@@ -289,7 +292,10 @@ def make_mbd(
     options: PlannerOptions = PlannerOptions(),
     **config_overrides: Any,
 ) -> DiffusionPlanner:
-    """The paper's MBD baseline: the same diffusion and warm start, distance penalty, no shield."""
+    """The paper's MBD baseline: the same diffusion and warm start, distance penalty, no shield.
+
+    ``config_overrides`` replace fields of ``config`` as in :func:`make_dualshield`.
+    """
     return DiffusionPlanner(
         "mbd", _config_with(config, config_overrides), weights, safety="distance", options=options
     )

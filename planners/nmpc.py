@@ -3,8 +3,8 @@
 Each step the planner fills the parameters of the NLP of :mod:`planners.nmpc_problem` (built
 once per planner) from the observation and re-solves it from a warm start:
 
-- **HVs**: every HV of the observation, predicted with a constant-velocity model
-  (:func:`constant_velocity_prediction`: heading and speed held, straight line).
+- **HVs**: every HV of the observation, predicted with the shared constant-velocity model
+  (:func:`highway_uturn.kinematics.constant_velocity`: heading and speed held, straight line).
 - **Posts**: at each step ``k`` the ``posts_per_step`` posts (default 3, as the paper's shield)
   nearest to the warm start's position at step ``k``. After the solve every post is checked
   against the solution; if one left out is violated, the posts are re-selected around the
@@ -33,8 +33,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX
-from highway_uturn.geometry import post_clearance_footprint, post_clearance_point
-from highway_uturn.kinematics import unicycle_step
+from highway_uturn.geometry import nearest_posts, post_clearance_footprint, post_clearance_point
+from highway_uturn.kinematics import constant_velocity, unicycle_step
 from planners.base import PlanRecord, read_observation
 from planners.nmpc_problem import (
     CONTROL_DIM,
@@ -48,28 +48,6 @@ from planners.nmpc_problem import (
 BRAKE_CONTROL = np.array([0.0, EV_CONTROL_BOX.a_min])
 BRAKE_CONTROL.setflags(write=False)
 OUTCOMES = ("solved", "feasible_unconverged", "shifted", "brake")
-
-
-def constant_velocity_prediction(hvs: np.ndarray, steps: int, dt: float = DT) -> np.ndarray:
-    """Constant-velocity prediction ``(steps + 1, M, 4)`` of HV states ``hvs (M, 4)``.
-
-    Heading and speed are held; positions move ``v·k·dt`` along the heading (m).
-    """
-    hvs = np.asarray(hvs, dtype=float)
-    if hvs.ndim != 2 or hvs.shape[1] != STATE_DIM:
-        raise ValueError(f"hvs must be (M, 4), got {hvs.shape}")
-    times = dt * np.arange(steps + 1)[:, None]  # (steps + 1, 1)
-    out = np.broadcast_to(hvs, (steps + 1,) + hvs.shape).copy()
-    out[..., 0] += hvs[:, 3] * np.cos(hvs[:, 2]) * times
-    out[..., 1] += hvs[:, 3] * np.sin(hvs[:, 2]) * times
-    return out
-
-
-def nearest_posts(positions: np.ndarray, posts: np.ndarray, count: int) -> np.ndarray:
-    """Indices ``(K, min(count, P))`` of the posts nearest to each of ``positions (K, 2)``."""
-    distances = np.linalg.norm(positions[:, None, :] - posts[None, :, :], axis=-1)  # (K, P)
-    count = min(count, len(posts))
-    return np.argsort(distances, axis=1, kind="stable")[:, :count]
 
 
 def rollout(state: np.ndarray, controls: np.ndarray, dt: float = DT) -> np.ndarray:
@@ -187,7 +165,7 @@ class NMPCPlanner:
             "constraint_violation": float(solution["violation"]),
             "post_reselected": reselected,
             "solution_states": solution["states"],
-            "hv_prediction": constant_velocity_prediction(hvs, n, self.config.dt),
+            "hv_prediction": constant_velocity(hvs, self.config.dt * np.arange(n + 1)),
             "post_indices": solution["post_indices"],
             "counts": dict(self._counts),
         }
@@ -253,7 +231,8 @@ class NMPCPlanner:
         layout = self.problem.layout
         params = np.zeros(layout.hv_shape)
         if len(hvs):
-            prediction = constant_velocity_prediction(hvs, self.config.horizon, self.config.dt)[1:]  # (N, M, 4)
+            steps = np.arange(1, self.config.horizon + 1)
+            prediction = constant_velocity(hvs, self.config.dt * steps)  # (N, M, 4)
             centres = body_circle_centres(np.moveaxis(prediction, -1, 0), layout.circles)  # [(x, y)] (N, M)
             for c, (cx, cy) in enumerate(centres):
                 params[:, : len(hvs), c, 0] = cx

@@ -82,6 +82,7 @@ from highway_uturn.constants import (
     VEHICLE_LENGTH,
     VEHICLE_WIDTH,
 )
+from highway_uturn.geometry import circle_centres
 from highway_uturn.kinematics import SMALL_YAW_RATE
 from planners.costs import CostWeights
 
@@ -233,12 +234,13 @@ def trajectory_cost(states: np.ndarray, controls: np.ndarray, config: NMPCConfig
 
 
 def body_circle_centres(state: Any, circles: int, xp: Any = np) -> list[tuple[Any, Any]]:
-    """Collision-circle centres ``[(x, y), ...]`` of a state (front, rear; or the centre)."""
+    """Collision-circle centres ``[(x, y), ...]`` (m) of a state ``[px, py, θ, ...]`` indexed
+    on its first axis: the footprint's front and rear (:func:`highway_uturn.geometry.circle_centres`)
+    for ``circles == 2``, the centre for the point model's ``circles == 1``."""
     px, py, theta = state[0], state[1], state[2]
     if circles == 1:
         return [(px, py)]
-    c, s = xp.cos(theta), xp.sin(theta)
-    return [(px + CIRCLE_OFFSET * c, py + CIRCLE_OFFSET * s), (px - CIRCLE_OFFSET * c, py - CIRCLE_OFFSET * s)]
+    return list(circle_centres(px, py, theta, xp))
 
 
 # --- the NLP ---------------------------------------------------------------------------

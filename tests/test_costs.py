@@ -10,6 +10,7 @@ import pytest
 
 from highway_uturn.constants import DT, GOAL_STATE, POSTS_XY
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
+from highway_uturn.kinematics import constant_velocity
 from planners.costs import (
     CostWeights,
     Scene,
@@ -102,6 +103,9 @@ def test_constant_velocity_prediction():
     np.testing.assert_allclose(pred[:, 0, 0], [-3.85, -3.7, -3.55], atol=1e-6)
     np.testing.assert_allclose(pred[:, 1, 1], [0.1, 0.2, 0.3], atol=1e-6)
     np.testing.assert_allclose(pred[:, :, 2:], np.broadcast_to(np.asarray(hvs)[:, 2:], (3, 2, 2)))
+    # The shared model at t = dt, 2 dt, 3 dt, bit for bit.
+    shared = np.asarray(constant_velocity(hvs, DT * jnp.arange(1, 4), xp=jnp))
+    np.testing.assert_array_equal(pred.view(np.uint32), shared.view(np.uint32))
 
 
 def _scene(vfs=None):

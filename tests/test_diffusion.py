@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -204,6 +206,22 @@ def test_candidate_states_and_shapes():
 def test_bad_config_raises(kw):
     with pytest.raises(ValueError):
         small_config(**kw)
+
+
+def test_bounded_defaults_follow_their_bound():
+    assert DiffusionConfig().record_count == 32 and DiffusionConfig().warm_steps == 5  # the paper's N_ws
+    small = DiffusionConfig(n_samples=16, n_denoise=3)
+    assert small.record_count == 16 and small.warm_steps == 3
+    # dataclasses.replace keeps them derived, not frozen at the old bound's value.
+    assert replace(DiffusionConfig(), n_samples=16, n_denoise=2).record_count == 16
+    assert replace(DiffusionConfig(), n_denoise=2).warm_steps == 2
+    assert DiffusionConfig(n_samples=16, n_record=4, n_warm=2).record_count == 4
+    with pytest.raises(ValueError, match=r"n_record must be in \[0, n_samples = 16\], got 32"):
+        DiffusionConfig(n_samples=16, n_record=32)
+    with pytest.raises(ValueError, match=r"n_warm must be in \[1, n_denoise = 3\], got 5"):
+        DiffusionConfig(n_denoise=3, n_warm=5)
+    with pytest.raises(ValueError, match="n_warm"):
+        DiffusionConfig(n_warm=0)
 
 
 def test_warm_start_rejects_wrong_shape():

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 import warnings
 
 import gymnasium
@@ -45,6 +48,26 @@ def env():
     env = make()
     yield env
     env.close()
+
+
+_IMPORTS_SCRIPT = """
+import json, os, sys
+import gymnasium, highway_env, pygame  # their own import-time settings are theirs
+before = dict(os.environ)
+import highway_uturn.rendering, highway_uturn.spaces, highway_uturn.task, highway_uturn.vehicles
+one_way = "highway_uturn.env" not in sys.modules
+import highway_uturn.env
+print(json.dumps({"one_way": one_way, "environ_changed": sorted(set(os.environ.items()) ^ set(before.items()))}))
+"""
+
+
+def test_the_world_imports_one_way_and_leaves_the_environment_alone():
+    # A fresh interpreter: this one has imported everything already.
+    done = subprocess.run([sys.executable, "-c", _IMPORTS_SCRIPT], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["one_way"], "rendering, spaces, task or vehicles imported highway_uturn.env"
+    assert report["environ_changed"] == []
 
 
 def test_registration_is_idempotent():

@@ -22,15 +22,16 @@ from highway_uturn.constants import (
     SPEED_MIN,
     SUCCESS_LATERAL_TOL,
 )
-from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
-from highway_uturn.kinematics import unicycle_step, wrap_angle
+from highway_uturn.geometry import hv_clearance_footprint, nearest_posts, post_clearance_footprint
+from highway_uturn.kinematics import constant_velocity, unicycle_step, wrap_angle
 from planners.base import PlanRecord
-from planners.nmpc import BRAKE_CONTROL, NMPCPlanner, constant_velocity_prediction, make_nmpc, nearest_posts, rollout
+from planners.nmpc import BRAKE_CONTROL, NMPCPlanner, make_nmpc, rollout
 from planners.nmpc_problem import (
     CORNER_GAP,
     DEFAULT_HV_MARGIN,
     DEFAULT_POST_MARGIN,
     NMPCConfig,
+    body_circle_centres,
     smooth_max0,
     trajectory_cost,
     zoh_unicycle_step,
@@ -98,14 +99,20 @@ def test_cost_heading_term_is_periodic(planner):
     assert trajectory_cost(turned, controls, config) == pytest.approx(trajectory_cost(states, controls, config), abs=1e-9)
 
 
-def test_helpers():
+def test_hv_prediction_and_post_selection():
+    planner = NMPCPlanner(horizon=10)
     hvs = np.array([[0.0, -0.75, 0.0, 1.0], [1.0, 0.75, np.pi / 2, 2.0]])
-    prediction = constant_velocity_prediction(hvs, 10)
-    assert prediction.shape == (11, 2, 4)
-    np.testing.assert_allclose(prediction[10, 0], [1.0, -0.75, 0.0, 1.0], atol=1e-12)
-    np.testing.assert_allclose(prediction[10, 1], [1.0, 2.75, np.pi / 2, 2.0], atol=1e-12)
-    indices = nearest_posts(np.array([[1.4, 0.0]]), POSTS_XY, 3)
-    assert sorted(POSTS_XY[indices[0], 0].tolist()) == [-1.0, 0.0, 3.0]
+    params = planner._hv_parameters(hvs)  # the shared constant-velocity model, at steps 1..N
+    prediction = constant_velocity(hvs, DT * np.arange(1, 11))
+    centres = body_circle_centres(np.moveaxis(prediction, -1, 0), 2)
+    np.testing.assert_array_equal(params[:, :2, 0, :2], np.stack(centres[0], axis=-1))
+    np.testing.assert_array_equal(params[:, :2, 1, :2], np.stack(centres[1], axis=-1))
+    np.testing.assert_allclose(prediction[-1, 1], [1.0, 2.75, np.pi / 2, 2.0], atol=1e-12)
+    states = np.zeros((11, 4))
+    states[:, 0] = 1.4
+    post_params, indices = planner._post_parameters(states, POSTS_XY)
+    np.testing.assert_array_equal(indices, nearest_posts(states[1:, :2], POSTS_XY, 3))
+    assert sorted(post_params[0, :, 0].tolist()) == [-1.0, 0.0, 3.0]
 
 
 def test_config_rejects_bad_values():
@@ -189,7 +196,7 @@ def test_warm_start_needs_fewer_iterations(planner):
     planner.reset(_obs(hvs=hvs), seed=0)
     _, first = planner.act(_obs(hvs=hvs))
     ego = unicycle_step(START, first.executed_control)
-    hvs_next = constant_velocity_prediction(hvs, 1)[1]
+    hvs_next = constant_velocity(hvs, [DT])[0]
     _, second = planner.act(_obs(ego=ego, hvs=hvs_next))
     assert first.info["outcome"] == second.info["outcome"] == "solved"
     assert second.info["iterations"] < first.info["iterations"]

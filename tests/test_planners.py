@@ -13,14 +13,8 @@ from highway_uturn.constants import DT, EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
 from planners.base import PlanRecord
 from planners.costs import CostWeights, make_cost
-from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start_shift
-from planners.diffusion_planner import (
-    DiffusionPlanner,
-    make_dualshield,
-    make_mbd,
-    nearest_posts,
-    unicycle_rollout,
-)
+from planners.diffusion import DiffusionConfig, cold_start, make_denoiser
+from planners.diffusion_planner import DiffusionPlanner, PlannerOptions, make_dualshield, make_mbd, unicycle_rollout
 from planners.registry import PlannerEntry, make_planner, planner_names, register, uses_value_functions
 
 # Small settings shared by the tests (one compilation per cost kind).
@@ -52,8 +46,9 @@ def test_unicycle_rollout_is_the_simulator_step():
         assert np.sum(np.isclose(states[:, 3], bound, atol=1e-5)) >= 5
 
 
-def test_nearest_posts():
-    got = nearest_posts(POSTS_XY, np.array([2.0, 0.7]), 3)
+def test_mbd_scene_holds_the_nearest_posts_nearest_first():
+    planner = make_mbd(config=SMALL, options=PlannerOptions(guidance_posts=3))
+    got = np.asarray(planner.scene(np.array([2.0, 0.7, 0.0, 0.0]), HVS, POSTS_XY).posts)
     np.testing.assert_allclose(got[0], [3.0, 0.0])
     assert got.shape == (3, 2) and {tuple(p) for p in got[1:]} == {(0.0, 0.0), (4.0, 0.0)}
 
@@ -69,6 +64,28 @@ def test_registry():
     # Shared options go only where they apply: MBD takes a sample count but no grid.
     assert make_planner("mbd", grid="tiny", t_hj=2.0, n_samples=8, config=SMALL).config.n_samples == 8
     assert uses_value_functions("dualshield") and not uses_value_functions("mbd")
+    with pytest.raises(ValueError, match="no_such_option"):
+        make_planner("mbd", no_such_option=1)
+
+
+def test_a_small_sample_count_composes_with_the_defaults(tiny_value_functions):
+    # The defaults bounded by n_samples and n_denoise follow them.
+    mbd = make_planner("mbd", n_samples=16, n_denoise=3)
+    assert mbd.config.record_count == 16 and mbd.config.warm_steps == 3
+    dualshield = make_planner("dualshield", value_functions=tiny_value_functions, n_samples=16)
+    assert dualshield.config.n_samples == 16 and dualshield.config.record_count == 16
+    # Also over a config built with the defaults.
+    assert make_mbd(config=DiffusionConfig(), n_samples=16).config.record_count == 16
+    mbd.reset(observation(), 0)
+    _, record = mbd.act(observation())
+    assert record.candidate_states.shape == (16, 51, 4) and record.info["denoising_steps"] == 3
+    _, record = mbd.act(observation())
+    assert record.info["denoising_steps"] == 3
+    # An explicit value that conflicts still raises.
+    with pytest.raises(ValueError, match="n_record must be in"):
+        make_planner("mbd", n_samples=16, n_record=32)
+    with pytest.raises(ValueError, match="n_warm must be in"):
+        make_planner("mbd", n_denoise=3, n_warm=5)
 
 
 def test_act_returns_a_record_and_warm_starts_from_the_previous_plan():
@@ -222,7 +239,7 @@ def _closed_loop(planner, seed):
 def test_closed_loop_dualshield_completes_the_uturn_against_cooperative_hvs():
     """Needs the ``default`` grid (cached after its first build, ~5 min here): the ``tiny``
     grid's ±5 m, 0.42 m lattice is so conservative that the shield steers the EV away."""
-    from shield.value_function import load_value_functions
+    from shield import load_value_functions
 
     planner = make_dualshield(load_value_functions("default", progress=False), config=DiffusionConfig(n_samples=500))
     log = _closed_loop(planner, seed=0)
