@@ -4,38 +4,58 @@
 runs every planner on the same configurations and trials, appends one row per finished trial
 to ``DIR/trials.csv`` (rerunning resumes and skips finished trials), and writes the table to
 ``DIR/table.md``. ``dualshield bench --table-only --out DIR`` redraws it from the results alone.
+One benchmark at a time writes a directory: a second one on the same ``--out`` is refused
+(:func:`dualshield.results.locked`); a killed run leaves no stale lock.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Mapping
 
+from dualshield.cli import check_writable_directory, integer_at_least, positive_int, positive_number, seed_int
 from dualshield.metrics import format_table, table_row
-from dualshield.results import ResultsFile, read_sidecar, trial_row, write_sidecar
+from dualshield.results import ResultsFile, locked, read_sidecar, trial_row, write_sidecar
 from dualshield.trials import PAPER_SUITE, SUITES, WORST_CASE, Trial, parse_suite, trial_plan
 
 TABLE_FILE = "table.md"
 
 
+def parse_planners(text: str) -> list[str]:
+    """``"dualshield,mbd"`` -> the registered planners named, in order, each once."""
+    from planners.registry import planner_names
+
+    names = list(dict.fromkeys(name.strip() for name in text.split(",") if name.strip()))
+    if not names:
+        raise argparse.ArgumentTypeError(f"no planners given; choose from {', '.join(planner_names())}")
+    unknown = [name for name in names if name not in planner_names()]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"unknown planner(s) {', '.join(map(repr, unknown))}; choose from {', '.join(planner_names())}"
+        )
+    return names
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--planners", default="dualshield,mbd", help="comma-separated planner names")
-    parser.add_argument("--configs", type=int, default=10, help="scenario configurations (HV speeds, positions)")
-    parser.add_argument("--trials", type=int, default=10, help="trials per configuration (behaviours, seeds)")
-    parser.add_argument("--workers", type=int, default=2, help="parallel worker processes")
+    from shield.grids import PRESET_NAMES
+
+    parser.add_argument("--planners", type=parse_planners, default="dualshield,mbd", help="comma-separated planner names")
+    parser.add_argument("--configs", type=positive_int, default=10, help="scenario configurations (HV speeds, positions)")
+    parser.add_argument("--trials", type=positive_int, default=10, help="trials per configuration (behaviours, seeds)")
+    parser.add_argument("--workers", type=positive_int, default=2, help="parallel worker processes")
     parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
-    parser.add_argument("--seed", type=int, default=0, help="master seed of configurations and trials")
-    parser.add_argument("--grid", default="default", help="HJ grid preset (tiny, default, paper)")
-    parser.add_argument("--t-hj", type=float, default=None,
+    parser.add_argument("--seed", type=seed_int, default=0, help="master seed of configurations and trials")
+    parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
+    parser.add_argument("--t-hj", type=positive_number, default=None,
                         help="HJ game horizon in s of the planners' value functions (default: the paper's 1 s; "
                         "the worst-case adversary keeps 1 s, so every horizon meets the same HVs)")
-    parser.add_argument("--samples", type=int, default=None, help="override the sample count N_m (smoke tests)")
+    parser.add_argument("--samples", type=integer_at_least(2), default=None,
+                        help="override the sample count N_m (>= 2; smoke tests)")
     parser.add_argument("--table-only", action="store_true", help="redraw the table from --out and exit")
     parser.add_argument("--figures", action="store_true", help="also draw the figures into --out")
     parser.set_defaults(func=main)
@@ -45,14 +65,14 @@ def main(args: argparse.Namespace) -> int:
     if args.table_only:
         print(redraw_table(args.out))
         return 0
-    planners = [name.strip() for name in args.planners.split(",") if name.strip()]
+    check_writable_directory(args.out, "--out")
     planner_options: dict[str, Any] = {"grid": args.grid}
     if args.samples is not None:
         planner_options["n_samples"] = args.samples
     if args.t_hj is not None:
         planner_options["t_hj"] = args.t_hj
     run_benchmark(
-        planners=planners,
+        planners=args.planners,
         configs=args.configs,
         trials=args.trials,
         workers=args.workers,
@@ -60,6 +80,7 @@ def main(args: argparse.Namespace) -> int:
         suite=parse_suite(args.hv_modes),
         master_seed=args.seed,
         planner_options=planner_options,
+        fast_noise=True,  # the command line opts in (dualshield.cli)
     )
     print((args.out / TABLE_FILE).read_text(), end="")
     if args.figures:
@@ -80,17 +101,26 @@ def run_benchmark(
     master_seed: int = 0,
     planner_options: Mapping[str, Any] | None = None,
     progress: bool = True,
+    fast_noise: bool = False,
 ) -> Path:
-    """Run (or resume) the benchmark into ``out`` and return the results file's path."""
+    """Run (or resume) the benchmark into ``out`` and return the results file's path.
+
+    Every argument is checked before anything is written. ``out`` is locked for the run
+    (:func:`dualshield.results.locked`): a second benchmark on it raises
+    :class:`~dualshield.results.ResultsLockedError`. ``fast_noise`` opts the processes that
+    run trials into :func:`planners.enable_fast_noise` (the same draws, faster); spawned
+    workers start from a fresh interpreter, so the caller's own opt-in does not reach them.
+    """
     from planners.registry import check_planner_names
 
+    planners = list(dict.fromkeys(planners))
     check_planner_names(planners)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     planner_options = dict(planner_options or {})
     out = Path(out)
     settings = {
-        "planners": list(dict.fromkeys(planners)),
+        "planners": planners,
         "configs": configs,
         "trials": trials,
         "suite": suite,
@@ -98,33 +128,38 @@ def run_benchmark(
         "planner_options": planner_options,
     }
     plan = trial_plan(planners, configs, trials, master_seed, suite)
-    grid_metadata = _prepare_value_functions(planners, suite, planner_options)
-    write_sidecar(out, settings, {"grid": grid_metadata})
-    results = ResultsFile(out)
-    done = results.finished_keys()
-    todo = [trial for trial in plan if trial.key not in done]
-    from tqdm.auto import tqdm
+    with locked(out):
+        grid_metadata = _prepare_value_functions(planners, suite, planner_options)
+        write_sidecar(out, settings, {"grid": grid_metadata})
+        results = ResultsFile(out)
+        done = results.finished_keys()
+        todo = [trial for trial in plan if trial.key not in done]
+        from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="trials", disable=not progress)
-    if workers == 1 or len(todo) <= 1:
-        _init_worker(planner_options)
-        for trial in todo:
-            results.append(_run_trial(trial))
-            bar.update()
-    else:
-        # Spawned, not forked: JAX's threads do not survive a fork.
-        with ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=get_context("spawn"),
-            initializer=_init_worker,
-            initargs=(planner_options,),
-        ) as pool:
-            futures = [pool.submit(_run_trial, trial) for trial in todo]
-            for future in as_completed(futures):
-                results.append(future.result())
+        bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="trials", disable=not progress)
+        if workers == 1 or len(todo) <= 1:
+            _init_worker(planner_options, fast_noise)
+            for trial in todo:
+                results.append(_run_trial(trial))
                 bar.update()
-    bar.close()
-    (out / TABLE_FILE).write_text(redraw_table(out) + "\n")
+        else:
+            # Spawned, not forked: JAX's threads do not survive a fork.
+            pool = ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(planner_options, fast_noise),
+            )
+            try:
+                futures = [pool.submit(_run_trial, trial) for trial in todo]
+                for future in as_completed(futures):
+                    results.append(future.result())
+                    bar.update()
+            finally:
+                # On an error, the trials not yet started are dropped rather than run for nothing.
+                pool.shutdown(wait=True, cancel_futures=True)
+        bar.close()
+        (out / TABLE_FILE).write_text(redraw_table(out) + "\n")
     return results.path
 
 
@@ -154,7 +189,7 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
 
     if suite != WORST_CASE and not any(uses_value_functions(name) for name in planners):
         return None
-    from shield.value_function import load_value_functions
+    from shield import load_value_functions
 
     grid, t_hj = planner_options.get("grid", "default"), planner_options.get("t_hj")
     if suite == WORST_CASE and t_hj is not None:
@@ -167,8 +202,11 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(planner_options: Mapping[str, Any]) -> None:
-    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+def _init_worker(planner_options: Mapping[str, Any], fast_noise: bool) -> None:
+    if fast_noise:
+        from planners import enable_fast_noise
+
+        enable_fast_noise()
     _WORKER.clear()
     _WORKER["options"] = dict(planner_options)
     _WORKER["planners"] = {}

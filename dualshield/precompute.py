@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 
+from dualshield.cli import check_writable_directory, positive_number
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from shield.failure import FAILURE_SETS
@@ -16,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="grid preset (default: default)")
     parser.add_argument("--failure", choices=FAILURE_SETS, default="footprint", help="failure set (default: footprint)")
     parser.add_argument("--cache-dir", default=None, help="cache directory (default: $DUALSHIELD_CACHE_DIR or ~/.cache/dualshield)")
-    parser.add_argument("--t-hj", type=float, default=None, help="game horizon in s (default: the paper's 1 s)")
+    parser.add_argument("--t-hj", type=positive_number, default=None, help="game horizon in s (default: the paper's 1 s)")
     parser.add_argument("--force", action="store_true", help="recompute even if a valid file is cached")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -24,7 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from shield.cache import load_or_compute
+    from shield.paths import cache_directory
 
+    check_writable_directory(cache_directory(args.cache_dir), "--cache-dir")
     for game in ("hv", "post"):
         vf = load_or_compute(
             game, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force,

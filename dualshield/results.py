@@ -1,20 +1,25 @@
 """The benchmark's results on disk: one CSV row per finished trial plus a JSON sidecar.
 
 Rows are appended by one writer, one whole line per ``write`` followed by ``fsync``, so an
-interrupted run loses at most the trial that was running; a torn last line is dropped when
-the file is read back. The sidecar records versions and settings; a rerun into the same
+interrupted run loses at most the trials that were running; a torn last line is dropped when
+the file is read back. Rows arrive in the order trials finish, so readers key them by
+``(planner, config, trial)``, never by position. One writer per directory is enforced by
+:func:`locked`. The sidecar records versions and settings; a rerun into the same
 directory with different settings is refused instead of mixing two experiments (adding a
 planner to an experiment is allowed).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import fcntl
 import io
 import json
 import os
 import platform
 import tempfile
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Iterable, Mapping
@@ -24,12 +29,46 @@ from dualshield.trials import Trial
 
 RESULTS_FILE = "trials.csv"
 SIDECAR_FILE = "run.json"
+LOCK_FILE = ".lock"
 TRIAL_COLUMNS = ("planner", "config", "trial", "seed", "suite", "hv_modes", "hv_speeds", "hv_x")
 METRIC_COLUMNS = tuple(TrialMetrics.__dataclass_fields__)
 COLUMNS = TRIAL_COLUMNS + METRIC_COLUMNS + ("wall_time_s",)
 _BOOLEAN = {"success", "collision"}
 _INTEGER = {"config", "trial", "seed", "steps"}
 _TEXT = {"planner", "suite", "hv_modes", "hv_speeds", "hv_x", "collided_with"}
+
+
+class ResultsLockedError(OSError):
+    """Another process holds the results directory's lock."""
+
+
+@contextlib.contextmanager
+def locked(directory: Path) -> Iterator[None]:
+    """Hold the lock of results ``directory`` (created if missing) for the ``with`` block.
+
+    ``flock`` on ``directory/.lock``, kept open for the block: the kernel releases it when the
+    file is closed or the process dies, however it dies, so a killed run leaves no stale lock
+    (the file itself stays; it holds the holder's pid, for the message). Benchmark workers do
+    not inherit it, Python's files being close-on-exec, so orphaned workers do not hold it.
+
+    Raises:
+        ResultsLockedError: another process holds the lock.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    with open(directory / LOCK_FILE, "a+", encoding="utf-8") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            raise ResultsLockedError(
+                f"{directory} is in use by another benchmark (pid {holder}); wait for it to end or use another --out"
+            ) from None
+        handle.truncate(0)
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        yield
 
 
 def package_versions() -> dict[str, str]:

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
-from highway_uturn.constants import HV_COUNT, HV_MODES
-
-WORST_CASE = "worst_case"  # the shield's HJ-optimal adversary (see dualshield.trials)
-RUN_HV_MODES = HV_MODES + (WORST_CASE,)
+from dualshield.cli import check_writable_directory, integer_at_least, positive_number, seed_int
+from dualshield.trials import HV_MODE_CHOICES
+from highway_uturn.constants import HV_COUNT
 
 
 def parse_hv_modes(text: str | None) -> list[str] | None:
@@ -31,8 +31,8 @@ def parse_hv_modes(text: str | None) -> list[str] | None:
     if len(modes) != HV_COUNT:
         raise argparse.ArgumentTypeError(f"--hv-modes needs 1 or {HV_COUNT} modes, got {len(modes)}")
     for mode in modes:
-        if mode not in RUN_HV_MODES:
-            raise argparse.ArgumentTypeError(f"unknown HV mode {mode!r}; choose from {', '.join(RUN_HV_MODES)}")
+        if mode not in HV_MODE_CHOICES:
+            raise argparse.ArgumentTypeError(f"unknown HV mode {mode!r}; choose from {', '.join(HV_MODE_CHOICES)}")
     return modes
 
 
@@ -49,29 +49,37 @@ def parse_trial(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
+    from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planner", default="dualshield", choices=planner_names(), help="planner (default dualshield)")
-    parser.add_argument("--seed", type=int, default=0, help="scenario and trial seed (default 0)")
+    parser.add_argument("--seed", type=seed_int, default=None, help="scenario and trial seed (default 0)")
     parser.add_argument(
         "--hv-modes",
         type=parse_hv_modes,
         default=None,
-        help=f"comma list of {HV_COUNT} HV modes (or one for all) from {', '.join(RUN_HV_MODES)}; "
+        help=f"comma list of {HV_COUNT} HV modes (or one for all) from {', '.join(HV_MODE_CHOICES)}; "
         "default: drawn from the paper's three",
     )
     parser.add_argument("--trial", type=parse_trial, default=None,
                         help="replay benchmark trial CONFIG,TRIAL (its seed and scenario; not with --seed/--hv-modes)")
-    parser.add_argument("--bench-seed", type=int, default=0, help="master seed of the benchmark for --trial (default 0)")
-    parser.add_argument("--grid", default="default", help="HJ grid preset: tiny, default or paper (default default)")
-    parser.add_argument("--t-hj", type=float, default=None,
+    parser.add_argument("--bench-seed", type=seed_int, default=0,
+                        help="master seed of the benchmark for --trial (default 0)")
+    parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset (default default)")
+    parser.add_argument("--t-hj", type=positive_number, default=None,
                         help="HJ game horizon in s of the planner's value functions (default: the paper's 1 s)")
-    parser.add_argument("--samples", type=int, default=None, help="override the sample count N_m")
+    parser.add_argument("--samples", type=integer_at_least(2), default=None, help="override the sample count N_m (>= 2)")
     parser.add_argument("--out", default="uturn_run.gif", help="GIF to write (default uturn_run.gif)")
-    parser.add_argument("--fps", type=float, default=10.0, help="GIF frame rate (default 10, real time)")
+    parser.add_argument("--fps", type=positive_number, default=10.0, help="GIF frame rate (default 10, real time)")
     parser.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.trial is not None and (args.hv_modes is not None or args.seed is not None):
+        raise ValueError("--trial fixes the seed and the HV behaviours; drop --seed/--hv-modes")
+    out = Path(args.out)
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a directory; name a .gif file")
+    check_writable_directory(out.parent, "--out")
     import gymnasium
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
@@ -81,11 +89,9 @@ def main(args: argparse.Namespace) -> int:
     from planners.registry import make_planner
 
     if args.trial is not None:
-        if args.hv_modes is not None or args.seed != 0:
-            raise SystemExit("dualshield run: --trial fixes the seed and the HV behaviours; drop --seed/--hv-modes")
         seed, options = _trial_scenario(*args.trial, args.bench_seed, args.grid)
     else:
-        seed, options = args.seed, scenario_options(args.hv_modes, args.grid)
+        seed, options = (0 if args.seed is None else args.seed), scenario_options(args.hv_modes, args.grid)
     planner = make_planner(args.planner, grid=args.grid, t_hj=args.t_hj, n_samples=args.samples)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder()
@@ -93,7 +99,7 @@ def main(args: argparse.Namespace) -> int:
         log = run_episode(planner, seed=seed, options=options, env=env, on_step=recorder)
     finally:
         env.close()
-    path = write_gif(recorder.frames, args.out, fps=args.fps)
+    path = write_gif(recorder.frames, out, fps=args.fps)
     metrics = log.metrics()
     steps = len(log.actions)
     outcome = f"collision with {log.collided_with}" if log.collision else ("success" if metrics.success else "no success")

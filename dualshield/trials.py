@@ -17,13 +17,14 @@ import gymnasium
 import numpy as np
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
-from highway_uturn.constants import HV_COUNT
+from highway_uturn.constants import HV_COUNT, HV_MODES
 
 PAPER_SUITE = "paper"
 # Environment behaviours, and the caller-supplied HJ-optimal adversary of the shield package.
-ENV_MODES = ("cooperative", "oblivious", "adversarial", "random")
+ENV_MODES = HV_MODES
 WORST_CASE = "worst_case"
-SUITES = (PAPER_SUITE, *ENV_MODES, WORST_CASE)
+HV_MODE_CHOICES = (*ENV_MODES, WORST_CASE)
+SUITES = (PAPER_SUITE, *HV_MODE_CHOICES)
 
 
 @dataclass(frozen=True)
@@ -58,9 +59,9 @@ def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[
         return {}
     if len(hv_modes) != HV_COUNT:
         raise ValueError(f"need {HV_COUNT} HV modes, got {list(hv_modes)}")
-    unknown = [mode for mode in hv_modes if mode not in (*ENV_MODES, WORST_CASE)]
+    unknown = [mode for mode in hv_modes if mode not in HV_MODE_CHOICES]
     if unknown:
-        raise ValueError(f"unknown HV mode(s) {unknown}; choose from {', '.join((*ENV_MODES, WORST_CASE))}")
+        raise ValueError(f"unknown HV mode(s) {unknown}; choose from {', '.join(HV_MODE_CHOICES)}")
     options: dict[str, Any] = {"hv_modes": [mode if mode != WORST_CASE else "oblivious" for mode in hv_modes]}
     if WORST_CASE in hv_modes:
         policy = worst_case_policy(grid)
@@ -75,7 +76,7 @@ def worst_case_policy(grid: str = "default") -> Any:
     Memoised per process: a benchmark worker loads the grid once, not once per trial.
     """
     from shield.adversary import WorstCaseHVPolicy
-    from shield.value_function import load_value_functions
+    from shield import load_value_functions
 
     return WorstCaseHVPolicy(load_value_functions(preset=grid).hv)
 

@@ -1,12 +1,31 @@
-"""``dualshield bench``: trial plan, end-to-end run in workers, resumption, the table redrawn."""
+"""``dualshield bench``: trial plan, end-to-end run in workers, resumption (after a real kill
+too), one benchmark per results directory, the table redrawn."""
+
+import contextlib
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 
 from dualshield import bench
 from dualshield.bench import redraw_table, run_benchmark
 from dualshield.cli import main
-from dualshield.results import ResultsFile
+from dualshield.results import LOCK_FILE, RESULTS_FILE, ResultsFile
 from dualshield.trials import trial_plan
+
+# The command line as a process of its own (what `dualshield` runs), and a small benchmark
+# for it: the scripted planner needs no value functions; its 16 trials take about a second
+# after the workers' start-up of a few.
+COMMAND = [sys.executable, "-c", "import sys; from dualshield.cli import main; sys.exit(main())"]
+SMALL = ["bench", "--planners", "scripted", "--configs", "2", "--trials", "8", "--workers", "2"]
+SMALL_TRIALS = 16
+TIMING_COLUMNS = {"wall_time_s", "planning_time_mean", "planning_time_p95"}
 
 
 def test_the_plan_is_deterministic_and_shared_by_planners():
@@ -66,3 +85,87 @@ def test_a_rerun_with_other_settings_is_refused(tmp_path):
         run_benchmark(["scripted"], configs=2, trials=1, workers=1, out=out, progress=False)
     with pytest.raises(ValueError, match="unknown planner"):
         run_benchmark(["nope"], configs=1, trials=1, workers=1, out=tmp_path / "x", progress=False)
+
+
+def _rows_by_trial(out: Path) -> dict[tuple[str, str, str], dict[str, str]]:
+    """The results file's rows as written (text), by trial, timings left out; each trial once."""
+    with open(out / RESULTS_FILE, newline="", encoding="utf-8") as handle:
+        rows = list(csv.DictReader(handle))
+    keys = [(row["planner"], row["config"], row["trial"]) for row in rows]
+    assert len(keys) == len(set(keys)), f"a trial appears twice in {out}"
+    return {key: {k: v for k, v in row.items() if k not in TIMING_COLUMNS} for key, row in zip(keys, rows)}
+
+
+def _wait_until(ready: Callable[[], bool], process: subprocess.Popen, timeout: float = 180.0) -> None:
+    """Poll ``ready`` while ``process`` runs."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        assert process.poll() is None, "the benchmark ended too early"
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+@pytest.mark.slow
+def test_a_killed_bench_resumes_to_the_rows_of_an_uninterrupted_run(tmp_path, capsys):
+    killed, reference = tmp_path / "killed", tmp_path / "reference"
+    command = [*COMMAND, *SMALL, "--out", str(killed)]
+    # Its own session, so that the workers it leaves behind can be cleaned up as a group.
+    first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    lock, results = killed / LOCK_FILE, killed / RESULTS_FILE
+    try:
+        # While it runs (its workers starting), a second benchmark on the same directory is
+        # refused, not interleaved.
+        _wait_until(lambda: lock.exists() and lock.read_text().strip() == str(first.pid), first)
+        assert main([*SMALL, "--out", str(killed)]) == 2
+        assert f"in use by another benchmark (pid {first.pid})" in capsys.readouterr().err
+        _wait_until(lambda: results.exists() and results.read_bytes().count(b"\n") >= 3, first)  # header, 2 rows
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait()
+        # Two workers finish trials out of the plan's order; make it certain here: the plan's
+        # first trial goes, as if its worker were still running it when the kill came ...
+        lines = results.read_text().splitlines(keepends=True)
+        results.write_text("".join(line for line in lines if not line.startswith("scripted,0,0,")))
+        finished = len(ResultsFile(killed).read())
+        assert 0 < finished < SMALL_TRIALS - 1, "the kill must land mid-run"
+        with open(results, "a", encoding="utf-8") as handle:
+            handle.write("scripted,1,5,4242")  # ... and the kill tore a line
+        # Resumed at once: the killed run's orphaned workers may still be finishing a trial.
+        resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert resumed.returncode == 0, resumed.stderr
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(first.pid, signal.SIGKILL)
+        first.wait()
+    assert main([*SMALL, "--out", str(reference)]) == 0
+    expected = _rows_by_trial(reference)
+    assert len(expected) == SMALL_TRIALS
+    assert _rows_by_trial(killed) == expected
+
+
+_HOLD_LOCK = """
+import sys
+from pathlib import Path
+from dualshield.results import locked
+with locked(Path(sys.argv[1])):
+    print("held", flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_a_second_bench_on_the_same_out_is_refused_and_a_kill_leaves_no_stale_lock(tmp_path, capsys):
+    out = tmp_path / "bench"
+    argv = ["bench", "--planners", "scripted", "--configs", "1", "--trials", "1", "--workers", "1", "--out", str(out)]
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(out)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("dualshield bench: error: ")
+        assert f"in use by another benchmark (pid {holder.pid})" in err
+        assert [path.name for path in out.iterdir()] == [LOCK_FILE]  # nothing else written
+    finally:
+        holder.kill()
+        holder.wait()
+    assert main(argv) == 0
+    assert len(ResultsFile(out).read()) == 1

@@ -1,11 +1,12 @@
-"""The results file: typed round trip, torn lines after a kill, refusing mixed settings."""
+"""The results file: typed round trip, torn lines after a kill, refusing mixed settings, the lock."""
 
 import math
+import os
 
 import pytest
 
 from dualshield.metrics import TrialMetrics
-from dualshield.results import ResultsFile, read_sidecar, trial_row, write_sidecar
+from dualshield.results import LOCK_FILE, ResultsFile, ResultsLockedError, locked, read_sidecar, trial_row, write_sidecar
 from dualshield.trials import Trial
 
 
@@ -68,3 +69,15 @@ def test_sidecar_accepts_added_planners(tmp_path):
     assert read_sidecar(tmp_path)["settings"]["planners"] == ["mbd", "nmpc"]
     # Rerunning a subset keeps every planner already recorded.
     assert write_sidecar(tmp_path, {"configs": 10, "planners": ["nmpc"]}, {})["planners"] == ["mbd", "nmpc"]
+
+
+def test_the_lock_admits_one_holder_at_a_time(tmp_path):
+    out = tmp_path / "new" / "results"
+    with locked(out):
+        assert (out / LOCK_FILE).read_text() == f"{os.getpid()}\n"
+        # flock locks belong to an open file, so a second open in this process conflicts too.
+        with pytest.raises(ResultsLockedError, match=f"in use by another benchmark \\(pid {os.getpid()}\\)"):
+            with locked(out):
+                pass
+    with locked(out):  # released when the block ends
+        pass

@@ -62,5 +62,5 @@ def test_trial_flag_replays_the_benchmark_row(tmp_path, capsys):
     assert main(["run", "--planner", "scripted", "--trial", "1,2", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert printed.startswith(f"scripted, trial 1,2 (seed {expected.seed})")
-    with pytest.raises(SystemExit):
-        main(["run", "--planner", "scripted", "--trial", "1,2", "--seed", "4", "--out", str(out)])
+    # --trial fixes the seed: a --seed next to it is refused (tests/test_cli.py checks the message).
+    assert main(["run", "--planner", "scripted", "--trial", "1,2", "--seed", "4", "--out", str(out)]) == 2
