@@ -7,7 +7,9 @@
 Query throughput: value and gradient together for a batch of 200 000 random 5D relative
 states, jitted, median of repeats, against a naive interpolant (one gather per corner from the
 lattice, gradient by autodiff) in the same run: the pure-JAX interpolant on each table layout,
-and the native kernel (``shield/multilinear.cc``) on the fully packed one. Precompute: run each preset in a fresh process
+and the native kernel (``shield/multilinear.cc``) on the fully packed one. Then the planner's
+guidance queries: ``value_between`` of 2000 × 50 EV world states against 2 HVs on the 4D
+sections at their speeds, on each kernel. Precompute: run each preset in a fresh process
 under ``/usr/bin/time -v`` for its peak RSS. Timings on a shared CPU are noisy.
 """
 
@@ -27,7 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from shield import native
-from shield.value_function import ValueFunction, load_value_functions
+from shield import load_value_functions
+from shield.value_function import SafetyValueFunctions, ValueFunction, fix_hv_speeds
 
 
 def naive_value(vf: ValueFunction, x: jax.Array) -> jax.Array:
@@ -79,8 +82,7 @@ def random_states(vf: ValueFunction, n: int, seed: int = 0) -> jax.Array:
     return jnp.asarray(rng.uniform(lo, hi, size=(n, vf.ndim)), dtype=jnp.float32)
 
 
-def bench_queries(preset: str, batch: int, cache_dir: str | None) -> None:
-    vfs = load_value_functions(preset, cache_dir=cache_dir)
+def bench_queries(vfs: SafetyValueFunctions, preset: str, batch: int) -> None:
     vf = vfs.hv
     x = random_states(vf, batch)
     print(f"query throughput, {preset} HV grid {vf.shape}, batch {batch}, value + gradient, float32:")
@@ -115,9 +117,27 @@ def bench_queries(preset: str, batch: int, cache_dir: str | None) -> None:
     print(f"  best: {best}, {batch / results[best]:.3g} /s (target 2e7), ratio to naive {t_naive / results[best]:.1f}x")
 
 
+def bench_value_between(vfs: SafetyValueFunctions, samples: int = 2000, horizon: int = 50) -> None:
+    """``value_between`` as the planner's guidance calls it: ``samples × horizon`` EV states
+    (samples, steps, 4) against 2 constant-velocity HVs (steps, 2, 4), one 4D section per HV."""
+    rng = np.random.default_rng(1)
+    n = samples * horizon
+    ego = np.column_stack([rng.uniform(-6, 6, n), rng.uniform(-1.5, 1.5, n), rng.uniform(-np.pi, np.pi, n),
+                           rng.uniform(0, 3, n)])
+    ego = jnp.asarray(ego.reshape(samples, horizon, 4), jnp.float32)
+    hvs = jnp.asarray([[[-4.0 + 0.14 * k, -0.75, 0.0, 1.4], [-9.0 + 0.09 * k, -0.75, 0.0, 0.9]] for k in range(horizon)],
+                      jnp.float32)
+    sections = fix_hv_speeds(vfs, hvs[0, :, 3]).hv
+    query = jax.jit(lambda secs, e, o: [s.value_between(e, o[:, m]) for m, s in enumerate(secs)])
+    print(f"value_between, {samples} x {horizon} EV states x {len(sections)} HV sections {sections[0].shape}, values:")
+    for kernel in ("jax", "native") if native.available() else ("jax",):
+        t = time_call(query, tuple(s.with_kernel(kernel) for s in sections), ego, hvs)
+        print(f"  {kernel:6s}  {t * 1e3:8.2f} ms  {n * len(sections) / t:10.3g} /s")
+
+
 def bench_precompute(preset: str, cache_dir: str) -> None:
     code = (
-        "from shield.value_function import load_value_functions;"
+        "from shield import load_value_functions;"
         f"v = load_value_functions({preset!r}, cache_dir={cache_dir!r}, progress=False);"
         "print('SECONDS', v.hv.metadata['compute_seconds'], v.post.metadata['compute_seconds'])"
     )
@@ -161,7 +181,9 @@ def main() -> None:
     if args.paper_partial is not None:
         bench_paper_partial(args.paper_partial)
     if not args.no_queries:
-        bench_queries(args.preset, args.batch, args.cache_dir)
+        vfs = load_value_functions(args.preset, cache_dir=args.cache_dir)
+        bench_queries(vfs, args.preset, args.batch)
+        bench_value_between(vfs)
 
 
 if __name__ == "__main__":

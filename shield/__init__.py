@@ -6,8 +6,8 @@ with batched, jittable interpolants (:mod:`shield.value_function`); fixed posts 
 world-frame field (:mod:`shield.post_field`).
 """
 
+from shield.cache import load_value_functions
 from shield.post_field import build_post_field
-
 from shield.value_function import (
     FixedSpeedValueFunctions,
     SafetyValueFunctions,
@@ -15,7 +15,6 @@ from shield.value_function import (
     WorldValues,
     fix_hv_speeds,
     fixed_speed_world_values,
-    load_value_functions,
     world_values,
 )
 

@@ -1,7 +1,7 @@
 """On-disk cache of precomputed value lattices: metadata, checksum, validation, atomic writes.
 
-Directory: the ``cache_dir`` argument, else ``$DUALSHIELD_CACHE_DIR``, else
-``$XDG_CACHE_HOME/dualshield``, else ``~/.cache/dualshield``.
+Directory: :func:`shield.paths.cache_directory` (the ``cache_dir`` argument, else
+``$DUALSHIELD_CACHE_DIR``, else ``$XDG_CACHE_HOME/dualshield``, else ``~/.cache/dualshield``).
 
 One ``.npz`` file per (game, preset, failure set, control boxes, …). It holds the lattice
 ``values`` (float32), the ``metadata`` as JSON (format version, game, grid shape and bounds,
@@ -32,26 +32,16 @@ import numpy as np
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
 from shield.failure import FAILURE_SETS
 from shield.grids import GameGrid, GridPreset
+from shield.paths import cache_directory
+from shield.value_function import SafetyValueFunctions, ValueFunction
 
 FORMAT_VERSION = 2  # bump whenever the file layout or the solve itself changes (2: speed-limited games)
-ENV_VAR = "DUALSHIELD_CACHE_DIR"
 # Above this size the 5D corner table packs fewer axes (docs/value_functions.md).
 TABLE_BUDGET_BYTES = 2 * 1024**3
 
 
 class CacheError(RuntimeError):
     """A cache file that must not be used (missing, truncated, corrupted or mismatched)."""
-
-
-def cache_directory(cache_dir: str | os.PathLike | None = None) -> Path:
-    """The cache directory (argument > ``$DUALSHIELD_CACHE_DIR`` > XDG > ``~/.cache``)."""
-    if cache_dir is not None:
-        return Path(cache_dir).expanduser()
-    if os.environ.get(ENV_VAR):
-        return Path(os.environ[ENV_VAR]).expanduser()
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg).expanduser() if xdg else Path.home() / ".cache"
-    return base / "dualshield"
 
 
 def cache_key(
@@ -176,7 +166,7 @@ def load_or_compute(
     force: bool = False,
     packed_axes: int | None = None,
     t_hj: float | None = None,
-):
+) -> ValueFunction:
     """The :class:`~shield.value_function.ValueFunction` of ``game`` on ``preset``.
 
     Loaded from the cache when a valid file exists (unless ``force``); otherwise solved with
@@ -184,8 +174,7 @@ def load_or_compute(
     recompute) or ``"raise"`` (raise :class:`CacheError`). ``t_hj``: the game's horizon in s
     (default: the paper's ``T_HJ = 1``); each horizon is cached on its own.
     """
-    from shield.precompute import T_HJ, check_horizon, solve
-    from shield.value_function import ValueFunction
+    from shield.precompute import T_HJ, check_horizon, solve  # lazy: pulls in hj-reachability
 
     t_hj = T_HJ if t_hj is None else check_horizon(t_hj)
 
@@ -213,6 +202,23 @@ def load_or_compute(
     k = default_packed_axes(grid) if packed_axes is None else packed_axes
     flat = dict(metadata["key"], **metadata["info"], path=str(path))
     return ValueFunction.from_lattice(values, grid, flat, packed_axes=k)
+
+
+def load_value_functions(
+    preset: str | GridPreset = "default",
+    failure: str = "footprint",
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+    t_hj: float | None = None,
+) -> SafetyValueFunctions:
+    """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
+    computing and caching them first if absent (a corrupt or mismatched file is reported with a
+    warning and recomputed, never used). ``failure``: ``"footprint"`` or ``"point"``;
+    ``t_hj``: the games' horizon in s (default: the paper's 1 s)."""
+    return SafetyValueFunctions(
+        hv=load_or_compute("hv", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
+        post=load_or_compute("post", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
+    )
 
 
 def _info(seconds: float, preset_name: str) -> dict[str, Any]:

@@ -30,7 +30,6 @@ memory; smaller ``k`` trades speed for memory.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Any, NamedTuple
@@ -41,7 +40,7 @@ import numpy as np
 from jax import Array
 
 from shield import native
-from shield.grids import GameGrid, GridPreset
+from shield.grids import GameGrid
 from shield.relative import post_relative_state, relative_state
 
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
@@ -229,35 +228,49 @@ class ValueFunction:
         """``(V (...), ∂V/∂x (..., d))`` at relative states ``x (..., d)``, one gather each."""
         return _value_and_grad(self, x)
 
-    def _native(self, x: Array | None = None) -> bool:
-        """Whether a query goes to the native kernel (checks the last axis of ``x`` first)."""
-        if x is not None and jnp.shape(x)[-1:] != (self.ndim,):
+    def _lattice(self) -> native.Lattice:
+        """The lattice as the native kernel takes it (position axes: :data:`POSITION_AXES`)."""
+        return native.Lattice(
+            self.shape, self.lo, tuple(1.0 / s for s in self.spacing), self.periodic,
+            tuple(i in POSITION_AXES for i in range(self.ndim)),
+        )
+
+    def _native(self, x: Array) -> bool:
+        """Whether a query of ``x`` goes to the native kernel (checks the last axis of ``x`` first)."""
+        if jnp.shape(x)[-1:] != (self.ndim,):
             raise ValueError(f"relative states must have shape (..., {self.ndim}), got {jnp.shape(x)}")
         if self.kernel == "jax":
             return False
+        supported = native.supports(self.table, self._lattice())
         if self.kernel == "native":
-            if not native.supports(self):
+            if not supported:
                 raise ValueError(f"the native kernel needs the fully packed float32 layout, got packed_axes={self.packed_axes}")
             if not native.available():
                 raise native.NativeKernelUnavailable(f"the native kernel is off: {native.unavailable_reason()}")
             return True
-        return native.supports(self) and native.available()
+        return supported and native.available()
+
+    def _reference(self, table: Array, x: Array) -> tuple[Array, Array]:
+        """The pure-JAX ``value_and_grad`` over another ``table`` of this layout: the native
+        kernel's fallback for a vmapped table."""
+        return self.replace_table(table)._value_and_grad_by_jax(x)
 
     def _value(self, x: Array) -> Array:
         if self._native(x):
-            return native.value(self, x)
+            return native.value(self.table, x, self._lattice(), self._reference)
         return self._value_by_jax(x)
 
     def _value_and_grad(self, x: Array) -> tuple[Array, Array]:
         if self._native(x):
-            return native.value_and_grad(self, x)
+            return native.value_and_grad(self.table, x, self._lattice(), self._reference)
         return self._value_and_grad_by_jax(x)
 
     def value_between(self, ego: Array, other: Array) -> Array:
         """``V (...)`` of the EV–HV relative state of ``other (..., 4)`` seen from ``ego (..., 4)``
         (world states ``[px, py, θ, v]``, broadcast against each other), for the 5D EV–HV game or
-        a 4D section of it at a fixed HV speed: ``value(relative_state(ego, other)[..., :d])``.
-        The native kernel transforms in place, without an array of relative states (jitted)."""
+        a 4D section of it at a fixed HV speed: ``value(relative_state(ego, other)[..., :d])`` on
+        either kernel, the transform in JAX (jitted: XLA writes the relative states in one fused
+        loop)."""
         return _value_between(self, ego, other)
 
     def _value_between(self, ego: Array, other: Array) -> Array:
@@ -266,8 +279,6 @@ class ValueFunction:
             raise ValueError(f"ego and other must be (..., 4) world states, got {ego.shape}, {other.shape}")
         if self.ndim not in (4, 5) or self.periodic[:3] != (False, False, True):
             raise ValueError(f"value_between needs the EV–HV game or a 4D section of it, got shape {self.shape}")
-        if self._native():
-            return native.relative_value(self, ego, other)
         return self._value(relative_state(ego, other)[..., : self.ndim])
 
     def _value_by_jax(self, x: Array) -> Array:
@@ -493,28 +504,11 @@ def fixed_speed_world_values(vfs: FixedSpeedValueFunctions, ego: Array, hvs: Arr
     ego, hvs, posts = _world_arrays("fixed_speed_world_values", ego, hvs, posts, extra=int(field is not None))
     if hvs.shape[-2] != len(vfs.hv):
         raise ValueError(f"hvs has {hvs.shape[-2]} rows, the value functions were fixed for {len(vfs.hv)} HVs")
-    v_hv = [section.value_between(ego, hvs[..., m, :]) for m, section in enumerate(vfs.hv)]
+    # value_between per HV, but one transform for all of them: one XLA loop instead of M
+    x_hv = relative_state(ego[..., None, :], hvs)
+    v_hv = [section.value(x_hv[..., m, : section.ndim]) for m, section in enumerate(vfs.hv)]
     v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(jnp.broadcast_shapes(ego.shape[:-1], hvs.shape[:-2]) + (0,))
     v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
     if field is not None:
         v_post = jnp.concatenate([v_post, field.value(ego)[..., None]], axis=-1)
     return _with_minimum(v_hv, v_post)
-
-
-def load_value_functions(
-    preset: "str | GridPreset" = "default",
-    failure: str = "footprint",
-    cache_dir: str | os.PathLike | None = None,
-    progress: bool = True,
-    t_hj: float | None = None,
-) -> SafetyValueFunctions:
-    """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
-    computing and caching them first if absent (a corrupt or mismatched file is reported with a
-    warning and recomputed, never used). ``failure``: ``"footprint"`` or ``"point"``;
-    ``t_hj``: the games' horizon in s (default: the paper's 1 s)."""
-    from shield.cache import load_or_compute  # lazy: pulls in hj-reachability
-
-    return SafetyValueFunctions(
-        hv=load_or_compute("hv", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
-        post=load_or_compute("post", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
-    )

@@ -17,7 +17,7 @@ def shield_cache_dir(tmp_path_factory: pytest.TempPathFactory):
 @pytest.fixture(scope="session")
 def tiny_value_functions(shield_cache_dir):
     """``SafetyValueFunctions`` of the ``tiny`` preset (footprint failure set), built once."""
-    from shield.value_function import load_value_functions
+    from shield import load_value_functions
 
     return load_value_functions("tiny", "footprint", cache_dir=shield_cache_dir, progress=False)
 
@@ -29,6 +29,6 @@ def tiny_value_functions(shield_cache_dir):
 def default_value_functions():
     """``SafetyValueFunctions`` of the ``default`` preset from the user cache (computed there
     on first use: about 3 minutes), for the closed-loop shield tests."""
-    from shield.value_function import load_value_functions
+    from shield import load_value_functions
 
     return load_value_functions("default", "footprint", progress=False)

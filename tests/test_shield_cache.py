@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import ast
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from shield import cache, precompute
+import shield
+from shield import cache, paths, precompute, value_function
 from shield.grids import GameGrid, GridPreset
 
 GRID = GameGrid.hv(5, 4, 3, 2.0, "low")
@@ -25,14 +28,29 @@ def _values(seed=0):
 
 
 def test_cache_directory_resolution(monkeypatch, tmp_path):
-    monkeypatch.delenv(cache.ENV_VAR, raising=False)
+    monkeypatch.delenv(paths.ENV_VAR, raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
-    assert cache.cache_directory() == tmp_path / "xdg" / "dualshield"
+    assert paths.cache_directory() == tmp_path / "xdg" / "dualshield"
     monkeypatch.delenv("XDG_CACHE_HOME")
-    assert cache.cache_directory() == Path.home() / ".cache" / "dualshield"
-    monkeypatch.setenv(cache.ENV_VAR, str(tmp_path / "env"))
-    assert cache.cache_directory() == tmp_path / "env"
-    assert cache.cache_directory(tmp_path / "arg") == tmp_path / "arg"
+    assert paths.cache_directory() == Path.home() / ".cache" / "dualshield"
+    monkeypatch.setenv(paths.ENV_VAR, str(tmp_path / "env"))
+    assert paths.cache_directory() == tmp_path / "env"
+    assert paths.cache_directory(tmp_path / "arg") == tmp_path / "arg"
+    key = _key()
+    assert cache.cache_path(key, "unit").parent == tmp_path / "env"
+
+
+def test_the_loader_lives_in_the_cache_one_way():
+    """The cache builds value functions; the value-function module knows nothing of the cache."""
+    assert shield.load_value_functions is cache.load_value_functions
+    assert not hasattr(value_function, "load_value_functions")
+    tree = ast.parse(Path(value_function.__file__).read_text())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    assert "shield.cache" not in imported
+    leaf = ast.parse(Path(paths.__file__).read_text())  # stdlib only: anything may import it
+    names = {node.module for node in ast.walk(leaf) if isinstance(node, ast.ImportFrom)}
+    names |= {alias.name for node in ast.walk(leaf) if isinstance(node, ast.Import) for alias in node.names}
+    assert names and {name.split(".")[0] for name in names} <= set(sys.stdlib_module_names)
 
 
 def test_round_trip_and_distinct_files_per_setting(tmp_path):
