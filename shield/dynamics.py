@@ -1,7 +1,7 @@
-"""hj-reachability dynamics of the EV–HV (5D) and EV–post (3D) games.
+"""hj-reachability dynamics of the EV–HV (5D), lane (5D) and EV–post (3D) games.
 
-Both wrap the game definition of :mod:`shield.relative` (``f0``, ``G_A``, ``G_B``), so the
-solver, the shield and the tests share one definition. Avoidance with ``V ≥ 0`` safe: the EV
+Each wraps its game's definition (``f0``, ``G_A``, ``G_B``: :mod:`shield.relative`,
+:mod:`shield.lane`), so the solver, the shield and the tests share one definition. Avoidance with ``V ≥ 0`` safe: the EV
 (control) maximises, the HV (disturbance) minimises. The post game has no disturbance; hj
 needs a disturbance space, so it gets a one-dimensional box ``{0}``.
 
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
-from shield import relative
+from shield import lane, relative
 
 
 def _box(box: ControlBox) -> "hj.sets.Box":
@@ -42,7 +42,30 @@ def _speed_limited(box: "hj.sets.Box", speed: Array) -> tuple[Array, Array]:
     return lo, hi
 
 
-class HvGameDynamics(hj.ControlAndDisturbanceAffineDynamics):
+class _TwoPlayerGame(hj.ControlAndDisturbanceAffineDynamics):
+    """A game of the EV (control ``[w, a]``, speed on axis 3) against an HV (disturbance whose
+    second component is its acceleration, speed on axis 4), both speed-limited; subclasses
+    give ``f0``, ``G_A`` and ``G_B``. Instances compare and hash by ``_key()``."""
+
+    def optimal_control_and_disturbance(self, state: Array, time: Array, grad_value: Array):
+        """EV: ``argmax_u ∇V·G_A u``; HV: ``argmin_d ∇V·G_B d``, speed-limited boxes."""
+        u_lo, u_hi = _speed_limited(self.control_space, state[3])
+        d_lo, d_hi = _speed_limited(self.disturbance_space, state[4])
+        control = _extreme_point(u_lo, u_hi, grad_value @ self.control_jacobian(state, time))
+        disturbance = _extreme_point(d_lo, d_hi, -(grad_value @ self.disturbance_jacobian(state, time)))
+        return control, disturbance
+
+    def _key(self) -> tuple:
+        raise NotImplementedError
+
+    def __eq__(self, other: object) -> bool:
+        return type(other) is type(self) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, self._key()))
+
+
+class HvGameDynamics(_TwoPlayerGame):
     """``ẋ_r = f0(x_r) + G_A(x_r) u + G_B u_h`` on ``x_r = [px_r, py_r, φ_r, v, v_h]``."""
 
     def __init__(self, ev_box: ControlBox = EV_CONTROL_BOX, hv_box: ControlBox = HV_CONTROL_BOX) -> None:
@@ -59,22 +82,32 @@ class HvGameDynamics(hj.ControlAndDisturbanceAffineDynamics):
     def disturbance_jacobian(self, state: Array, time: Array) -> Array:
         return relative.hv_disturbance_jacobian(state)
 
-    def optimal_control_and_disturbance(self, state: Array, time: Array, grad_value: Array):
-        """EV: ``argmax_u ∇V·G_A u``; HV: ``argmin_{u_h} ∇V·G_B u_h``, speed-limited boxes."""
-        u_lo, u_hi = _speed_limited(self.control_space, state[3])
-        d_lo, d_hi = _speed_limited(self.disturbance_space, state[4])
-        control = _extreme_point(u_lo, u_hi, grad_value @ self.control_jacobian(state, time))
-        disturbance = _extreme_point(d_lo, d_hi, -(grad_value @ self.disturbance_jacobian(state, time)))
-        return control, disturbance
+    def _key(self) -> tuple:
+        return (tuple(self.ev_box), tuple(self.hv_box))
+
+
+class LaneGameDynamics(_TwoPlayerGame):
+    """``ẋ_l = f0(x_l) + G_A u + G_B(x_l) d`` on ``x_l = [s, y, ψ, v, v_h]`` (:mod:`shield.lane`),
+    ``d = [c, a_h]`` in ``band``'s disturbance box."""
+
+    def __init__(self, ev_box: ControlBox = EV_CONTROL_BOX, hv_box: ControlBox = HV_CONTROL_BOX,
+                 band: lane.LaneBand = lane.DEFAULT_BAND) -> None:
+        self.ev_box = ControlBox(*map(float, ev_box))
+        self.hv_box = ControlBox(*map(float, hv_box))
+        self.band = band
+        super().__init__("max", "min", _box(self.ev_box), _box(band.disturbance_box(self.hv_box)))
+
+    def open_loop_dynamics(self, state: Array, time: Array) -> Array:
+        return lane.lane_drift(state)
+
+    def control_jacobian(self, state: Array, time: Array) -> Array:
+        return lane.lane_control_jacobian(state)
+
+    def disturbance_jacobian(self, state: Array, time: Array) -> Array:
+        return lane.lane_disturbance_jacobian(state)
 
     def _key(self) -> tuple:
-        return (type(self).__name__, tuple(self.ev_box), tuple(self.hv_box))
-
-    def __eq__(self, other: object) -> bool:
-        return isinstance(other, HvGameDynamics) and self._key() == other._key()
-
-    def __hash__(self) -> int:
-        return hash(self._key())
+        return (tuple(self.ev_box), tuple(self.hv_box), self.band)
 
 
 class PostGameDynamics(hj.ControlAndDisturbanceAffineDynamics):
