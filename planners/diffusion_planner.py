@@ -258,7 +258,7 @@ def make_dualshield(
 ) -> DiffusionPlanner:
     """DualShield: HJ-guided diffusion + CBVF-QP shield on the first control.
 
-    ``value_functions`` default to ``shield.value_function.load_value_functions(preset=grid,
+    ``value_functions`` default to ``shield.load_value_functions(preset=grid,
     t_hj=t_hj)`` (built and cached on first use; ``t_hj=None`` is the paper's 1 s horizon); ``shield`` defaults to
     ``SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts)``.
     ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``; an unknown name

@@ -235,8 +235,7 @@ def solve_by_enumeration(h: np.ndarray, q: np.ndarray, a: np.ndarray,
 def exact_minimiser(h: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, guess: np.ndarray,
                     hint: tuple[int, ...] | None = None) -> tuple[np.ndarray, str] | None:
     """The minimiser ``z`` and how it was found: ``"kkt"`` (:func:`polish` from ``guess`` and
-    ``hint``) or ``"enumeration"`` (:func:`solve_by_enumeration`); ``None`` if neither finds one.
-    (``shield.native.SmallQP`` is the same in C, without the near-active tiers.)"""
+    ``hint``) or ``"enumeration"`` (:func:`solve_by_enumeration`); ``None`` if neither finds one."""
     point = polish(h, q, a, b, guess, hint)
     if point is not None:
         return point.z, "kkt"
