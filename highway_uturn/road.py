@@ -50,28 +50,14 @@ def make_network() -> RoadNetwork:
     side; the centre line belongs to the lower lane only, so it is drawn once.
     """
     network = RoadNetwork()
-    network.add_lane(
-        WEST,
-        EAST,
-        StraightLane(
-            [ROAD_X_MIN, LOWER_LANE_Y],
-            [ROAD_X_MAX, LOWER_LANE_Y],
-            width=LANE_WIDTH,
-            line_types=(LineType.CONTINUOUS_LINE, LineType.STRIPED),
-            speed_limit=SPEED_MAX,
-        ),
+    lanes = (  # (from, to, start x, end x, y, line types)
+        (WEST, EAST, ROAD_X_MIN, ROAD_X_MAX, LOWER_LANE_Y, (LineType.CONTINUOUS_LINE, LineType.STRIPED)),
+        (EAST, WEST, ROAD_X_MAX, ROAD_X_MIN, UPPER_LANE_Y, (LineType.CONTINUOUS_LINE, LineType.NONE)),
     )
-    network.add_lane(
-        EAST,
-        WEST,
-        StraightLane(
-            [ROAD_X_MAX, UPPER_LANE_Y],
-            [ROAD_X_MIN, UPPER_LANE_Y],
-            width=LANE_WIDTH,
-            line_types=(LineType.CONTINUOUS_LINE, LineType.NONE),
-            speed_limit=SPEED_MAX,
-        ),
-    )
+    for start, end, x0, x1, y, line_types in lanes:
+        network.add_lane(
+            start, end, StraightLane([x0, y], [x1, y], width=LANE_WIDTH, line_types=line_types, speed_limit=SPEED_MAX)
+        )
     return network
 
 
