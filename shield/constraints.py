@@ -25,15 +25,8 @@ from jax import Array
 from highway_uturn.constants import HV_CONTROL_BOX, ControlBox
 from highway_uturn.geometry import nearest_posts
 from shield.control import box_minimum
-from shield.relative import (
-    hv_control_jacobian,
-    hv_disturbance_jacobian,
-    hv_drift,
-    post_control_jacobian,
-    post_drift,
-    post_relative_state,
-    relative_state,
-)
+from shield.games import hv_game
+from shield.relative import post_control_jacobian, post_drift, post_relative_state
 
 
 class ConstraintTerms(NamedTuple):
@@ -69,25 +62,28 @@ def constraint_terms(
     """The constraint terms at EV states ``ego (..., 4)`` (pure JAX, jittable).
 
     Args:
-        hv_vf: the EV–HV value function (5D relative state, with ``value_and_grad``).
+        hv_vf: the EV–HV value function (with ``value_and_grad``; its game, :mod:`shield.games`,
+            gives the coordinates and dynamics).
         post_vf: the EV–post value function (3D relative state).
         ego: ``(..., 4)`` EV states.
         hvs: ``(M, 4)`` HV states, the same for every EV state.
         posts: ``(P, 2)`` post positions.
         n_posts: how many posts, nearest to each EV state, get a constraint (static; ``None``:
             all of them).
-        hv_box: the HVs' control bounds (the disturbance's box).
+        hv_box: the HVs' control bounds (the game maps them to its disturbance's box).
     """
     ego = jnp.asarray(ego)
     batch = ego.shape[:-1]
     values, lga, drift = [], [], []
     if hvs.shape[0]:
-        x_h = relative_state(ego[..., None, :], hvs)  # (..., M, 5)
+        game = hv_game(hv_vf)
+        d_box = game.disturbance_box(hv_box)
+        x_h = game.state(ego[..., None, :], hvs)  # (..., M, 5)
         v_h, dv_h = hv_vf.value_and_grad(x_h)
-        disturbance = box_minimum(_lie(dv_h, hv_disturbance_jacobian(x_h)), hv_box.low, hv_box.high, xp=jnp)
+        disturbance = box_minimum(_lie(dv_h, game.disturbance_jacobian(x_h)), d_box.low, d_box.high, xp=jnp)
         values.append(v_h)
-        lga.append(_lie(dv_h, hv_control_jacobian(x_h)))
-        drift.append(jnp.sum(dv_h * hv_drift(x_h), axis=-1) + disturbance)
+        lga.append(_lie(dv_h, game.control_jacobian(x_h)))
+        drift.append(jnp.sum(dv_h * game.drift(x_h), axis=-1) + disturbance)
     count = posts.shape[0] if n_posts is None else min(int(n_posts), posts.shape[0])
     if count:
         index = nearest_posts(ego[..., :2], posts, count, xp=jnp)  # (..., P')

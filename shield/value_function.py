@@ -41,7 +41,8 @@ from jax import Array
 
 from shield import native
 from shield.grids import GameGrid
-from shield.relative import post_relative_state, relative_state
+from shield.games import hv_game
+from shield.relative import post_relative_state
 
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
 KERNELS = ("auto", "native", "jax")  # which code answers a ValueFunction's queries
@@ -103,7 +104,7 @@ def _build_table_by_gather(values: Array, periodic: tuple[bool, ...], packed_axe
 @partial(
     jax.tree_util.register_dataclass,
     data_fields=["table", "values"],
-    meta_fields=["shape", "lo", "spacing", "periodic", "packed_axes", "metadata_json", "kernel"],
+    meta_fields=["shape", "lo", "spacing", "periodic", "packed_axes", "metadata_json", "kernel", "game"],
 )
 @dataclass(frozen=True)
 class ValueFunction:
@@ -114,7 +115,9 @@ class ValueFunction:
     ``periodic`` flags, ``packed_axes = k``, the cache ``metadata_json`` and ``kernel``, which
     code answers queries: ``"auto"`` (the native CPU kernel of :mod:`shield.native` where it is
     built and the layout fully packed, else pure JAX), ``"native"`` (that kernel or an error) or
-    ``"jax"`` (the pure-JAX interpolant). They agree to float32 rounding.
+    ``"jax"`` (the pure-JAX interpolant). They agree to float32 rounding. ``game`` names the
+    game the lattice solves (``"hv"``, ``"lane"`` or ``"post"``, :mod:`shield.games`): it
+    decides how :meth:`value_between` maps world states to the game's coordinates.
     """
 
     table: Array
@@ -126,6 +129,7 @@ class ValueFunction:
     packed_axes: int
     metadata_json: str = field(default="{}")
     kernel: str = "auto"
+    game: str = "hv"
 
     def __post_init__(self) -> None:
         if self.kernel not in KERNELS:
@@ -158,6 +162,7 @@ class ValueFunction:
             packed_axes=k,
             metadata_json=json.dumps(metadata or {}, sort_keys=True),
             kernel=kernel,
+            game=str((metadata or {}).get("game", "hv")),
         )
 
     @property
@@ -215,7 +220,7 @@ class ValueFunction:
         table = build_table(lattice, self.periodic[:axis], k, xp=jnp)
         return ValueFunction(
             table, lattice, self.shape[:axis], self.lo[:axis], self.spacing[:axis],
-            self.periodic[:axis], k, self.metadata_json, self.kernel,
+            self.periodic[:axis], k, self.metadata_json, self.kernel, self.game,
         )
 
     # -- queries -----------------------------------------------------------------------
@@ -266,10 +271,10 @@ class ValueFunction:
         return self._value_and_grad_by_jax(x)
 
     def value_between(self, ego: Array, other: Array) -> Array:
-        """``V (...)`` of the EV–HV relative state of ``other (..., 4)`` seen from ``ego (..., 4)``
-        (world states ``[px, py, θ, v]``, broadcast against each other), for the 5D EV–HV game or
-        a 4D section of it at a fixed HV speed: ``value(relative_state(ego, other)[..., :d])`` on
-        either kernel, the transform in JAX (jitted: XLA writes the relative states in one fused
+        """``V (...)`` of the HV ``other (..., 4)`` against the EV ``ego (..., 4)`` (world states
+        ``[px, py, θ, v]``, broadcast against each other), for a 5D EV–HV game or a 4D section of
+        it at a fixed HV speed: ``value(state(ego, other)[..., :d])`` with the game's transform
+        (:mod:`shield.games`), on either kernel (jitted: XLA writes the game states in one fused
         loop)."""
         return _value_between(self, ego, other)
 
@@ -279,7 +284,7 @@ class ValueFunction:
             raise ValueError(f"ego and other must be (..., 4) world states, got {ego.shape}, {other.shape}")
         if self.ndim not in (4, 5) or self.periodic[:3] != (False, False, True):
             raise ValueError(f"value_between needs the EV–HV game or a 4D section of it, got shape {self.shape}")
-        return self._value(relative_state(ego, other)[..., : self.ndim])
+        return self._value(hv_game(self).state(ego, other)[..., : self.ndim])
 
     def _value_by_jax(self, x: Array) -> Array:
         corners, fractions, _, _ = self._corners(x)
@@ -505,7 +510,7 @@ def fixed_speed_world_values(vfs: FixedSpeedValueFunctions, ego: Array, hvs: Arr
     if hvs.shape[-2] != len(vfs.hv):
         raise ValueError(f"hvs has {hvs.shape[-2]} rows, the value functions were fixed for {len(vfs.hv)} HVs")
     # value_between per HV, but one transform for all of them: one XLA loop instead of M
-    x_hv = relative_state(ego[..., None, :], hvs)
+    x_hv = hv_game(vfs.hv[0]).state(ego[..., None, :], hvs) if vfs.hv else None
     v_hv = [section.value(x_hv[..., m, : section.ndim]) for m, section in enumerate(vfs.hv)]
     v_hv = jnp.stack(v_hv, axis=-1) if v_hv else jnp.zeros(jnp.broadcast_shapes(ego.shape[:-1], hvs.shape[:-2]) + (0,))
     v_post = vfs.post.value(post_relative_state(ego[..., None, :], posts))
