@@ -32,6 +32,7 @@ import numpy as np
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
 from shield.failure import FAILURE_SETS
 from shield.grids import GameGrid, GridPreset
+from shield.lane import DEFAULT_BAND
 from shield.paths import cache_directory
 from shield.value_function import SafetyValueFunctions, ValueFunction
 
@@ -48,26 +49,34 @@ def cache_key(
     game: str,
     grid: GameGrid,
     failure: str,
-    t_hj: float,
+    t_hj: float | None,
     ev_box: ControlBox = EV_CONTROL_BOX,
     hv_box: ControlBox = HV_CONTROL_BOX,
 ) -> dict[str, Any]:
-    """The metadata that must match for a cached lattice to be used."""
-    if game not in ("hv", "post"):
-        raise ValueError(f"unknown game {game!r}; choose 'hv' or 'post'")
+    """The metadata that must match for a cached lattice to be used (``t_hj=None``: solved to
+    convergence, whose tolerance and, for the lane game, lane band join the key)."""
+    from shield.precompute import CONVERGENCE_TOL, CONVERGENCE_WINDOW_S, GAMES
+
+    if game not in GAMES:
+        raise ValueError(f"unknown game {game!r}; choose one of {GAMES}")
     if failure not in FAILURE_SETS:
         raise ValueError(f"unknown failure set {failure!r}; choose one of {FAILURE_SETS}")
-    return {
+    key = {
         "format_version": FORMAT_VERSION,
         "game": game,
         "grid": grid.to_dict(),
         "failure": failure,
-        "t_hj": float(t_hj),
+        "t_hj": None if t_hj is None else float(t_hj),
         "ev_box": [float(b) for b in ev_box],
-        "hv_box": [float(b) for b in hv_box] if game == "hv" else None,
+        "hv_box": [float(b) for b in hv_box] if game != "post" else None,
         "accuracy": grid.accuracy,
         "dtype": "float32",
     }
+    if t_hj is None:
+        key["convergence"] = {"tolerance": CONVERGENCE_TOL, "window_s": CONVERGENCE_WINDOW_S}
+    if game == "lane":
+        key["lane_band"] = {"offset": DEFAULT_BAND.offset, "heading": DEFAULT_BAND.heading}
+    return key
 
 
 def _canonical(data: Any) -> str:
@@ -166,24 +175,30 @@ def load_or_compute(
     force: bool = False,
     packed_axes: int | None = None,
     t_hj: float | None = None,
+    converged: bool = False,
 ) -> ValueFunction:
-    """The :class:`~shield.value_function.ValueFunction` of ``game`` on ``preset``.
+    """The :class:`~shield.value_function.ValueFunction` of ``game`` (``"hv"``, ``"post"`` or
+    ``"lane"``) on ``preset``.
 
     Loaded from the cache when a valid file exists (unless ``force``); otherwise solved with
     hj-reachability and written to the cache first. ``on_corrupt``: ``"recompute"`` (warn and
     recompute) or ``"raise"`` (raise :class:`CacheError`). ``t_hj``: the game's horizon in s
-    (default: the paper's ``T_HJ = 1``); each horizon is cached on its own.
+    (default: the paper's ``T_HJ = 1``); ``converged``: solve to convergence instead (no
+    horizon; the lane game always is). Each setting is cached on its own.
     """
-    from shield.precompute import T_HJ, check_horizon, solve  # lazy: pulls in hj-reachability
+    from shield.precompute import GAMES, T_HJ, check_horizon, solve  # lazy: pulls in hj-reachability
 
-    t_hj = T_HJ if t_hj is None else check_horizon(t_hj)
+    if game not in GAMES:
+        raise ValueError(f"unknown game {game!r}; choose one of {GAMES}")
+    converged = converged or game == "lane"
+    if converged and t_hj is not None:
+        raise ValueError(f"a converged {game!r} game has no horizon; got t_hj={t_hj!r}")
+    t_hj = None if converged else (T_HJ if t_hj is None else check_horizon(t_hj))
 
     if on_corrupt not in ("recompute", "raise"):
         raise ValueError(f"on_corrupt must be 'recompute' or 'raise', got {on_corrupt!r}")
     preset = GridPreset.from_name(preset) if isinstance(preset, str) else preset
-    grid = getattr(preset, game) if game in ("hv", "post") else None
-    if grid is None:
-        raise ValueError(f"unknown game {game!r}; choose 'hv' or 'post'")
+    grid = getattr(preset, game)
     key = cache_key(game, grid, failure, t_hj, ev_box, hv_box)
     path = cache_path(key, preset.name, cache_dir)
     values = metadata = None
@@ -197,11 +212,16 @@ def load_or_compute(
     if values is None:
         result = solve(game, grid, failure, ev_box, hv_box, t_hj, progress=progress)
         info = _info(result.seconds, preset.name)
+        if converged:
+            info.update(converged_after_s=result.game_seconds, residual=result.residual)
         save(path, result.values, key, info)
         values, metadata = result.values, {"key": key, "info": info}
     k = default_packed_axes(grid) if packed_axes is None else packed_axes
     flat = dict(metadata["key"], **metadata["info"], path=str(path))
     return ValueFunction.from_lattice(values, grid, flat, packed_axes=k)
+
+
+SETTINGS = ("paper", "lane")  # which pair of games load_value_functions solves
 
 
 def load_value_functions(
@@ -210,14 +230,33 @@ def load_value_functions(
     cache_dir: str | os.PathLike | None = None,
     progress: bool = True,
     t_hj: float | None = None,
+    game: str = "paper",
 ) -> SafetyValueFunctions:
     """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
     computing and caching them first if absent (a corrupt or mismatched file is reported with a
-    warning and recomputed, never used). ``failure``: ``"footprint"`` or ``"point"``;
-    ``t_hj``: the games' horizon in s (default: the paper's 1 s)."""
+    warning and recomputed, never used).
+
+    Args:
+        preset: grid preset.
+        failure: ``"footprint"`` or ``"point"`` (the paper's games only).
+        cache_dir: cache directory (default: :func:`shield.paths.cache_directory`).
+        progress: show the solver's progress bars.
+        t_hj: the paper games' horizon in s (default: the paper's 1 s); not for ``"lane"``.
+        game: ``"paper"`` (the relative EV–HV game and the post game over ``t_hj``) or
+            ``"lane"`` (the lane-aware EV–HV game and the post game, both converged).
+    """
+    if game not in SETTINGS:
+        raise ValueError(f"unknown game {game!r}; choose one of {SETTINGS}")
+    if game == "lane":
+        if t_hj is not None:
+            raise ValueError(f"the lane game is solved to convergence and has no horizon; got t_hj={t_hj!r}")
+        hv, converged = "lane", True
+    else:
+        hv, converged = "hv", False
+    options = dict(cache_dir=cache_dir, progress=progress, t_hj=t_hj, converged=converged)
     return SafetyValueFunctions(
-        hv=load_or_compute("hv", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
-        post=load_or_compute("post", preset, failure, cache_dir=cache_dir, progress=progress, t_hj=t_hj),
+        hv=load_or_compute(hv, preset, failure, **options),
+        post=load_or_compute("post", preset, failure, **options),
     )
 
 

@@ -1,7 +1,8 @@
 """Grid presets of the HJ value functions: lattice, bounds and solver accuracy per game.
 
-A :class:`GameGrid` is the lattice of one game (the 5D EV–HV game ``[px_r, py_r, φ_r, v, v_h]``
-or the 3D EV–post game ``[px_r, py_r, v]``); a :class:`GridPreset` pairs the two with a name.
+A :class:`GameGrid` is the lattice of one game (the 5D EV–HV game ``[px_r, py_r, φ_r, v, v_h]``,
+the 5D lane game ``[s, y, ψ, v, v_h]`` or the 3D EV–post game ``[px_r, py_r, v]``); a
+:class:`GridPreset` holds one of each under a name.
 Positions in m, angles in rad (``φ_r`` periodic on ``[0, 2π)``, upper end point excluded),
 speeds in m/s on ``[SPEED_MIN, SPEED_MAX]``. Accuracy is hj-reachability's
 ``SolverSettings.with_accuracy`` level: ``low`` (first order, RK1), ``medium`` (ENO2, RK2),
@@ -21,6 +22,12 @@ from highway_uturn.constants import SPEED_MAX, SPEED_MIN
 ACCURACIES = ("low", "medium", "high", "very_high")
 PRESET_NAMES = ("tiny", "default", "paper")
 HV_PHI_AXIS = 2  # the periodic axis of the EV–HV game
+# The lane game's gap s = x_ev − x_hv (m): it must hold the converged unsafe set, whose reach
+# is the closing speed times the time the EV needs to leave the lane (docs/value_functions.md);
+# beyond it, the edge's values answer (more distance is never less safe).
+LANE_GAP_RANGE = (-8.0, 12.0)
+# The EV's lateral position (m): the road, y ∈ [−1.5, 1.5], and a margin.
+LANE_LATERAL_HALF_WIDTH = 1.6
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,19 @@ class GameGrid:
             shape=(n_pos, n_pos, n_phi, n_speed, n_speed),
             lo=(-half_width, -half_width, 0.0, SPEED_MIN, SPEED_MIN),
             hi=(half_width, half_width, 2 * math.pi, SPEED_MAX, SPEED_MAX),
+            periodic=(False, False, True, False, False),
+            accuracy=accuracy,
+        )
+
+    @classmethod
+    def lane(cls, n_gap: int, n_lateral: int, n_heading: int, n_speed: int, accuracy: str,
+             gap: tuple[float, float] = LANE_GAP_RANGE, lateral_half_width: float = LANE_LATERAL_HALF_WIDTH) -> "GameGrid":
+        """Lane-game lattice ``n_gap × n_lateral × n_heading × n_speed²`` over
+        ``gap × [−w, w] × [0, 2π) × [v_min, v_max]²`` (:mod:`shield.lane`)."""
+        return cls(
+            shape=(n_gap, n_lateral, n_heading, n_speed, n_speed),
+            lo=(gap[0], -lateral_half_width, 0.0, SPEED_MIN, SPEED_MIN),
+            hi=(gap[1], lateral_half_width, 2 * math.pi, SPEED_MAX, SPEED_MAX),
             periodic=(False, False, True, False, False),
             accuracy=accuracy,
         )
@@ -121,16 +141,19 @@ class GameGrid:
 
 @dataclass(frozen=True)
 class GridPreset:
-    """A named pair of lattices: ``hv`` (5D EV–HV game) and ``post`` (3D EV–post game)."""
+    """Named lattices: ``hv`` (5D EV–HV game), ``post`` (3D EV–post game) and ``lane`` (5D lane
+    game)."""
 
     name: str
     hv: GameGrid
     post: GameGrid
+    lane: GameGrid
 
     @classmethod
     def tiny(cls) -> "GridPreset":
         """For tests: seconds to compute. Coarse (0.42 m, 2π/16, 1 m) over a ±5 m window."""
-        return cls("tiny", GameGrid.hv(25, 16, 5, 5.0, "medium"), GameGrid.post(25, 5, 5.0, "high"))
+        return cls("tiny", GameGrid.hv(25, 16, 5, 5.0, "medium"), GameGrid.post(25, 5, 5.0, "high"),
+                   GameGrid.lane(21, 9, 12, 5, "low"))
 
     @classmethod
     def default(cls) -> "GridPreset":
@@ -139,12 +162,15 @@ class GridPreset:
         0.4 m × 2π/24 × 0.67 m/s; first order in space and time (anything finer or of higher
         order exceeds the 3-minute budget here, docs/value_functions.md).
         """
-        return cls("default", GameGrid.hv(41, 24, 7, 8.0, "low"), GameGrid.post(81, 9, 8.0, "high"))
+        return cls("default", GameGrid.hv(41, 24, 7, 8.0, "low"), GameGrid.post(81, 9, 8.0, "high"),
+                   GameGrid.lane(41, 17, 24, 7, "low"))
 
     @classmethod
     def paper(cls) -> "GridPreset":
-        """The paper's lattice ``100 × 100 × 64 × 8 × 8`` over ``[−8, 8]² × [0, 2π) × [0, 4]²``."""
-        return cls("paper", GameGrid.hv(100, 64, 8, 8.0, "low"), GameGrid.post(100, 8, 8.0, "high"))
+        """The paper's lattice ``100 × 100 × 64 × 8 × 8`` over ``[−8, 8]² × [0, 2π) × [0, 4]²``
+        (the paper has no lane game: its lattice is the default's)."""
+        return cls("paper", GameGrid.hv(100, 64, 8, 8.0, "low"), GameGrid.post(100, 8, 8.0, "high"),
+                   GameGrid.lane(41, 17, 24, 7, "low"))
 
     @classmethod
     def from_name(cls, name: str) -> "GridPreset":
