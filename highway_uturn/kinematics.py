@@ -14,11 +14,20 @@ Python branches, so they can be ``jit``-ed and ``vmap``-ed.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
+from highway_uturn.constants import (
+    DT,
+    EV_CONTROL_BOX,
+    HV_LANE_GAIN_HEADING,
+    HV_LANE_GAIN_LATERAL,
+    SPEED_MAX,
+    SPEED_MIN,
+    ControlBox,
+)
 
 # Below this |w| (rad/s) a Taylor expansion replaces the closed form, which divides by w and
 # w²: in float32 (the planners' rollouts) its rounding error a·eps/w² is ~6e-4 m per step at
@@ -105,3 +114,13 @@ def constant_velocity(states: Any, times: Any, xp: Any = np) -> Any:
     xy = states[None, :, :2] + t[..., None] * states[None, :, 3:4] * heading[None]
     rest = xp.broadcast_to(states[None, :, 2:], (t.shape[0],) + states[:, 2:].shape)
     return xp.concatenate([xy, rest], axis=-1)
+
+
+def lane_keeping_yaw_rate(lateral: float, heading_error: float) -> float:
+    """The HVs' lane keeping: yaw rate (rad/s, before the HV box's clip) that steers back to the
+    lane centre from ``lateral`` (m, to the left of the centre line) and ``heading_error``
+    (rad, against the lane's direction): heading reference ``−atan(K_lat · lateral)``, yaw rate
+    ``K_heading · (reference − heading_error)`` (wrapped). Scalars, in Python's math: the
+    simulator's HVs and the shield's in-lane adversary steer by the very same numbers."""
+    reference = -math.atan(HV_LANE_GAIN_LATERAL * lateral)
+    return HV_LANE_GAIN_HEADING * float(wrap_angle(reference - wrap_angle(heading_error)))

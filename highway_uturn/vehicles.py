@@ -37,8 +37,6 @@ from highway_uturn.constants import (
     DT,
     EV_CONTROL_BOX,
     HV_CONTROL_BOX,
-    HV_LANE_GAIN_HEADING,
-    HV_LANE_GAIN_LATERAL,
     IDM_ACC_MAX,
     IDM_COMFORT_ACC_MAX,
     IDM_COMFORT_ACC_MIN,
@@ -51,7 +49,7 @@ from highway_uturn.constants import (
     VEHICLE_WIDTH,
     ControlBox,
 )
-from highway_uturn.kinematics import clip_control, effective_acceleration, unicycle_flow, wrap_angle
+from highway_uturn.kinematics import clip_control, effective_acceleration, lane_keeping_yaw_rate, unicycle_flow
 
 HVPolicy = Callable[[np.ndarray, np.ndarray], Any]
 """``policy(hv_state (4,), ev_state (4,)) -> (w_h, a_h)``; its output is clipped to the HV box."""
@@ -210,9 +208,7 @@ class HumanVehicle(UnicycleKinematics, IDMVehicle):
     def lane_keeping_yaw_rate(self) -> float:
         """Yaw rate (rad/s) that steers back to the lane centre line."""
         _, lateral = self.lane.local_coordinates(self.position)
-        heading_error = wrap_angle(self.heading - self.lane.heading)
-        reference = -math.atan(HV_LANE_GAIN_LATERAL * lateral)
-        return HV_LANE_GAIN_HEADING * float(wrap_angle(reference - heading_error))
+        return float(lane_keeping_yaw_rate(lateral, self.heading - self.lane.heading))
 
     # --- longitudinal --------------------------------------------------------------
     def leader(self, include_ev: bool) -> Vehicle | None:

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from highway_uturn.constants import DT, EV_CONTROL_BOX, GOAL_STATE
+from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE
 from highway_uturn.kinematics import clip_control, unicycle_step, wrap_angle
 from planners.base import PlanRecord
 
