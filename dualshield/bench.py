@@ -20,7 +20,7 @@ from typing import Any, Mapping
 from dualshield.cli import check_writable_directory, integer_at_least, positive_int, positive_number, seed_int
 from dualshield.metrics import format_table, table_row
 from dualshield.results import ResultsFile, locked, read_sidecar, trial_row, write_sidecar
-from dualshield.trials import PAPER_SUITE, SUITES, WORST_CASE, Trial, parse_suite, trial_plan
+from dualshield.trials import ADVERSARIES, PAPER_SUITE, SUITES, Trial, parse_suite, trial_plan
 
 TABLE_FILE = "table.md"
 
@@ -41,6 +41,7 @@ def parse_planners(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from shield.cache import SETTINGS
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planners", type=parse_planners, default="dualshield,mbd", help="comma-separated planner names")
@@ -51,9 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=seed_int, default=0, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
+    parser.add_argument("--game", choices=SETTINGS, default="paper",
+                        help="HJ games of the planners' value functions: the paper's relative 1 s game, or the "
+                        "lane-aware game solved to convergence (default paper)")
     parser.add_argument("--t-hj", type=positive_number, default=None,
-                        help="HJ game horizon in s of the planners' value functions (default: the paper's 1 s; "
-                        "the worst-case adversary keeps 1 s, so every horizon meets the same HVs)")
+                        help="horizon in s of the paper game (default: the paper's 1 s; the worst-case adversary "
+                        "keeps 1 s, so every horizon meets the same HVs)")
     parser.add_argument("--samples", type=integer_at_least(2), default=None,
                         help="override the sample count N_m (>= 2; smoke tests)")
     parser.add_argument("--table-only", action="store_true", help="redraw the table from --out and exit")
@@ -66,7 +70,9 @@ def main(args: argparse.Namespace) -> int:
         print(redraw_table(args.out))
         return 0
     check_writable_directory(args.out, "--out")
-    planner_options: dict[str, Any] = {"grid": args.grid}
+    if args.game == "lane" and args.t_hj is not None:
+        raise ValueError("--t-hj sets the paper game's horizon; the lane game is solved to convergence")
+    planner_options: dict[str, Any] = {"grid": args.grid, "game": args.game}
     if args.samples is not None:
         planner_options["n_samples"] = args.samples
     if args.t_hj is not None:
@@ -187,14 +193,14 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
     """Build (or load) the value functions once, before workers race to compute them."""
     from planners.registry import uses_value_functions
 
-    if suite != WORST_CASE and not any(uses_value_functions(name) for name in planners):
+    if suite not in ADVERSARIES and not any(uses_value_functions(name) for name in planners):
         return None
     from shield import load_value_functions
 
-    grid, t_hj = planner_options.get("grid", "default"), planner_options.get("t_hj")
-    if suite == WORST_CASE and t_hj is not None:
-        load_value_functions(preset=grid)  # the adversary's, at the paper's horizon
-    vfs = load_value_functions(preset=grid, t_hj=t_hj)
+    grid, game, t_hj = planner_options.get("grid", "default"), planner_options.get("game", "paper"), planner_options.get("t_hj")
+    if suite in ADVERSARIES:
+        load_value_functions(preset=grid, game=ADVERSARIES[suite])  # the adversary's game
+    vfs = load_value_functions(preset=grid, game=game, t_hj=t_hj)
     return {"hv": vfs.hv.metadata, "post": vfs.post.metadata}
 
 

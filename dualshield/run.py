@@ -49,6 +49,7 @@ def parse_trial(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
+    from shield.cache import SETTINGS
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planner", default="dualshield", choices=planner_names(), help="planner (default dualshield)")
@@ -65,8 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bench-seed", type=seed_int, default=0,
                         help="master seed of the benchmark for --trial (default 0)")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset (default default)")
+    parser.add_argument("--game", choices=SETTINGS, default="paper",
+                        help="HJ games of the planner's value functions: paper (relative, 1 s) or lane (converged)")
     parser.add_argument("--t-hj", type=positive_number, default=None,
-                        help="HJ game horizon in s of the planner's value functions (default: the paper's 1 s)")
+                        help="horizon in s of the paper game (default: the paper's 1 s)")
     parser.add_argument("--samples", type=integer_at_least(2), default=None, help="override the sample count N_m (>= 2)")
     parser.add_argument("--out", default="uturn_run.gif", help="GIF to write (default uturn_run.gif)")
     parser.add_argument("--fps", type=positive_number, default=10.0, help="GIF frame rate (default 10, real time)")
@@ -76,6 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.trial is not None and (args.hv_modes is not None or args.seed is not None):
         raise ValueError("--trial fixes the seed and the HV behaviours; drop --seed/--hv-modes")
+    if args.game == "lane" and args.t_hj is not None:
+        raise ValueError("--t-hj sets the paper game's horizon; the lane game is solved to convergence")
     out = Path(args.out)
     if out.is_dir():
         raise ValueError(f"--out {out} is a directory; name a .gif file")
@@ -92,7 +97,7 @@ def main(args: argparse.Namespace) -> int:
         seed, options = _trial_scenario(*args.trial, args.bench_seed, args.grid)
     else:
         seed, options = (0 if args.seed is None else args.seed), scenario_options(args.hv_modes, args.grid)
-    planner = make_planner(args.planner, grid=args.grid, t_hj=args.t_hj, n_samples=args.samples)
+    planner = make_planner(args.planner, grid=args.grid, game=args.game, t_hj=args.t_hj, n_samples=args.samples)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder()
     try:

@@ -22,8 +22,10 @@ from highway_uturn.constants import HV_COUNT, HV_MODES
 PAPER_SUITE = "paper"
 # Environment behaviours, and the caller-supplied HJ-optimal adversary of the shield package.
 ENV_MODES = HV_MODES
-WORST_CASE = "worst_case"
-HV_MODE_CHOICES = (*ENV_MODES, WORST_CASE)
+WORST_CASE = "worst_case"  # the paper game's adversary: swerves anywhere its box allows
+WORST_CASE_LANE = "worst_case_lane"  # the lane game's adversary: brakes or accelerates in its lane
+ADVERSARIES = {WORST_CASE: "paper", WORST_CASE_LANE: "lane"}  # mode -> the game it plays
+HV_MODE_CHOICES = (*ENV_MODES, *ADVERSARIES)
 SUITES = (PAPER_SUITE, *HV_MODE_CHOICES)
 
 
@@ -50,10 +52,11 @@ class Trial:
 
 
 def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[str, Any]:
-    """``env.reset`` options for one mode per HV, ``"worst_case"`` included.
+    """``env.reset`` options for one mode per HV, the adversaries included.
 
-    A worst-case HV is the shield's HJ-optimal adversary (``shield.adversary``), handed to
-    the environment as a caller-supplied policy; the environment itself stays shield-free.
+    A worst-case HV is the shield's HJ-optimal adversary (``shield.adversary``) of the paper's
+    game (``"worst_case"``) or of the lane game (``"worst_case_lane"``), handed to the
+    environment as a caller-supplied policy; the environment itself stays shield-free.
     """
     if hv_modes is None:
         return {}
@@ -62,23 +65,25 @@ def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[
     unknown = [mode for mode in hv_modes if mode not in HV_MODE_CHOICES]
     if unknown:
         raise ValueError(f"unknown HV mode(s) {unknown}; choose from {', '.join(HV_MODE_CHOICES)}")
-    options: dict[str, Any] = {"hv_modes": [mode if mode != WORST_CASE else "oblivious" for mode in hv_modes]}
-    if WORST_CASE in hv_modes:
-        policy = worst_case_policy(grid)
-        options["hv_policies"] = [policy if mode == WORST_CASE else None for mode in hv_modes]
+    options: dict[str, Any] = {"hv_modes": ["oblivious" if mode in ADVERSARIES else mode for mode in hv_modes]}
+    if any(mode in ADVERSARIES for mode in hv_modes):
+        options["hv_policies"] = [
+            worst_case_policy(grid, ADVERSARIES[mode]) if mode in ADVERSARIES else None for mode in hv_modes
+        ]
     return options
 
 
 @functools.lru_cache(maxsize=None)
-def worst_case_policy(grid: str = "default") -> Any:
-    """The HJ-optimal adversary on the value functions of ``grid`` (built and cached on first use).
+def worst_case_policy(grid: str = "default", game: str = "paper") -> Any:
+    """The HJ-optimal adversary of ``game`` (``"paper"``: its 1 s relative game; ``"lane"``) on
+    the value functions of ``grid`` (built and cached on first use).
 
     Memoised per process: a benchmark worker loads the grid once, not once per trial.
     """
     from shield.adversary import WorstCaseHVPolicy
     from shield import load_value_functions
 
-    return WorstCaseHVPolicy(load_value_functions(preset=grid).hv)
+    return WorstCaseHVPolicy(load_value_functions(preset=grid, game=game).hv)
 
 
 def parse_suite(text: str) -> str:

@@ -251,6 +251,7 @@ def make_dualshield(
     weights: CostWeights = CostWeights(),
     options: PlannerOptions = PlannerOptions(),
     grid: str = "default",
+    game: str = "paper",
     t_hj: float | None = None,
     k_alpha: float | None = None,
     values_fn: WorldValuesFn | None = None,
@@ -259,7 +260,7 @@ def make_dualshield(
     """DualShield: HJ-guided diffusion + CBVF-QP shield on the first control.
 
     ``value_functions`` default to ``shield.load_value_functions(preset=grid,
-    t_hj=t_hj)`` (built and cached on first use; ``t_hj=None`` is the paper's 1 s horizon); ``shield`` defaults to
+    game=game, t_hj=t_hj)`` (built and cached on first use; ``game`` ``"paper"`` or ``"lane"``, ``t_hj=None`` the paper's 1 s horizon); ``shield`` defaults to
     ``SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts)``.
     ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``; an unknown name
     raises ``ValueError``.
@@ -267,7 +268,7 @@ def make_dualshield(
     if value_functions is None:
         from shield import load_value_functions
 
-        value_functions = load_value_functions(preset=grid, t_hj=t_hj)
+        value_functions = load_value_functions(preset=grid, game=game, t_hj=t_hj)
     if shield is None:
         from shield.filter import SafetyFilter
 

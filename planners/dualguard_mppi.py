@@ -418,12 +418,13 @@ def make_dualguard_mppi(
     weights: CostWeights = CostWeights(),
     safety: str = "distance",
     grid: str = "default",
+    game: str = "paper",
     t_hj: float | None = None,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DualGuardMPPIPlanner:
     """DualGuard-MPPI; ``value_functions`` default to ``load_value_functions(preset=grid,
-    t_hj=t_hj)`` (``t_hj=None``: the paper's 1 s horizon).
+    game=game, t_hj=t_hj)`` (``game`` ``"paper"`` or ``"lane"``; ``t_hj=None``: the paper's 1 s horizon).
 
     ``config_overrides`` (e.g. ``n_samples=200``, ``threshold=0.1``) replace fields of
     ``config``; an unknown name raises ``ValueError``.
@@ -437,5 +438,5 @@ def make_dualguard_mppi(
     if value_functions is None:
         from shield import load_value_functions
 
-        value_functions = load_value_functions(preset=grid, t_hj=t_hj)
+        value_functions = load_value_functions(preset=grid, game=game, t_hj=t_hj)
     return DualGuardMPPIPlanner(value_functions, config, weights, safety, values_fn)

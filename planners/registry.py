@@ -4,8 +4,8 @@ Each entry names a factory ``(**options) -> Planner`` and what the planner is ma
 that callers (``dualshield run``, ``dualshield bench``) can pass the options every planner
 shares without knowing each planner:
 
-- ``grid`` and ``t_hj``: the HJ grid preset and game horizon (s), forwarded only to planners
-  that use the value functions;
+- ``grid``, ``game`` and ``t_hj``: the HJ grid preset, the game (``"paper"`` or ``"lane"``) and
+  the paper game's horizon (s), forwarded only to planners that use the value functions;
 - ``n_samples``: the sample count ``N_m``, forwarded only to sampling-based planners.
 
 Every other option goes to the factory as is (an unknown one raises ``ValueError`` there).
@@ -70,9 +70,16 @@ def uses_value_functions(name: str) -> bool:
 
 
 def make_planner(
-    name: str, *, grid: str | None = None, t_hj: float | None = None, n_samples: int | None = None, **options: Any
+    name: str,
+    *,
+    grid: str | None = None,
+    game: str | None = None,
+    t_hj: float | None = None,
+    n_samples: int | None = None,
+    **options: Any,
 ) -> Planner:
-    """Build planner ``name``; ``grid``, ``t_hj`` and ``n_samples`` go where they apply (module docstring).
+    """Build planner ``name``; ``grid``, ``game``, ``t_hj`` and ``n_samples`` go where they apply
+    (module docstring).
 
     Raises:
         ValueError: ``name`` is not registered, or the factory refuses an option.
@@ -81,6 +88,8 @@ def make_planner(
     entry = _REGISTRY[name]
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
+    if game is not None and entry.uses_value_functions:
+        options["game"] = game
     if t_hj is not None and entry.uses_value_functions:
         options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:
