@@ -22,6 +22,15 @@ def tiny_value_functions(shield_cache_dir):
     return load_value_functions("tiny", "footprint", cache_dir=shield_cache_dir, progress=False)
 
 
+@pytest.fixture(scope="session")
+def tiny_lane_value_functions(shield_cache_dir):
+    """``SafetyValueFunctions`` of the ``tiny`` preset's lane game (lane-aware EV–HV game and
+    post game, both converged), built once."""
+    from shield import load_value_functions
+
+    return load_value_functions("tiny", cache_dir=shield_cache_dir, progress=False, game="lane")
+
+
 # --- shield: safety filter (closed loop) ---------------------------------------------
 
 
