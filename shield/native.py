@@ -143,7 +143,7 @@ def build(cache_dir: str | os.PathLike | None = None) -> Path:
 
 def open_library(cache_dir: str | os.PathLike | None = None) -> ctypes.CDLL:
     """The compiled kernel, built first if needed; a cached library that does not load (a
-    corrupt file) is deleted and built again.
+    corrupt file) is deleted and built again, with a warning that names it.
 
     Raises:
         NativeKernelUnavailable: it cannot be built, or the fresh build does not load either.
@@ -151,7 +151,10 @@ def open_library(cache_dir: str | os.PathLike | None = None) -> ctypes.CDLL:
     path = build(cache_dir)
     try:
         return ctypes.CDLL(str(path))
-    except OSError:
+    except OSError as error:
+        reason = str(error).removeprefix(f"{path}: ")  # the loader's message starts with the path
+        warnings.warn(f"the cached native kernel {path} does not load ({reason}); building it again",
+                      RuntimeWarning, stacklevel=2)
         path.unlink(missing_ok=True)
     try:
         return ctypes.CDLL(str(build(cache_dir)))

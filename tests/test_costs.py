@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from highway_uturn.constants import DT, GOAL_STATE, POSTS_XY
-from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import constant_velocity
 from planners.costs import (
     CostWeights,
@@ -67,22 +66,57 @@ def test_rule_boundary_spin():
     assert float(spin_cost(moving, w, W)) == pytest.approx(0.25 * math.exp(-5.0), rel=1e-5)
 
 
+def _np_wrap(angle):
+    """Wrap to [−π, π) through the complex exponential (not the module's modulo)."""
+    wrapped = np.angle(np.exp(1j * np.asarray(angle, float)))
+    return np.where(np.isclose(wrapped, np.pi), -np.pi, wrapped)
+
+
+def _np_performance(controls, states, weights):
+    """``J_perf`` of each sequence by the paper's formulas, one step at a time in float64."""
+    controls, states = np.asarray(controls, float), np.asarray(states, float)
+    q, goal = np.asarray(weights.q_diag), np.asarray(weights.goal)
+    total = np.zeros(states.shape[:-2])
+    for k in range(controls.shape[-2]):
+        x, w = states[..., k + 1, :], controls[..., k, 0]  # u_k pairs with x_{k+1}
+        error = x - goal
+        error[..., 2] = _np_wrap(error[..., 2])
+        goal_term = (q * error**2).sum(-1)
+        rule = weights.gamma_turn * np.clip(x[..., 1], 0, None) * np.clip(np.cos(x[..., 2]), 0, None)
+        over = np.clip(x[..., 1] - weights.y_max, 0, None)
+        under = np.clip(weights.y_min - x[..., 1], 0, None)
+        boundary = weights.gamma_b * (over**2 + under**2)
+        spin = weights.gamma_spin * w**2 * np.exp(-weights.c_v * x[..., 3] ** 2)
+        total += weights.w_goal * goal_term + weights.w_reg * (rule + boundary + spin)
+    return total
+
+
+def test_performance_cost_by_hand():
+    # One step, x_1 = [3, 0.5, π/2, 1]: goal 20·1.2² + 5·(π/2)² + 1·0.5², rule 0 (cos = 0),
+    # boundary 0, spin 1·0.4²·e^{−5}.
+    states = jnp.asarray([[[9.0, 9.0, 9.0, 9.0], [3.0, 0.5, math.pi / 2, 1.0]]])
+    controls = jnp.asarray([[[0.4, 0.3]]])
+    weights = CostWeights(w_goal=0.3, w_reg=2.0)
+    goal = 20 * 1.2**2 + 5 * (math.pi / 2) ** 2 + 0.25
+    expected = 0.3 * goal + 2.0 * 0.16 * math.exp(-5.0)
+    assert float(performance_cost(controls, states, weights)[0]) == pytest.approx(expected, rel=1e-5)
+    # Upper lane heading east, above the road: the rule and boundary terms as well.
+    states = jnp.asarray([[[0.0, 0.0, 0.0, 0.0], [0.0, 1.7, 0.0, 0.5]]])
+    controls = jnp.asarray([[[0.0, 0.0]]])
+    goal = 20 * 2.4**2 + 0.0
+    expected = 0.3 * goal + 2.0 * (50 * 1.7 + 20 * 0.2**2)
+    assert float(performance_cost(controls, states, weights)[0]) == pytest.approx(expected, rel=1e-5)
+
+
 def test_performance_cost_sums_parts_with_u_k_paired_to_x_k_plus_1():
     rng = np.random.default_rng(0)
     states = rng.normal(size=(3, 6, 4)) + [0, 0, 0, 1.0]
+    states[..., 1] *= 1.5  # some states beyond the road boundaries
+    states[..., 2] = rng.uniform(-2 * math.pi, 2 * math.pi, size=(3, 6))  # errors to wrap
     controls = rng.normal(size=(3, 5, 2))
     weights = CostWeights(w_goal=0.3, w_reg=2.0)
-    reached = jnp.asarray(states[:, 1:])
-    expected = np.sum(
-        0.3 * np.asarray(goal_cost(reached, weights))
-        + 2.0
-        * np.asarray(
-            rule_cost(reached, weights) + boundary_cost(reached, weights) + spin_cost(reached, jnp.asarray(controls), weights)
-        ),
-        axis=-1,
-    )
     got = np.asarray(performance_cost(jnp.asarray(controls), jnp.asarray(states), weights))
-    np.testing.assert_allclose(got, expected, rtol=1e-5)
+    np.testing.assert_allclose(got, _np_performance(controls, states, weights), rtol=1e-5)
     # The current state x_0 does not matter.
     states2 = states.copy()
     states2[:, 0] += 10.0
@@ -118,10 +152,35 @@ def test_clearance_margins_match_geometry():
     states = jnp.asarray(rng.uniform(-2, 2, size=(5, 5, 4)))
     scene = _scene()
     got = np.asarray(clearance_margins(states, scene))
-    ego = np.asarray(states[:, 1:])
-    hv = hv_clearance_footprint(ego[:, :, None], np.asarray(scene.hv_predictions)[None], xp=np)
-    post = post_clearance_footprint(ego[:, :, None], np.asarray(scene.posts)[None, None], xp=np)
-    np.testing.assert_allclose(got, np.minimum(hv.min(-1), post.min(-1)), rtol=1e-5, atol=1e-6)
+    expected = _np_clearance(np.asarray(states), np.asarray(scene.hv_predictions), np.asarray(scene.posts))
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_clearance_margins_by_hand():
+    # EV at the origin heading east, an HV 2 m ahead facing it: circles 2 − 0.5 apart at the
+    # nearest pair, 1.5 − 0.6 = 0.9; a post 1 m to the EV's left: √(1 + 0.25²) − 0.4.
+    states = jnp.asarray([[[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 1.0]]])
+    scene = Scene(jnp.asarray([[[2.0, 0.0, math.pi, 1.0]]]), jnp.asarray([[0.0, 1.0]]))
+    np.testing.assert_allclose(np.asarray(clearance_margins(states, scene)), [[min(0.9, math.hypot(1, 0.25) - 0.4)]],
+                               rtol=1e-6)
+    scene = Scene(jnp.asarray([[[2.0, 0.0, math.pi, 1.0]]]), jnp.asarray([[0.0, 3.0]]))
+    np.testing.assert_allclose(np.asarray(clearance_margins(states, scene)), [[0.9]], rtol=1e-6)
+
+
+def _np_clearance(states, hv_predictions, posts):
+    """Dual-circle clearance ``(K, N)`` by brute force over every pair of circle centres."""
+    def centres(x):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        return [x[:2] + 0.25 * np.array([c, s]), x[:2] - 0.25 * np.array([c, s])]
+
+    out = np.empty((states.shape[0], states.shape[1] - 1))
+    for k in range(states.shape[0]):
+        for t in range(states.shape[1] - 1):
+            ego = centres(states[k, t + 1])
+            hv = [np.linalg.norm(a - b) - 0.6 for h in hv_predictions[t] for a in ego for b in centres(h)]
+            post = [np.linalg.norm(a - p) - 0.4 for p in posts for a in ego]
+            out[k, t] = min(hv + post)
+    return out
 
 
 class _Values:
@@ -156,14 +215,22 @@ def test_make_cost_adds_the_right_penalty(safety):
     controls = jnp.asarray(rng.uniform(-1, 1, size=(6, 4, 2)))
     scene = _scene(vfs=0.5)
     out = make_cost(W, safety, _standin_values)(controls, states, scene)
-    perf = np.asarray(performance_cost(controls, states, W))
+    perf = _np_performance(controls, states, W)
     if safety == "none":
-        np.testing.assert_allclose(np.asarray(out.total), perf, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(out.total), perf, rtol=1e-5)
         assert np.all(np.isinf(np.asarray(out.safety)))
         return
-    margins = hj_margins(states, scene, _standin_values) if safety == "hj" else clearance_margins(states, scene)
-    np.testing.assert_allclose(np.asarray(out.total), perf + np.asarray(safety_penalty(margins, W)), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(out.safety), np.asarray(margins).min(-1), rtol=1e-6)
+    x, hvs, posts = np.asarray(states), np.asarray(scene.hv_predictions), np.asarray(scene.posts)
+    if safety == "hj":  # the stand-in: centre distance − 0.5 to every HV and post
+        ego = x[:, 1:, None, :2]
+        margins = np.minimum(np.linalg.norm(ego - hvs[None, :, :, :2], axis=-1).min(-1),
+                             np.linalg.norm(ego - posts[None, None], axis=-1).min(-1)) - 0.5
+    else:
+        margins = _np_clearance(x, hvs, posts)
+    assert np.any(margins < 0) and np.any(margins > 0), "the draw must exercise both sides of the hinge"
+    penalty = W.lambda_s * W.gamma * np.clip(-margins, 0, None).sum(-1)
+    np.testing.assert_allclose(np.asarray(out.total), perf + penalty, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(out.safety), margins.min(-1), rtol=1e-5, atol=1e-6)
 
 
 def test_bad_input_raises():

@@ -284,14 +284,18 @@ def test_closed_loop_episode_runs_to_its_end(tiny_value_functions):
     try:
         obs, _ = env.reset(seed=4, options={"hv_modes": ["oblivious", "adversarial"]})
         planner.reset(obs, seed=4)
-        done, steps = False, 0
+        done, steps, clearance = False, 0, np.inf
         while not done:
             action, record = planner.act(obs)
             assert env.action_space.contains(action.astype(env.action_space.dtype))
             obs, _, terminated, truncated, info = env.step(action)
             done, steps = terminated or truncated, steps + 1
+            clearance = min(clearance, info["clearance_hv_footprint"].min(), info["clearance_post_footprint"].min())
             assert steps <= 12
-        assert truncated or info.get("collided_with") is not None
+        # It ends by truncation after all 12 steps, not by a collision or leaving the road.
+        assert steps == 12 and truncated and not terminated
+        assert not info["collision"] and info["collided_with"] is None and not info["off_road"]
+        assert clearance > 0.0, f"the EV came within {clearance:.3f} m of contact"
         assert info["hv_modes"] == ("oblivious", "adversarial")
     finally:
         env.close()

@@ -18,8 +18,10 @@ VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)
 def test_name_and_output_type():
     policy = WorstCaseHVPolicy(VF)
     assert policy.name == "worst_case"
-    u = policy(np.array([1.0, -0.7, 0.0, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]))
+    # φ_r = 0.5 rad: ∂V/∂φ_r = −0.3 sin 0.5 < 0 and ∂V/∂v_h = −0.15 < 0: both at their maximum.
+    u = policy(np.array([1.0, -0.7, 0.5, 1.0]), np.array([0.0, 0.0, 0.0, 1.0]))
     assert isinstance(u, tuple) and len(u) == 2 and all(isinstance(x, float) for x in u)
+    assert u == pytest.approx((HIGH[0], HIGH[1]))
 
 
 def test_minimises_the_disturbance_term_over_the_box():
@@ -39,13 +41,21 @@ def test_minimises_the_disturbance_term_over_the_box():
         assert g @ u <= (samples @ g).min() + 1e-6
 
 
-def test_bang_bang_signs():
-    # c_vh < 0: V falls with v_h, so the adversary accelerates; ∂V/∂φ = −c_phi sin φ.
-    policy = WorstCaseHVPolicy(VF)
-    ev = np.array([0.0, 0.0, 0.0, 1.0])
-    hv = np.array([2.0, 0.0, 1.0, 1.0])  # φ_r = 1 rad: ∂V/∂φ = −0.3 sin 1 < 0 -> w_h = max
-    w_h, a_h = policy(hv, ev)
-    assert a_h == HIGH[1] and w_h == pytest.approx(HIGH[0])
+@pytest.mark.parametrize(
+    "c_vh, theta_hv, theta_ev, expected",
+    [
+        # c_vh < 0: V falls with v_h, so the adversary accelerates; ∂V/∂φ_r = −0.3 sin φ_r.
+        (-0.15, 1.0, 0.0, (HIGH[0], HIGH[1])),  # φ_r = 1: ∂V/∂φ_r < 0 -> w_h = max
+        (-0.15, -1.0, 0.0, (LOW[0], HIGH[1])),  # φ_r = 2π − 1: ∂V/∂φ_r > 0 -> w_h = min
+        (0.15, 2.0, 0.5, (HIGH[0], LOW[1])),  # φ_r = 1.5; V rises with v_h -> brake
+        (0.15, 0.5, 2.0, (LOW[0], LOW[1])),  # φ_r = 2π − 1.5
+    ],
+)
+def test_bang_bang_signs(c_vh, theta_hv, theta_ev, expected):
+    policy = WorstCaseHVPolicy(DiskValue(5, 0.6, c_phi=0.3, c_vh=c_vh))
+    ev = np.array([0.0, 0.0, theta_ev, 1.0])
+    hv = np.array([2.0, 0.0, theta_hv, 1.0])
+    assert policy(hv, ev) == pytest.approx(expected)
 
 
 def test_insensitive_components_are_neutral():
@@ -53,7 +63,7 @@ def test_insensitive_components_are_neutral():
     assert policy(np.array([2.0, 0.0, 0.0, 1.0]), np.zeros(4)) == (0.0, 0.0)
 
 
-def test_batched_matches_single():
+def test_batched_matches_single_and_the_sign_rule():
     rng = np.random.default_rng(1)
     hv = rng.uniform(-2, 2, size=(7, 4))
     ev = rng.uniform(-2, 2, size=(7, 4))
@@ -62,6 +72,12 @@ def test_batched_matches_single():
     batched = np.asarray(worst_case_disturbance(VF, hv, ev))
     policy = WorstCaseHVPolicy(VF)
     np.testing.assert_allclose(batched, [policy(h, e) for h, e in zip(hv, ev)])
+    # The rule by hand: per component, the lower bound where ∂V > 0, the upper where < 0.
+    for u, h, e in zip(batched, hv, ev):
+        _, grad = VF.np_value_and_grad(np_relative_hv(e, h))
+        g = grad[[2, 4]]
+        assert np.all(np.abs(g) > 1e-3), "the draw must stay off the switching surface"
+        np.testing.assert_allclose(u, np.where(g > 0, LOW, HIGH))
 
 
 @pytest.mark.parametrize("bad", [np.zeros(3), np.zeros((1, 4)), np.array([0, 0, math.nan, 1.0])])

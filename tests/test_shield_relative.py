@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from _shield_helpers import np_relative_hv, np_relative_post
 from highway_uturn.constants import HV_CONTROL_BOX
 from highway_uturn.kinematics import unicycle_step
 from shield import relative
@@ -23,11 +24,30 @@ def test_relative_state_by_hand():
     np.testing.assert_allclose(relative.post_relative_state(ego, jnp.array([2.0, 2.0])), [0.0, -1.0, 1.5], atol=1e-6)
 
 
-def test_relative_state_broadcasts_and_vmaps():
-    ego = jnp.zeros((7, 4))
-    hvs = jnp.ones((3, 4))
-    assert relative.relative_state(ego[:, None, :], hvs).shape == (7, 3, 5)
-    assert jax.vmap(relative.relative_state, in_axes=(0, None))(ego, hvs[0]).shape == (7, 5)
+def test_relative_state_broadcasts_and_vmaps_to_the_formula():
+    rng = np.random.default_rng(7)
+    ego = rng.uniform([-3, -3, -4, 0], [3, 3, 4, 4], (7, 4))
+    hvs = rng.uniform([-3, -3, -4, 0], [3, 3, 4, 4], (3, 4))
+    posts = rng.uniform(-3, 3, (5, 2))
+    expected = np.array([[np_relative_hv(e, h) for h in hvs] for e in ego])  # (7, 3, 5)
+    got = np.asarray(relative.relative_state(jnp.asarray(ego[:, None, :]), jnp.asarray(hvs)))
+    assert got.shape == (7, 3, 5)
+    np.testing.assert_allclose(got, expected, atol=2e-6)
+    assert np.all((got[..., 2] >= 0) & (got[..., 2] < 2 * np.pi))
+    mapped = jax.vmap(relative.relative_state, in_axes=(0, None))(jnp.asarray(ego), jnp.asarray(hvs[1]))
+    np.testing.assert_allclose(np.asarray(mapped), expected[:, 1], atol=2e-6)
+    got_posts = np.asarray(relative.post_relative_state(jnp.asarray(ego[:, None, :]), jnp.asarray(posts)))
+    np.testing.assert_allclose(got_posts, [[np_relative_post(e, q) for q in posts] for e in ego], atol=2e-6)
+
+
+def test_game_matrices_by_hand():
+    x_r = jnp.array([2.0, -1.0, math.pi / 2, 1.5, 0.5])
+    np.testing.assert_allclose(relative.hv_drift(x_r), [-1.5, 0.5, 0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(relative.hv_control_jacobian(x_r), [[-1, 0], [-2, 0], [-1, 0], [0, 1], [0, 0]])
+    np.testing.assert_allclose(relative.hv_disturbance_jacobian(x_r), [[0, 0], [0, 0], [1, 0], [0, 0], [0, 1]])
+    x_p = jnp.array([2.0, -1.0, 1.5])
+    np.testing.assert_allclose(relative.post_drift(x_p), [-1.5, 0, 0])
+    np.testing.assert_allclose(relative.post_control_jacobian(x_p), [[-1, 0], [-2, 0], [0, 1]])
 
 
 def _random_states(rng, n):

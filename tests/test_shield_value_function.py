@@ -95,11 +95,17 @@ def test_speeds_are_clamped(tiny_value_functions):
 def test_batch_shapes_and_bad_input(tiny_value_functions):
     vf = tiny_value_functions.hv
     x = _inside(vf, 24, seed=5)
+    flat_value, flat_grad = vf.value_and_grad(x)
     for shape in [(), (24,), (2, 3, 4)]:
         xs = x.reshape(shape + (5,)) if shape else x[0]
         value, grad = vf.value_and_grad(xs)
         assert value.shape == shape and grad.shape == shape + (5,)
         assert vf.value(xs).shape == shape
+        # Each element is the query of its own state, wherever it sits in the batch.
+        n = int(np.prod(shape))
+        np.testing.assert_allclose(np.reshape(value, -1), flat_value[:n], atol=1e-6)
+        np.testing.assert_allclose(np.reshape(grad, (-1, 5)), flat_grad[:n], atol=1e-5)
+        np.testing.assert_allclose(np.reshape(vf.value(xs), -1), flat_value[:n], atol=1e-6)
     with pytest.raises(ValueError, match=r"\(\.\.\., 5\)"):
         vf.value(jnp.zeros((3, 4)))
 
@@ -137,6 +143,60 @@ def test_world_values(tiny_value_functions):
     assert single.min.shape == () and np.isclose(single.min, result.min[0], atol=1e-6)
     with pytest.raises(ValueError):
         world_values(vfs, ego, hvs[0], posts)
+
+
+# Linear lattices: a multilinear interpolant reproduces a linear function exactly, so values
+# and gradients can be written down by hand. φ_r is periodic: queries stay below its last node.
+HV_SLOPE, HV_OFFSET = np.array([0.5, -0.25, 0.125, -0.3, 0.2]), 0.7
+POST_SLOPE, POST_OFFSET = np.array([-0.4, 0.6, 0.15]), -0.2
+
+
+def _linear(grid, slope, offset):
+    nodes = np.meshgrid(*grid.coordinates(), indexing="ij")
+    values = offset + sum(c * n for c, n in zip(slope, nodes))
+    return ValueFunction.from_lattice(values.astype(np.float32), grid)
+
+
+@pytest.fixture(scope="module")
+def linear_value_functions():
+    return SafetyValueFunctions(hv=_linear(GameGrid.hv(9, 8, 3, 5.0, "low"), HV_SLOPE, HV_OFFSET),
+                                post=_linear(GameGrid.post(9, 3, 5.0, "high"), POST_SLOPE, POST_OFFSET))
+
+
+@pytest.mark.parametrize("kernel", ["auto", "jax"])
+def test_a_linear_lattice_is_interpolated_exactly(linear_value_functions, kernel):
+    vfs = linear_value_functions
+    rng = np.random.default_rng(13)
+    x = rng.uniform([-4.9, -4.9, 0.0, 0.0, 0.0], [4.9, 4.9, 2 * np.pi * 7 / 8, 4.0, 4.0], size=(200, 5))
+    hv, post = vfs.hv.with_kernel(kernel), vfs.post.with_kernel(kernel)
+    value, grad = hv.value_and_grad(jnp.asarray(x, jnp.float32))
+    np.testing.assert_allclose(value, x @ HV_SLOPE + HV_OFFSET, atol=2e-5)
+    np.testing.assert_allclose(hv.value(jnp.asarray(x, jnp.float32)), x @ HV_SLOPE + HV_OFFSET, atol=2e-5)
+    np.testing.assert_allclose(grad, np.broadcast_to(HV_SLOPE, x.shape), atol=2e-5)
+    xp = x[:, [0, 1, 3]]
+    value, grad = post.value_and_grad(jnp.asarray(xp, jnp.float32))
+    np.testing.assert_allclose(value, xp @ POST_SLOPE + POST_OFFSET, atol=2e-5)
+    np.testing.assert_allclose(post.value(jnp.asarray(xp, jnp.float32)), xp @ POST_SLOPE + POST_OFFSET, atol=2e-5)
+    np.testing.assert_allclose(grad, np.broadcast_to(POST_SLOPE, xp.shape), atol=2e-5)
+
+
+def test_world_values_by_hand(linear_value_functions):
+    """World states through the spec's relative-state formula (numpy) into the linear lattices."""
+    from _shield_helpers import np_relative_hv, np_relative_post
+
+    vfs = linear_value_functions
+    ego = np.array([[1.0, 0.5, 0.3, 1.5], [-0.5, -0.2, 2.0, 0.5], [0.0, 0.7, 2.5, 2.5]])
+    # HV headings chosen so that every φ_r = θ_h − θ (mod 2π) is below the last φ node (5.50)
+    hvs = np.array([[2.0, -0.75, 0.5, 1.0], [-1.5, -0.75, 3.0, 3.0]])
+    posts = np.array([[0.0, 0.0], [3.0, 0.0], [-2.0, 0.0]])
+    x_hv = np.array([[np_relative_hv(e, h) for h in hvs] for e in ego])
+    assert np.all(x_hv[..., 2] < 2 * np.pi * 7 / 8) and np.all(np.abs(x_hv[..., :2]) < 5)
+    want_hv = x_hv @ HV_SLOPE + HV_OFFSET
+    want_post = np.array([[np_relative_post(e, q) for q in posts] for e in ego]) @ POST_SLOPE + POST_OFFSET
+    got = world_values(vfs, jnp.asarray(ego, jnp.float32), jnp.asarray(hvs, jnp.float32), jnp.asarray(posts, jnp.float32))
+    np.testing.assert_allclose(got.hv, want_hv, atol=2e-5)
+    np.testing.assert_allclose(got.post, want_post, atol=2e-5)
+    np.testing.assert_allclose(got.min, np.minimum(want_hv.min(-1), want_post.min(-1)), atol=2e-5)
 
 
 def test_section_is_the_interpolant_at_a_fixed_last_coordinate(tiny_value_functions):

@@ -1,0 +1,105 @@
+"""dualshield.figures: the plotted rates and spreads are the results file's, per planner and mix."""
+
+from __future__ import annotations
+
+import math
+
+import matplotlib
+import numpy as np
+import pytest
+from matplotlib._pylab_helpers import Gcf
+from matplotlib.axes import Axes
+
+from dualshield import figures
+from dualshield.figures import _distribution, _outcome_bars, behaviour_mix, draw_figures
+from dualshield.metrics import TrialMetrics
+from dualshield.results import ResultsFile, trial_row, write_sidecar
+from dualshield.trials import Trial
+
+
+def _row(planner, index, modes, success, clearance, time_mean):
+    trial = Trial(planner, 0, index, 100 + index, (1.0, 1.5), (-3.0, -7.0), "paper")
+    metrics = TrialMetrics(
+        success=success, completion_time=4.0 if success else math.nan, collision=not success,
+        collided_with=None if success else "hv0", min_clearance_paper=clearance + 0.1,
+        min_clearance_footprint=clearance, jerk=1.0, planning_time_mean=time_mean, planning_time_p95=time_mean,
+        steps=100,
+    )
+    return trial_row(trial, modes, metrics, 1.0)
+
+
+# mbd: mix A (cooperative+oblivious, written in both orders) 2 of 3 succeed; mix B 0 of 1.
+# dualshield: mix A 1 of 1; no trial of mix B. "nmpc" is in the sidecar but has no rows.
+ROWS = [
+    _row("mbd", 0, ("cooperative", "oblivious"), True, 0.20, 0.05),
+    _row("mbd", 1, ("oblivious", "cooperative"), True, 0.30, 0.06),
+    _row("mbd", 2, ("cooperative", "oblivious"), False, -0.10, 0.07),
+    _row("mbd", 3, ("adversarial", "adversarial"), False, math.nan, 0.08),
+    _row("dualshield", 0, ("oblivious", "cooperative"), True, 0.40, 0.20),
+]
+
+
+def _results(tmp_path, rows=ROWS):
+    write_sidecar(tmp_path, {"planners": ["mbd", "nmpc", "dualshield"]}, {})
+    results = ResultsFile(tmp_path)
+    for row in rows:
+        results.append(row)
+    return tmp_path
+
+
+def test_behaviour_mix_ignores_the_order():
+    assert behaviour_mix("oblivious|cooperative") == behaviour_mix("cooperative|oblivious") == "cooperative+oblivious"
+    assert behaviour_mix("adversarial") == "adversarial"
+
+
+def test_outcome_bars_are_the_rates_per_planner_and_mix(tmp_path):
+    rows = ResultsFile(_results(tmp_path)).read()
+    figure = _outcome_bars(rows, ["dualshield", "mbd"])
+    success, collision = figure.axes
+    labels = [t.get_text() for t in success.get_xticklabels()]
+    assert labels == ["adversarial+adversarial", "cooperative+oblivious"]
+    heights = {axis: [[bar.get_height() for bar in c] for c in axis.containers] for axis in (success, collision)}
+    # containers: one per planner, bars in the mixes' order; NaN where a planner has no trial.
+    np.testing.assert_allclose(heights[success], [[np.nan, 100.0], [0.0, 200 / 3]])
+    np.testing.assert_allclose(heights[collision], [[np.nan, 0.0], [100.0, 100 / 3]])
+    assert [t.get_text() for t in collision.get_legend().get_texts()] == ["dualshield", "mbd"]
+
+
+def test_distributions_leave_out_non_finite_values(tmp_path, monkeypatch):
+    rows = ResultsFile(_results(tmp_path)).read()
+    drawn = []
+    boxplot = Axes.boxplot
+    monkeypatch.setattr(Axes, "boxplot", lambda self, data, **kw: drawn.append(data) or boxplot(self, data, **kw))
+    figure = _distribution(rows, ["dualshield", "mbd"], "min_clearance_footprint", "clearance (m)")
+    assert drawn == [[[0.4], [0.2, 0.3, -0.1]]]  # mbd's NaN clearance is left out
+    axis = figure.axes[0]
+    assert [t.get_text() for t in axis.get_xticklabels()] == ["dualshield", "mbd"]
+    assert axis.get_ylabel() == "clearance (m)"
+    assert any(np.allclose(line.get_ydata(), 0.0) and line.get_linestyle() == "--" for line in axis.lines)
+    # No zero line for a planning-time spread.
+    figure = _distribution(rows, ["dualshield", "mbd"], "planning_time_mean", "time (s)")
+    assert drawn[1] == [[0.2], [0.05, 0.06, 0.07, 0.08]]
+    assert not any(line.get_linestyle() == "--" for line in figure.axes[0].lines)
+
+
+def test_draw_figures_writes_every_figure_and_leaves_pyplot_alone(tmp_path, monkeypatch):
+    backend = matplotlib.get_backend()
+    out = _results(tmp_path)
+    seen = []
+    outcome_bars = figures._outcome_bars
+    monkeypatch.setattr(figures, "_outcome_bars", lambda rows, planners: seen.append(planners) or outcome_bars(rows, planners))
+    written = draw_figures(out)
+    assert seen == [["mbd", "dualshield"]]  # the sidecar's order; nmpc has no rows
+    names = sorted(p.name for p in written)
+    assert names == sorted(f"{n}.{s}" for n in ("outcomes", "clearance", "planning_time") for s in ("png", "pdf"))
+    for path in written:
+        head = path.read_bytes()[:8]
+        assert head.startswith(b"\x89PNG" if path.suffix == ".png" else b"%PDF")
+    assert matplotlib.get_backend() == backend
+    assert Gcf.get_all_fig_managers() == []  # nothing registered with pyplot
+
+
+def test_no_rows_is_an_error(tmp_path):
+    write_sidecar(tmp_path, {"planners": ["mbd"]}, {})
+    with pytest.raises(ValueError, match="no finished trials"):
+        draw_figures(tmp_path)

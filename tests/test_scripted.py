@@ -1,0 +1,108 @@
+"""planners.scripted: the gap rule, the stop, the tracking law by hand, the record, an episode."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium
+import numpy as np
+import pytest
+
+import highway_uturn  # noqa: F401  (registers uturn-v0)
+from highway_uturn.constants import EV_CONTROL_BOX, EV_INITIAL_STATE
+from highway_uturn.kinematics import unicycle_step
+from planners.scripted import CROSSING_X, GAP_TIME, TURN_RADIUS, UTurnFeedbackController
+
+EV = np.array(EV_INITIAL_STATE, dtype=float)  # [2, 0.7, π, 0.5]
+
+
+def _obs(hvs=()):
+    return {"ego": EV.copy(), "hvs": np.asarray(hvs, float).reshape(-1, 4), "posts": np.zeros((20, 2))}
+
+
+@pytest.mark.parametrize(
+    "hv, waits",
+    [
+        ([-3.0, -0.75, 0.0, 1.0], True),  # 4.3 m from the crossing at 1 m/s: 4.3 s < 5 s
+        ([-3.0, -0.75, 0.0, 0.5], False),  # 8.6 s away
+        ([CROSSING_X - 4.9, -0.75, 0.0, 1.0], True),
+        ([CROSSING_X - 5.1, -0.75, 0.0, 1.0], False),
+        ([CROSSING_X + 0.9, -0.75, 0.0, 1.0], True),  # still alongside the crossing point
+        ([CROSSING_X + 1.1, -0.75, 0.0, 1.0], False),  # past it
+        ([0.0, -0.75, 0.0, 0.0], False),  # a stopped HV 1.3 m short never arrives
+    ],
+)
+def test_the_gap_rule(hv, waits):
+    assert UTurnFeedbackController._must_wait(np.array([hv])) == waits
+    assert GAP_TIME == 5.0
+
+
+def test_waiting_brakes_on_the_spot_then_the_turn_is_latched():
+    controller = UTurnFeedbackController()
+    controller.reset(_obs(), seed=0)
+    near = np.array([[-3.0, -0.75, 0.0, 1.0]])
+    np.testing.assert_allclose(controller.control(EV, near), [0.0, -1.0])  # −2 · 0.5, at the box
+    slow = EV.copy()
+    slow[3] = 0.2
+    np.testing.assert_allclose(controller.control(slow, near), [0.0, -0.4])
+    turn = controller.control(EV, np.zeros((0, 4)))  # the gap opens
+    assert turn[0] > 0
+    np.testing.assert_allclose(controller.control(EV, near), turn)  # committed: no more waiting
+    controller.reset(_obs(), seed=0)
+    np.testing.assert_allclose(controller.control(EV, near), [0.0, -1.0])
+
+
+def test_the_tracking_law_by_hand():
+    # Facing west at y = 0.7: reference −atan(1.4), error wrap(−atan(1.4) − π) = π − atan(1.4) > 0,
+    # 2 · error = 4.4 rad/s, limited to v / R = 0.5 / 0.7; at the cruise speed a = 0.
+    np.testing.assert_allclose(UTurnFeedbackController._track(EV), [0.5 / TURN_RADIUS, 0.0])
+    # In the target lane, heading east, 0.1 m left of its centre and slow: a gentle right turn.
+    state = np.array([4.0, -0.6, 0.0, 0.3])
+    w = 2.0 * -math.atan(0.1)
+    np.testing.assert_allclose(UTurnFeedbackController._track(state), [w, 2.0 * 0.2], rtol=1e-12)
+    # Standing still: the turn-rate limit uses 0.05 m/s; the speed error saturates the box.
+    state = np.array([2.0, 0.7, math.pi, 0.0])
+    np.testing.assert_allclose(UTurnFeedbackController._track(state), [0.05 / TURN_RADIUS, 1.0])
+    fast = np.array([4.0, -0.7, math.pi / 2, 3.0])  # heading north: turn right as hard as the box lets
+    np.testing.assert_allclose(UTurnFeedbackController._track(fast), [EV_CONTROL_BOX.w_min, -1.0])
+
+
+def test_act_returns_the_control_and_its_preview():
+    controller = UTurnFeedbackController(preview_steps=4)
+    obs = _obs()
+    obs["ego"] = np.array([4.0, -0.4, 0.2, 0.3])  # in the target lane, off its centre, slow
+    controller.reset(obs, seed=0)
+    action, record = controller.act(obs)
+    np.testing.assert_allclose(action, UTurnFeedbackController._track(obs["ego"]))
+    np.testing.assert_array_equal(record.executed_control, action)
+    assert record.nominal_controls.shape == (4, 2) and record.nominal_states.shape == (5, 4)
+    np.testing.assert_array_equal(record.nominal_states[0], obs["ego"])
+    for k in range(4):
+        np.testing.assert_array_equal(record.nominal_states[k + 1],
+                                      unicycle_step(record.nominal_states[k], record.nominal_controls[k]))
+        # The preview plays the tracking law from each previewed state.
+        np.testing.assert_array_equal(record.nominal_controls[k],
+                                      UTurnFeedbackController._track(record.nominal_states[k]))
+    assert not np.allclose(record.nominal_controls[0], record.nominal_controls[3])
+    assert record.candidate_states.shape == (0, 5, 4)
+    assert record.info == {"turning": True} and record.timings["total"] >= 0
+    with pytest.raises(ValueError, match="preview_steps"):
+        UTurnFeedbackController(preview_steps=0)
+
+
+def test_an_episode_against_cooperative_hvs_waits_then_succeeds():
+    env = gymnasium.make("uturn-v0")
+    try:
+        obs, _ = env.reset(seed=0, options={"hv_modes": ["cooperative", "cooperative"]})
+        controller = UTurnFeedbackController()
+        controller.reset(obs, seed=0)
+        waited, done = 0, False
+        while not done:
+            action, record = controller.act(obs)
+            waited += not record.info["turning"]
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+        assert waited > 10, "the front HV is within the gap time at the start"
+        assert info["success"] and not info["collision"]
+    finally:
+        env.close()
