@@ -25,9 +25,11 @@ HV_PHI_AXIS = 2  # the periodic axis of the EV–HV game
 # The lane game's gap s = x_ev − x_hv (m): it must hold the converged unsafe set, whose reach
 # is the closing speed times the time the EV needs to leave the lane (docs/value_functions.md);
 # beyond it, the edge's values answer (more distance is never less safe).
-LANE_GAP_RANGE = (-8.0, 12.0)
-# The EV's lateral position (m): the road, y ∈ [−1.5, 1.5], and a margin.
-LANE_LATERAL_HALF_WIDTH = 1.6
+LANE_GAP_RANGE = (-8.0, 16.0)
+# The EV's lateral position (m) in the HV lane's frame: from beyond the escapes below the lane
+# (off the road, which the simulator allows: the EV's circles clear the band's below
+# y ≈ −2) to beyond those above it, so that the lattice holds the whole converged boundary.
+LANE_LATERAL_RANGE = (-4.0, 2.4)
 
 
 @dataclass(frozen=True)
@@ -68,13 +70,14 @@ class GameGrid:
 
     @classmethod
     def lane(cls, n_gap: int, n_lateral: int, n_heading: int, n_speed: int, accuracy: str,
-             gap: tuple[float, float] = LANE_GAP_RANGE, lateral_half_width: float = LANE_LATERAL_HALF_WIDTH) -> "GameGrid":
+             gap: tuple[float, float] = LANE_GAP_RANGE,
+             lateral: tuple[float, float] = LANE_LATERAL_RANGE) -> "GameGrid":
         """Lane-game lattice ``n_gap × n_lateral × n_heading × n_speed²`` over
-        ``gap × [−w, w] × [0, 2π) × [v_min, v_max]²`` (:mod:`shield.lane`)."""
+        ``gap × lateral × [0, 2π) × [v_min, v_max]²`` (:mod:`shield.lane`)."""
         return cls(
             shape=(n_gap, n_lateral, n_heading, n_speed, n_speed),
-            lo=(gap[0], -lateral_half_width, 0.0, SPEED_MIN, SPEED_MIN),
-            hi=(gap[1], lateral_half_width, 2 * math.pi, SPEED_MAX, SPEED_MAX),
+            lo=(gap[0], lateral[0], 0.0, SPEED_MIN, SPEED_MIN),
+            hi=(gap[1], lateral[1], 2 * math.pi, SPEED_MAX, SPEED_MAX),
             periodic=(False, False, True, False, False),
             accuracy=accuracy,
         )
@@ -153,7 +156,7 @@ class GridPreset:
     def tiny(cls) -> "GridPreset":
         """For tests: seconds to compute. Coarse (0.42 m, 2π/16, 1 m) over a ±5 m window."""
         return cls("tiny", GameGrid.hv(25, 16, 5, 5.0, "medium"), GameGrid.post(25, 5, 5.0, "high"),
-                   GameGrid.lane(21, 9, 12, 5, "low"))
+                   GameGrid.lane(25, 17, 12, 5, "low"))
 
     @classmethod
     def default(cls) -> "GridPreset":
@@ -163,14 +166,14 @@ class GridPreset:
         order exceeds the 3-minute budget here, docs/value_functions.md).
         """
         return cls("default", GameGrid.hv(41, 24, 7, 8.0, "low"), GameGrid.post(81, 9, 8.0, "high"),
-                   GameGrid.lane(41, 17, 24, 7, "low"))
+                   GameGrid.lane(49, 33, 24, 7, "low"))
 
     @classmethod
     def paper(cls) -> "GridPreset":
         """The paper's lattice ``100 × 100 × 64 × 8 × 8`` over ``[−8, 8]² × [0, 2π) × [0, 4]²``
         (the paper has no lane game: its lattice is the default's)."""
         return cls("paper", GameGrid.hv(100, 64, 8, 8.0, "low"), GameGrid.post(100, 8, 8.0, "high"),
-                   GameGrid.lane(41, 17, 24, 7, "low"))
+                   GameGrid.lane(49, 33, 24, 7, "low"))
 
     @classmethod
     def from_name(cls, name: str) -> "GridPreset":

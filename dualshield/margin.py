@@ -1,0 +1,159 @@
+"""The shield's value margin ``δ``, measured: closed-loop rollouts from sampled safe states.
+
+A certificate says that from every state with ``V ≥ δ`` the shield keeps the EV collision-free
+against every HV the game allows. The grid's interpolation, the solver's first-order
+dissipation and the 10 Hz zero-order hold all make the computed ``V`` only approximately
+that; ``δ`` covers the difference, and it is chosen by sampling, not by hand:
+
+1. draw EV and HV states uniformly (EV anywhere on the road, any heading and speed; the HV in
+   its lane, on the centre line, any speed), keep those with ``V ≥ δ``;
+2. from each, run the shield in closed loop for ``horizon_s`` with the simulator's exact
+   unicycle step at 10 Hz (zero-order hold) behind a random nominal control (one uniform draw
+   from the EV box per second: the shield, not the nominal, must keep it safe), against the
+   value function's HJ-optimal HV (:class:`shield.adversary.WorstCaseHVPolicy`: in the lane
+   game, it brakes or accelerates and keeps its lane);
+3. count collisions of the two 1.0 m × 0.4 m rectangles (separating axes, checked at every
+   step and ``substeps`` times in between).
+
+Zero collisions in ``n`` independent rollouts bound the violation rate ``p`` by
+``1 − (1 − confidence)^(1/n)`` at that confidence (``n = 14 000``: ``p ≤ 1e-3`` at
+``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from highway_env.utils import are_polygons_intersecting, rect_corners
+
+from highway_uturn.constants import (
+    DT,
+    EV_CONTROL_BOX,
+    HV_CONTROL_BOX,
+    LOWER_LANE_Y,
+    SPEED_MAX,
+    SPEED_MIN,
+    VEHICLE_LENGTH,
+    VEHICLE_WIDTH,
+    Y_MAX,
+    Y_MIN,
+)
+from highway_uturn.kinematics import effective_acceleration, unicycle_flow
+
+NOMINAL_HOLD_STEPS = 10  # the random nominal control is redrawn once a second
+GAP_RANGE = (-8.0, 12.0)  # x_ev − x_hv of the sampled states (m)
+
+
+@dataclass(frozen=True)
+class MarginCheck:
+    """The outcome of :func:`check_margin`.
+
+    Attributes:
+        delta: the margin checked (units of V).
+        rollouts: closed-loop rollouts run (all from states with ``V ≥ δ``).
+        collisions: rollouts that ended in a rectangle overlap.
+        drawn: states drawn to find them (the rest had ``V < δ``).
+        min_clearance: smallest dual-circle clearance over every rollout (m).
+        worst: ``(ego (4,), hv (4,))`` of the rollout with that clearance.
+    """
+
+    delta: float
+    rollouts: int
+    collisions: int
+    drawn: int
+    min_clearance: float
+    worst: tuple[np.ndarray, np.ndarray]
+
+    def violation_bound(self, confidence: float = 1 - 1e-6) -> float:
+        """Upper bound on the violation rate at ``confidence`` (zero collisions; else +inf)."""
+        if self.collisions:
+            return math.inf
+        return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
+
+
+def sample_states(vf: Any, n: int, delta: float, rng: np.random.Generator,
+                  batch: int = 4096) -> tuple[np.ndarray, np.ndarray, int]:
+    """``n`` pairs ``(ego (n, 4), hv (n, 4))`` with ``V ≥ δ``, and how many were drawn."""
+    egos, hvs, drawn = [], [], 0
+    while sum(len(e) for e in egos) < n:
+        ego = np.column_stack([
+            rng.uniform(*GAP_RANGE, batch), rng.uniform(Y_MIN, Y_MAX, batch),
+            rng.uniform(-math.pi, math.pi, batch), rng.uniform(SPEED_MIN, SPEED_MAX, batch),
+        ])
+        hv = np.column_stack([np.zeros(batch), np.full(batch, LOWER_LANE_Y), np.zeros(batch),
+                              rng.uniform(SPEED_MIN, SPEED_MAX, batch)])
+        values = np.asarray(vf.value_between(ego.astype(np.float32), hv.astype(np.float32)))
+        keep = values >= delta
+        egos.append(ego[keep])
+        hvs.append(hv[keep])
+        drawn += batch
+    return np.concatenate(egos)[:n], np.concatenate(hvs)[:n], drawn
+
+
+def _rectangle(state: np.ndarray) -> np.ndarray:
+    corners = rect_corners(state[:2], VEHICLE_LENGTH, VEHICLE_WIDTH, state[2])
+    return np.array(corners + [corners[0]])
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    zero = np.zeros(2)
+    return bool(are_polygons_intersecting(_rectangle(a), _rectangle(b), zero, zero)[0])
+
+
+def _advance(state: np.ndarray, control: np.ndarray, box: Any, t: float) -> np.ndarray:
+    """The simulator's exact step of ``control`` (clipped to ``box``) over ``t`` ≤ ``DT``,
+    with the acceleration bounded over the whole period as the simulator does."""
+    control = np.clip(control, box.low, box.high)
+    accel = effective_acceleration(state[3], control[1], DT)
+    return unicycle_flow(state, control[0], accel, t)
+
+
+def rollout(shield: Any, policy: Any, ego: np.ndarray, hv: np.ndarray, steps: int,
+            rng: np.random.Generator, substeps: int = 4) -> tuple[bool, float]:
+    """One closed-loop rollout; ``(collided, min dual-circle clearance)``."""
+    from highway_uturn.geometry import hv_clearance_footprint
+
+    no_posts = np.zeros((0, 2))
+    clearance = float(hv_clearance_footprint(ego, hv))
+    nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+    for k in range(steps):
+        if k % NOMINAL_HOLD_STEPS == 0:
+            nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+        u = shield(ego, hv[None], no_posts, nominal).control
+        u_h = np.asarray(policy(hv, ego), dtype=float)
+        for j in range(1, substeps + 1):
+            t = DT * j / substeps
+            ego_t, hv_t = _advance(ego, u, EV_CONTROL_BOX, t), _advance(hv, u_h, HV_CONTROL_BOX, t)
+            clearance = min(clearance, float(hv_clearance_footprint(ego_t, hv_t)))
+            if _overlap(ego_t, hv_t):
+                return True, clearance
+        ego, hv = ego_t, hv_t
+    return False, clearance
+
+
+def check_margin(vfs: Any, delta: float, n: int, seed: int = 0, horizon_s: float = 5.0,
+                 **shield_options: Any) -> MarginCheck:
+    """Run ``n`` rollouts of ``horizon_s`` from sampled states with ``V ≥ δ`` (module docstring)
+    for the value functions ``vfs`` (``.hv``, ``.post``) and a shield with ``value_margin=δ``."""
+    from shield.adversary import WorstCaseHVPolicy
+    from shield.filter import SafetyFilter
+
+    if not (math.isfinite(delta) and delta >= 0):
+        raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    shield = SafetyFilter.from_value_functions(vfs, value_margin=delta, **shield_options)
+    policy = WorstCaseHVPolicy(vfs.hv)
+    rng = np.random.default_rng(seed)
+    egos, hvs, drawn = sample_states(vfs.hv, n, delta, rng)
+    steps = int(round(horizon_s / DT))
+    collisions, worst, best = 0, (egos[0], hvs[0]), math.inf
+    for ego, hv in zip(egos, hvs):
+        collided, clearance = rollout(shield, policy, ego, hv, steps, rng)
+        collisions += collided
+        if clearance < best:
+            best, worst = clearance, (ego, hv)
+    return MarginCheck(float(delta), n, collisions, drawn, best, worst)
