@@ -39,6 +39,7 @@ import numpy as np
 from highway_uturn.constants import EV_CONTROL_BOX
 from shield.constraints import constraint_terms, critical_constraint
 from shield.control import box_maximiser
+from shield.games import hv_game
 from shield.qp import CBVFQP, DEFAULT_C_EPS
 from shield.validation import check_array
 
@@ -50,7 +51,6 @@ from shield.validation import check_array
 DEFAULT_K_ALPHA = 0.5
 DEFAULT_K_CUBIC = 1.0
 CONSERVATIVE_K_CUBIC = 0.1
-DEFAULT_VALUE_MARGIN = 0.0
 DEFAULT_N_POSTS = 3  # spec §4
 DEFAULT_MAX_ITER = 250  # PIQP's default; the filter's QPs take far fewer
 
@@ -212,7 +212,9 @@ class SafetyFilter:
         post_vf: the EV–post value function.
         k_alpha: linear gain of ``α(h) = k_α h + k_cubic h³`` (1/s).
         k_cubic: cubic gain of ``α`` (1/(s·V²)); 0 makes ``α`` linear.
-        value_margin: ``δ`` (units of V): the filter keeps ``h = V − δ ≥ 0`` invariant.
+        value_margin: ``δ`` (units of V): the filter keeps ``h = V − δ ≥ 0`` invariant; ``None``
+            (default): the HV game's own (:mod:`shield.games`: 0 for the paper's game, the
+            measured margin for the lane game).
         n_posts: how many nearest posts get a constraint.
         c_eps: weight of ``ε²``.
         max_iter: PIQP's iteration limit (beyond it: the fallback).
@@ -227,7 +229,7 @@ class SafetyFilter:
     post_vf: Any
     k_alpha: float = DEFAULT_K_ALPHA
     k_cubic: float = DEFAULT_K_CUBIC
-    value_margin: float = DEFAULT_VALUE_MARGIN
+    value_margin: float | None = None
     n_posts: int = DEFAULT_N_POSTS
     c_eps: float = DEFAULT_C_EPS
     max_iter: int = DEFAULT_MAX_ITER
@@ -238,6 +240,8 @@ class SafetyFilter:
         for name, vf in (("hv_vf", self.hv_vf), ("post_vf", self.post_vf)):
             if not callable(getattr(vf, "value_and_grad", None)):
                 raise ValueError(f"{name} must have a value_and_grad(x) method")
+        if self.value_margin is None:
+            object.__setattr__(self, "value_margin", hv_game(self.hv_vf).value_margin)
         checks: tuple[tuple[str, type, Callable[[float], bool], str], ...] = (
             ("k_alpha", float, lambda x: math.isfinite(x) and x > 0, "a positive finite number (1/s)"),
             ("k_cubic", float, lambda x: math.isfinite(x) and x >= 0, "a finite number >= 0 (1/(s·V²))"),

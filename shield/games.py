@@ -33,6 +33,9 @@ class HVGame(NamedTuple):
         drift, control_jacobian, disturbance_jacobian: ``f0 (..., 5)``, ``G_A (..., 5, 2)``,
             ``G_B (..., 5, 2)`` at game states.
         disturbance_box: ``hv_box -> box of d`` for the HV's control bounds.
+        value_margin: the shield's default ``δ`` for this game (units of V): the paper game's 0,
+            the lane game's as measured on the ``default`` grid by closed-loop sampling
+            (``benchmarks/check_margin.py``, docs/value_functions.md).
     """
 
     name: str
@@ -41,13 +44,16 @@ class HVGame(NamedTuple):
     control_jacobian: Callable[[Array], Array]
     disturbance_jacobian: Callable[[Array], Array]
     disturbance_box: Callable[[ControlBox], ControlBox]
+    value_margin: float
 
+
+LANE_VALUE_MARGIN = 0.3  # m; chosen by closed-loop sampling on the default grid (docs/value_functions.md)
 
 HV_GAMES: dict[str, HVGame] = {
     "hv": HVGame("hv", relative.relative_state, relative.hv_drift, relative.hv_control_jacobian,
-                 relative.hv_disturbance_jacobian, lambda hv_box: hv_box),
+                 relative.hv_disturbance_jacobian, lambda hv_box: hv_box, 0.0),
     "lane": HVGame("lane", lane.lane_state, lane.lane_drift, lane.lane_control_jacobian,
-                   lane.lane_disturbance_jacobian, lane.DEFAULT_BAND.disturbance_box),
+                   lane.lane_disturbance_jacobian, lane.DEFAULT_BAND.disturbance_box, LANE_VALUE_MARGIN),
 }
 
 

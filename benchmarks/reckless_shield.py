@@ -1,0 +1,92 @@
+"""The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
+
+Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta 0.3] [--configs 5]
+[--trials 5] [--suites paper,worst_case_lane] [--grid default]``.
+
+The nominal turns left at once at the full yaw rate and, once it points east, drives at full
+throttle along the target lane: left alone it runs into HVs and posts. A safety layer that only
+works behind a careful planner is not one, so this counts the collisions that remain with the
+CBVF-QP shield (``value_margin = δ``) between that nominal and the environment, over the
+benchmark's own scenario configurations and HV behaviours (``dualshield.trials``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import gymnasium
+import numpy as np
+
+import highway_uturn  # noqa: F401  (registers uturn-v0)
+from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE
+from highway_uturn.kinematics import wrap_angle
+
+
+def reckless(observation: dict) -> np.ndarray:
+    """Full left turn, then full throttle east with a lane-keeping yaw rate."""
+    _, y, theta, _ = observation["ego"]
+    if abs(wrap_angle(theta)) > 0.3:
+        return np.array([EV_CONTROL_BOX.w_max, 0.5])
+    w = 2.0 * (GOAL_STATE[1] - y) - 2.0 * wrap_angle(theta)
+    return np.array([np.clip(w, EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max), EV_CONTROL_BOX.a_max])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--game", default="lane", choices=("paper", "lane"))
+    parser.add_argument("--grid", default="default")
+    parser.add_argument("--delta", type=float, default=0.3, help="the shield's value margin (m)")
+    parser.add_argument("--configs", type=int, default=5)
+    parser.add_argument("--trials", type=int, default=5)
+    parser.add_argument("--suites", default="paper,worst_case_lane")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    from dualshield.trials import trial_plan
+    from shield import load_value_functions
+    from shield.filter import SafetyFilter
+
+    shield = SafetyFilter.from_value_functions(load_value_functions(args.grid, game=args.game), value_margin=args.delta)
+    env = gymnasium.make("uturn-v0").unwrapped
+    started = time.perf_counter()
+    total = crashes = 0
+    try:
+        for suite in args.suites.split(","):
+            counts = {"episodes": 0, "collisions": 0, "unshielded": 0}
+            worst = math.inf
+            for trial in trial_plan(["reckless"], args.configs, args.trials, args.seed, suite):
+                options = trial.reset_options(args.grid)
+                for shielded in (False, True):
+                    obs, info = env.reset(seed=trial.seed, options=options)
+                    for _ in range(100):
+                        control = reckless(obs)
+                        if shielded:
+                            control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
+                        obs, _, terminated, truncated, info = env.step(control)
+                        if shielded:
+                            worst = min(worst, float(np.min(info["clearance_hv_footprint"])),
+                                        float(np.min(info["clearance_post_footprint"])))
+                        if terminated or truncated:
+                            break
+                    if shielded:
+                        counts["episodes"] += 1
+                        counts["collisions"] += bool(info["collision"])
+                        if info["collision"]:
+                            print(f"  collision: {suite} config {trial.config} trial {trial.trial} "
+                                  f"({', '.join(info['hv_modes'])}) with {info['collided_with']}")
+                    else:
+                        counts["unshielded"] += bool(info["collision"])
+            total += counts["episodes"]
+            crashes += counts["collisions"]
+            print(f"{suite}: {counts['episodes']} episodes, the nominal alone collides in {counts['unshielded']}, "
+                  f"behind the shield in {counts['collisions']}; min footprint clearance {worst:.3f} m")
+    finally:
+        env.close()
+    print(f"game {args.game}, delta {args.delta}: {crashes} collisions in {total} shielded episodes "
+          f"({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
