@@ -41,3 +41,12 @@ def default_value_functions():
     from shield import load_value_functions
 
     return load_value_functions("default", "footprint", progress=False)
+
+
+@pytest.fixture(scope="session")
+def default_lane_value_functions():
+    """The ``default`` preset's lane game (lane-aware EV–HV game and post game, converged) from
+    the user cache (computed there on first use: about 3 minutes), for closed-loop tests."""
+    from shield import load_value_functions
+
+    return load_value_functions("default", progress=False, game="lane")

@@ -1,0 +1,57 @@
+"""The lane game's shield alone in ``uturn-v0`` behind a reckless nominal (default grid).
+
+The nominal turns left at once and then drives at full throttle along the target lane; alone
+it collides in every scenario below. Behind the lane game's shield (its default margin) it
+must not, against the paper's HV behaviours and the in-lane worst case. Slow: the default
+lane game and ~12 episodes.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import highway_uturn  # noqa: F401  (registers uturn-v0)
+from dualshield.trials import trial_plan
+from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE
+from highway_uturn.kinematics import wrap_angle
+from shield.filter import SafetyFilter
+
+pytestmark = pytest.mark.slow
+
+
+def reckless(observation):
+    _, y, theta, _ = observation["ego"]
+    if abs(wrap_angle(theta)) > 0.3:
+        return np.array([EV_CONTROL_BOX.w_max, 0.5])
+    w = 2.0 * (GOAL_STATE[1] - y) - 2.0 * wrap_angle(theta)
+    return np.array([np.clip(w, EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max), EV_CONTROL_BOX.a_max])
+
+
+def episode(trial, shield=None):
+    env = gymnasium.make("uturn-v0").unwrapped
+    try:
+        obs, info = env.reset(seed=trial.seed, options=trial.reset_options("default"))
+        clearance = np.inf
+        for _ in range(100):
+            control = reckless(obs)
+            if shield is not None:
+                control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
+            obs, _, terminated, truncated, info = env.step(control)
+            clearance = min(clearance, float(np.min(info["clearance_hv_footprint"])))
+            if terminated or truncated:
+                break
+        return info["collision"], clearance
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("suite", ["paper", "worst_case_lane"])
+def test_lane_shield_saves_a_reckless_nominal(default_lane_value_functions, suite):
+    shield = SafetyFilter.from_value_functions(default_lane_value_functions)
+    assert shield.value_margin > 0  # the lane game's measured margin
+    for trial in trial_plan(["reckless"], 3, 2, 0, suite):
+        assert episode(trial)[0], trial  # dangerous on its own
+        collided, clearance = episode(trial, shield)
+        assert not collided and clearance > 0, (trial, clearance)
