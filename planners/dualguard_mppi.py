@@ -389,7 +389,9 @@ class DualGuardMPPIPlanner:
         t_plan = time.perf_counter()
 
         nominal = np.asarray(out.controls, dtype=float)
-        action = np.asarray(out.executed, dtype=float).copy()
+        # float32 bounds round outward (π/3 → 1.0471976): clip in float64 to the exact box
+        box = self.config.control_box
+        action = np.clip(np.asarray(out.executed, dtype=float), box.low, box.high)
         replaced = np.asarray(out.rollouts.replaced)
         record = PlanRecord(
             nominal_controls=nominal,

@@ -239,6 +239,9 @@ def test_switching_filter_executes_the_safe_control_below_the_threshold(planner,
     expected = np.asarray(safe_control(lga, jnp.asarray(record.nominal_controls[0])))
     np.testing.assert_allclose(action, expected, atol=1e-6)
     np.testing.assert_allclose(record.executed_control, action)
+    box = planner.config.control_box
+    assert np.all(action >= box.low) and np.all(action <= box.high)  # exactly, in float64
+    assert np.any(np.isin(action, np.concatenate([box.low, box.high])))  # bang-bang: on a bound
 
     # Far from everything the filter passes the MPPI control through.
     far = _obs([-16.0, -0.75, 0.0, 1.0], np.array([[-30.0, -0.75, 0.0, 1.0], [-40.0, -0.75, 0.0, 1.0]]))
