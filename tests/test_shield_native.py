@@ -7,6 +7,7 @@ from __future__ import annotations
 import ast
 import os
 import subprocess
+import re
 import sys
 from pathlib import Path
 
@@ -283,7 +284,8 @@ def test_a_corrupt_cached_library_is_built_again(tmp_path):
     path = native.library_path(cache_dir=tmp_path)
     path.parent.mkdir(parents=True)
     path.write_bytes(b"not a shared library")
-    library = native.open_library(cache_dir=tmp_path)
+    with pytest.warns(RuntimeWarning, match=re.escape(str(path)) + ".*does not load"):
+        library = native.open_library(cache_dir=tmp_path)
     assert hasattr(library, "MultilinearValue") and path.read_bytes() != b"not a shared library"
 
 
