@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import ast
 import os
-import subprocess
 import re
+import subprocess
 import sys
 from pathlib import Path
 
