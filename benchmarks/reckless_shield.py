@@ -20,17 +20,6 @@ import gymnasium
 import numpy as np
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
-from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE
-from highway_uturn.kinematics import wrap_angle
-
-
-def reckless(observation: dict) -> np.ndarray:
-    """Full left turn, then full throttle east with a lane-keeping yaw rate."""
-    _, y, theta, _ = observation["ego"]
-    if abs(wrap_angle(theta)) > 0.3:
-        return np.array([EV_CONTROL_BOX.w_max, 0.5])
-    w = 2.0 * (GOAL_STATE[1] - y) - 2.0 * wrap_angle(theta)
-    return np.array([np.clip(w, EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max), EV_CONTROL_BOX.a_max])
 
 
 def main() -> None:
@@ -44,6 +33,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
+    from dualshield.margin import reckless_nominal
     from dualshield.trials import trial_plan
     from shield import load_value_functions
     from shield.filter import SafetyFilter
@@ -61,7 +51,7 @@ def main() -> None:
                 for shielded in (False, True):
                     obs, info = env.reset(seed=trial.seed, options=options)
                     for _ in range(100):
-                        control = reckless(obs)
+                        control = reckless_nominal(obs)
                         if shielded:
                             control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
                         obs, _, terminated, truncated, info = env.step(control)

@@ -18,6 +18,9 @@ that; ``δ`` covers the difference, and it is chosen by sampling, not by hand:
 Zero collisions in ``n`` independent rollouts bound the violation rate ``p`` by
 ``1 − (1 − confidence)^(1/n)`` at that confidence (``n = 14 000``: ``p ≤ 1e-3`` at
 ``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
+
+:func:`reckless_nominal` is the nominal of the other check of the shield on its own
+(``benchmarks/reckless_shield.py``): one that crashes without it.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from highway_env.utils import are_polygons_intersecting, rect_corners
 from highway_uturn.constants import (
     DT,
     EV_CONTROL_BOX,
+    GOAL_STATE,
     HV_CONTROL_BOX,
     LOWER_LANE_Y,
     SPEED_MAX,
@@ -41,7 +45,8 @@ from highway_uturn.constants import (
     Y_MAX,
     Y_MIN,
 )
-from highway_uturn.kinematics import effective_acceleration, unicycle_flow
+from highway_uturn.geometry import hv_clearance_footprint
+from highway_uturn.kinematics import held_control_flow, wrap_angle
 
 NOMINAL_HOLD_STEPS = 10  # the random nominal control is redrawn once a second
 GAP_RANGE = (-8.0, 12.0)  # x_ev − x_hv of the sampled states (m)
@@ -74,6 +79,16 @@ class MarginCheck:
         return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
 
 
+def reckless_nominal(observation: dict) -> np.ndarray:
+    """A nominal that crashes on its own: a full left turn at once and, once it points east,
+    full throttle along the target lane with a lane-keeping yaw rate (``[w, a]``)."""
+    _, y, theta, _ = observation["ego"]
+    if abs(wrap_angle(theta)) > 0.3:
+        return np.array([EV_CONTROL_BOX.w_max, 0.5])
+    w = 2.0 * (GOAL_STATE[1] - y) - 2.0 * wrap_angle(theta)
+    return np.array([np.clip(w, EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max), EV_CONTROL_BOX.a_max])
+
+
 def sample_states(vf: Any, n: int, delta: float, rng: np.random.Generator,
                   batch: int = 4096) -> tuple[np.ndarray, np.ndarray, int]:
     """``n`` pairs ``(ego (n, 4), hv (n, 4))`` with ``V ≥ δ``, and how many were drawn."""
@@ -103,19 +118,9 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
     return bool(are_polygons_intersecting(_rectangle(a), _rectangle(b), zero, zero)[0])
 
 
-def _advance(state: np.ndarray, control: np.ndarray, box: Any, t: float) -> np.ndarray:
-    """The simulator's exact step of ``control`` (clipped to ``box``) over ``t`` ≤ ``DT``,
-    with the acceleration bounded over the whole period as the simulator does."""
-    control = np.clip(control, box.low, box.high)
-    accel = effective_acceleration(state[3], control[1], DT)
-    return unicycle_flow(state, control[0], accel, t)
-
-
 def rollout(shield: Any, policy: Any, ego: np.ndarray, hv: np.ndarray, steps: int,
             rng: np.random.Generator, substeps: int = 4) -> tuple[bool, float]:
     """One closed-loop rollout; ``(collided, min dual-circle clearance)``."""
-    from highway_uturn.geometry import hv_clearance_footprint
-
     no_posts = np.zeros((0, 2))
     clearance = float(hv_clearance_footprint(ego, hv))
     nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
@@ -126,7 +131,7 @@ def rollout(shield: Any, policy: Any, ego: np.ndarray, hv: np.ndarray, steps: in
         u_h = np.asarray(policy(hv, ego), dtype=float)
         for j in range(1, substeps + 1):
             t = DT * j / substeps
-            ego_t, hv_t = _advance(ego, u, EV_CONTROL_BOX, t), _advance(hv, u_h, HV_CONTROL_BOX, t)
+            ego_t, hv_t = held_control_flow(ego, u, t, box=EV_CONTROL_BOX), held_control_flow(hv, u_h, t, box=HV_CONTROL_BOX)
             clearance = min(clearance, float(hv_clearance_footprint(ego_t, hv_t)))
             if _overlap(ego_t, hv_t):
                 return True, clearance

@@ -99,9 +99,18 @@ def unicycle_step(
     Returns:
         ``(..., 4)`` state after ``dt``.
     """
+    return held_control_flow(state, control, dt, dt, box, xp)
+
+
+def held_control_flow(
+    state: Any, control: Any, t: Any, dt: float = DT, box: ControlBox = EV_CONTROL_BOX, xp: Any = np
+) -> Any:
+    """State ``(..., 4)`` a time ``t`` ∈ ``[0, dt]`` (s) into a control period of ``dt`` that
+    holds ``control`` (clipped to ``box``), with the speed bounds enforced over the whole period
+    as :func:`unicycle_step` does (``t = dt`` is that step)."""
     control = clip_control(control, box, xp)
     accel = effective_acceleration(state[..., 3], control[..., 1], dt, xp)
-    return unicycle_flow(state, control[..., 0], accel, dt, xp)
+    return unicycle_flow(state, control[..., 0], accel, t, xp)
 
 
 def constant_velocity(states: Any, times: Any, xp: Any = np) -> Any:

@@ -13,20 +13,11 @@ import numpy as np
 import pytest
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
+from dualshield.margin import reckless_nominal
 from dualshield.trials import trial_plan
-from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE
-from highway_uturn.kinematics import wrap_angle
 from shield.filter import SafetyFilter
 
 pytestmark = pytest.mark.slow
-
-
-def reckless(observation):
-    _, y, theta, _ = observation["ego"]
-    if abs(wrap_angle(theta)) > 0.3:
-        return np.array([EV_CONTROL_BOX.w_max, 0.5])
-    w = 2.0 * (GOAL_STATE[1] - y) - 2.0 * wrap_angle(theta)
-    return np.array([np.clip(w, EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max), EV_CONTROL_BOX.a_max])
 
 
 def episode(trial, shield=None):
@@ -35,7 +26,7 @@ def episode(trial, shield=None):
         obs, info = env.reset(seed=trial.seed, options=trial.reset_options("default"))
         clearance = np.inf
         for _ in range(100):
-            control = reckless(obs)
+            control = reckless_nominal(obs)
             if shield is not None:
                 control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
             obs, _, terminated, truncated, info = env.step(control)
