@@ -70,8 +70,9 @@ def main(args: argparse.Namespace) -> int:
         print(redraw_table(args.out))
         return 0
     check_writable_directory(args.out, "--out")
-    if args.game == "lane" and args.t_hj is not None:
-        raise ValueError("--t-hj sets the paper game's horizon; the lane game is solved to convergence")
+    from shield.cache import check_setting
+
+    check_setting(args.game, args.t_hj)
     planner_options: dict[str, Any] = {"grid": args.grid, "game": args.game}
     if args.samples is not None:
         planner_options["n_samples"] = args.samples

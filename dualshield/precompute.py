@@ -29,11 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shield.cache import load_or_compute
+    from shield.cache import check_setting, load_or_compute
     from shield.paths import cache_directory
 
-    if args.game == "lane" and args.t_hj is not None:
-        raise ValueError("--t-hj sets the paper game's horizon; the lane game is solved to convergence")
+    check_setting(args.game, args.t_hj)
     check_writable_directory(cache_directory(args.cache_dir), "--cache-dir")
     converged = args.game == "lane"
     for game in (("lane", "post") if converged else ("hv", "post")):

@@ -79,8 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.trial is not None and (args.hv_modes is not None or args.seed is not None):
         raise ValueError("--trial fixes the seed and the HV behaviours; drop --seed/--hv-modes")
-    if args.game == "lane" and args.t_hj is not None:
-        raise ValueError("--t-hj sets the paper game's horizon; the lane game is solved to convergence")
+    from shield.cache import check_setting
+
+    check_setting(args.game, args.t_hj)
     out = Path(args.out)
     if out.is_dir():
         raise ValueError(f"--out {out} is a directory; name a .gif file")

@@ -224,6 +224,15 @@ def load_or_compute(
 SETTINGS = ("paper", "lane")  # which pair of games load_value_functions solves
 
 
+def check_setting(game: str, t_hj: float | None) -> None:
+    """``ValueError`` unless ``game`` is one of :data:`SETTINGS` and ``t_hj`` (the paper game's
+    horizon) is not given for the lane game, which has none."""
+    if game not in SETTINGS:
+        raise ValueError(f"unknown game {game!r}; choose one of {SETTINGS}")
+    if game == "lane" and t_hj is not None:
+        raise ValueError(f"the lane game is solved to convergence and has no horizon (t_hj, --t-hj); got {t_hj!r}")
+
+
 def load_value_functions(
     preset: str | GridPreset = "default",
     failure: str = "footprint",
@@ -245,14 +254,8 @@ def load_value_functions(
         game: ``"paper"`` (the relative EV–HV game and the post game over ``t_hj``) or
             ``"lane"`` (the lane-aware EV–HV game and the post game, both converged).
     """
-    if game not in SETTINGS:
-        raise ValueError(f"unknown game {game!r}; choose one of {SETTINGS}")
-    if game == "lane":
-        if t_hj is not None:
-            raise ValueError(f"the lane game is solved to convergence and has no horizon; got t_hj={t_hj!r}")
-        hv, converged = "lane", True
-    else:
-        hv, converged = "hv", False
+    check_setting(game, t_hj)
+    hv, converged = ("lane", True) if game == "lane" else ("hv", False)
     options = dict(cache_dir=cache_dir, progress=progress, t_hj=t_hj, converged=converged)
     return SafetyValueFunctions(
         hv=load_or_compute(hv, preset, failure, **options),
