@@ -45,7 +45,7 @@ from highway_uturn.constants import DT, EV_CONTROL_BOX, ControlBox
 from highway_uturn.kinematics import constant_velocity, unicycle_step
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
-from planners.diffusion import CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
+from planners.diffusion import DEFAULT_N_RECORD, CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
 from shield.constraints import constraint_terms, critical_constraint
 from shield.control import box_maximiser
@@ -71,7 +71,7 @@ class MPPIConfig:
             the switching filter), the guard considers; every post of the observation is a
             candidate.
         n_record: sampled rollouts of the last iteration returned for drawing (default:
-            ``min(32, n_samples)``, see :attr:`record_count`).
+            ``min(DEFAULT_N_RECORD, n_samples)``, see :attr:`record_count`).
         control_box: EV control bounds.
     """
 
@@ -90,9 +90,9 @@ class MPPIConfig:
 
     @property
     def record_count(self) -> int:
-        """Rollouts returned for drawing: ``n_record``, or ``min(32, n_samples)`` by default
-        (derived, so that any legal ``n_samples`` keeps a legal default)."""
-        return min(32, self.n_samples) if self.n_record is None else self.n_record
+        """Rollouts returned for drawing: ``n_record``, or ``min(DEFAULT_N_RECORD, n_samples)`` by
+        default (derived, so that any legal ``n_samples`` keeps a legal default)."""
+        return min(DEFAULT_N_RECORD, self.n_samples) if self.n_record is None else self.n_record
 
     def __post_init__(self) -> None:
         for name in ("horizon", "n_iterations", "n_iterations_cold"):
