@@ -85,8 +85,8 @@ class CBVFQP:
             self._solvers.pop(k, None)  # start the next call from a fresh setup
             return QPSolution(z, status_name, iterations, "", t1 - t0)
         if z_list[2] <= POLISH_ABOVE_SLACK:
-            # No real slack: every term is O(1) and PIQP's 1e-8 tolerances hold (measured
-            # ≤ 3e-8 against the exact solver); polishing would only cost time.
+            # No real slack: every term is O(1) and PIQP's own tolerances hold (docs/shield_filter.md,
+            # "Accuracy"); polishing would only cost time.
             return QPSolution(z, status_name, iterations, "none", t1 - t0)
         # The same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows (the lower bounds,
         # then the finite upper ones: PIQP's order), and PIQP's own active-set guess:
