@@ -75,7 +75,8 @@ def cache_key(
     if t_hj is None:
         key["convergence"] = {"tolerance": CONVERGENCE_TOL, "window_s": CONVERGENCE_WINDOW_S}
     if game == "lane":
-        key["lane_band"] = {"offset": DEFAULT_BAND.offset, "heading": DEFAULT_BAND.heading}
+        key["lane_band"] = {"offset": DEFAULT_BAND.offset, "heading": DEFAULT_BAND.heading,
+                            "circle_reach": DEFAULT_BAND.circle_reach}
     return key
 
 

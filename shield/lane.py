@@ -51,8 +51,9 @@ LANE_STATE_DIM = 5
 
 @dataclass(frozen=True)
 class LaneBand:
-    """Where an in-lane HV may be: its centre within ``±offset`` (m) of the lane centre and its
-    heading within ``±heading`` (rad) of the lane's direction.
+    """Where an in-lane HV may be: its centre within ``±offset`` (m) of the lane centre, its
+    heading within ``±heading`` (rad) of the lane's direction, and its body inside the lane's
+    edges (spec §8).
 
     The default ``offset`` puts the 0.4 m-wide body anywhere inside the 1.5 m lane; the default
     ``heading`` is how far the HV's yaw-rate bound lets it turn at full speed and still steer
@@ -65,6 +66,19 @@ class LaneBand:
     def __post_init__(self) -> None:
         if not (0 <= self.offset < LANE_WIDTH / 2 and 0 <= self.heading < math.pi / 2):
             raise ValueError(f"LaneBand needs 0 <= offset < {LANE_WIDTH / 2} m and 0 <= heading < π/2, got {self}")
+
+    @property
+    def circle_reach(self) -> float:
+        """Largest lateral offset (m) of an HV circle centre from the lane centre.
+
+        ``offset + L sin(heading)`` from the band, and never more than ``(lane − body width)/2``:
+        the body's outer corner lies ``(l/2 − L) sin h + (W/2) cos h ≥ W/2`` beyond the circle
+        centre for every ``h ∈ [0, π/2]`` (``l``, ``W`` the body's length and width), and the
+        body stays inside the lane. (Without the second bound a turned HV at the band's edge
+        would poke 0.07 m across the centre line, and an EV waiting on its own lane's centre
+        would read as closer than it can be.)
+        """
+        return min(self.offset + CIRCLE_OFFSET * math.sin(self.heading), (LANE_WIDTH - VEHICLE_WIDTH) / 2)
 
     def disturbance_box(self, hv_box: ControlBox = HV_CONTROL_BOX) -> ControlBox:
         """The box of ``d = [c, a_h]``: ``c ∈ [cos heading, 1]``, ``a_h`` the HV's bounds."""
@@ -116,15 +130,15 @@ def lane_disturbance_jacobian(x: Array) -> Array:
 def lane_failure(x: Array, band: LaneBand = DEFAULT_BAND) -> Array:
     """``l(x_l)`` (m): dual-circle clearance from the EV to every HV footprint of the band.
 
-    The HV's front circle centre lies in ``[L cos h, L] × [y_c − o − L sin h, y_c + o + L sin h]``
-    (``L`` the circle offset, ``h`` the heading band, ``o`` the lateral band, ``y_c`` the lane
-    centre), its rear one in the mirror image; the clearance is the smaller distance from the
-    EV's two circle centres to those rectangles, minus the two radii.
+    The HV's front circle centre lies in ``[L cos h, L] × [y_c − r, y_c + r]`` (``L`` the circle
+    offset, ``h`` the heading band, ``r`` the band's :attr:`LaneBand.circle_reach`, ``y_c`` the
+    lane centre), its rear one in the mirror image; the clearance is the smaller distance from
+    the EV's two circle centres to those rectangles, minus the two radii.
     """
     x = jnp.asarray(x)
     s, y, psi = x[..., 0], x[..., 1], x[..., 2]
     near, far = CIRCLE_OFFSET * math.cos(band.heading), CIRCLE_OFFSET
-    reach = band.offset + CIRCLE_OFFSET * math.sin(band.heading)
+    reach = band.circle_reach
     y_lo, y_hi = LOWER_LANE_Y - reach, LOWER_LANE_Y + reach
     cos, sin = jnp.cos(psi), jnp.sin(psi)
     nearest = None

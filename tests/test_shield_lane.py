@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from highway_uturn.constants import FOOTPRINT_HV_RADIUS, LOWER_LANE_Y
+from highway_uturn.constants import FOOTPRINT_HV_RADIUS, LANE_WIDTH, LOWER_LANE_Y, VEHICLE_LENGTH, VEHICLE_WIDTH
 from highway_uturn.geometry import hv_clearance_footprint
 from shield import precompute
 from shield.cache import CacheError, cache_key, cache_path, load, load_or_compute
@@ -31,12 +31,14 @@ def test_lane_state_by_hand():
 
 
 def test_lane_failure_is_the_clearance_to_every_in_lane_hv():
-    """Never larger than the clearance to any HV pose the band allows, and within 2 cm of the
-    smallest one (the band's rectangle hull is the only slack)."""
+    """Never larger than the clearance to any HV pose the band allows (body inside the lane),
+    and within 2 cm of the smallest one (the band's rectangle hull is the only slack)."""
     rng = np.random.default_rng(0)
     offsets = np.linspace(-DEFAULT_BAND.offset, DEFAULT_BAND.offset, 45)
     headings = np.linspace(-DEFAULT_BAND.heading, DEFAULT_BAND.heading, 31)
-    hv_poses = np.array([[0.0, LOWER_LANE_Y + e, h] for e in offsets for h in headings])
+    half_width = LANE_WIDTH / 2 - 1e-9
+    hv_poses = np.array([[0.0, LOWER_LANE_Y + e, h] for e in offsets for h in headings
+                         if abs(e) + VEHICLE_LENGTH / 2 * abs(math.sin(h)) + VEHICLE_WIDTH / 2 * math.cos(h) <= half_width])
     for _ in range(200):
         ego = np.array([rng.uniform(-3, 3), rng.uniform(-1.6, 1.6), rng.uniform(-math.pi, math.pi)])
         sampled = hv_clearance_footprint(ego[None], hv_poses).min()
@@ -49,9 +51,13 @@ def test_lane_failure_by_hand():
     # EV heading east 2 m ahead on the lane centre: HV front circle at most 0.25 ahead, EV rear
     # circle 0.25 behind its centre: 2 − 0.5 − 0.6
     assert float(lane_failure(jnp.array([2.0, LOWER_LANE_Y, 0.0, 0.0, 0.0]))) == pytest.approx(0.9, abs=1e-6)
-    # EV beside the band, heading east: the band reaches y_c + 0.55 + 0.25 sin 0.3
-    top = LOWER_LANE_Y + DEFAULT_BAND.offset + 0.25 * math.sin(DEFAULT_BAND.heading)
-    assert float(lane_failure(jnp.array([0.0, 1.0, 0.0, 0.0, 0.0]))) == pytest.approx(1.0 - top - FOOTPRINT_HV_RADIUS, abs=1e-6)
+    # EV beside the band, heading east: an HV circle centre stays 0.2 m inside the lane edge
+    # (y = 0), so the band reaches y = −0.2
+    assert float(lane_failure(jnp.array([0.0, 1.0, 0.0, 0.0, 0.0]))) == pytest.approx(1.0 + 0.2 - FOOTPRINT_HV_RADIUS, abs=1e-6)
+    # a band of straight HVs only (heading 0) reaches its offset, here less than the lane allows
+    straight = LaneBand(offset=0.3, heading=0.0)
+    assert straight.circle_reach == pytest.approx(0.3)
+    assert float(lane_failure(jnp.array([0.0, 1.0, 0.0, 0.0, 0.0]), straight)) == pytest.approx(1.0 + 0.45 - FOOTPRINT_HV_RADIUS, abs=1e-6)
 
 
 def test_band_validation():
