@@ -7,10 +7,12 @@ All functions are pure ``jax.numpy`` and batched over leading axes: controls
 state ``x_0`` is the same for every candidate and would only shift all costs alike, while
 the last control would go unpenalised).
 
-- ``J_perf = Σ_k w_goal ‖x − x_g‖²_Q + w_reg (J_rule + J_boundary + J_spin)``,
-  ``Q = diag(0, 20, 5, 1)``, heading error wrapped to ``[−π, π)``.
-- DualShield's HJ guidance ``λ_s Σ_k γ max(−V_min,k, 0)`` with ``V_min,k`` the minimum HJ
-  value over all HVs (predicted at constant velocity) and the guidance posts.
+- ``J_perf = Σ_k w_goal ‖x − x_g‖²_Q + w_reg (J_rule + J_boundary + J_spin + J_wait)``,
+  ``Q = diag(0, 20, 5, 1)``, heading error wrapped to ``[−π, π)``; ``J_wait`` (how to wait for
+  a gap) is ours and off in the paper's setting (:class:`CostWeights`).
+- DualShield's HJ guidance ``λ_s Σ_k γ max(s_0 − V_min,k, 0)`` with ``V_min,k`` the minimum HJ
+  value over all HVs (predicted at constant velocity) and the guidance posts, and ``s_0`` the
+  threshold (the paper's 0; the shield's margin ``δ`` for the lane game).
 - MBD's distance penalty: the same form with the dual-circle clearance ``l_min,k`` (ours:
   the same failure function as the value functions' default, so the two planners differ
   only in *what* is penalised — the instantaneous clearance versus the 1 s reachability value).
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from highway_uturn.constants import DT, GOAL_STATE, Y_MAX, Y_MIN
+from highway_uturn.constants import DT, GOAL_STATE, OPENING_X_MIN, Y_MAX, Y_MIN
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import constant_velocity, wrap_angle
 from planners.diffusion import CostOutput
@@ -42,7 +44,15 @@ class CostWeights:
         w_goal, w_reg: weights of the goal and regularisation terms.
         gamma_turn, gamma_b, gamma_spin, c_v: ``J_rule``, ``J_boundary``, ``J_spin`` weights.
         y_min, y_max: lateral road boundaries (m).
-        gamma, lambda_s: safety penalty ``λ_s Σ γ max(−s, 0)`` (HJ value or clearance).
+        gamma_opening, opening_x, gamma_edge: ``J_wait = max(0, p_y) (γ_open max(0, x_open − p_x)
+            + γ_edge max(0, sin θ))``, ours: in the westbound lane, rolling west past ``x_open``
+            (m), from where the U-turn no longer fits through the opening, and pointing toward
+            the lane's outer edge. The paper's cost needs neither: its myopic shield lets the EV
+            turn at once. Behind a sound certificate the EV must wait for its gap, and the
+            paper's cost would let it wait rolling past the opening, or turned north, where the
+            heading error is half that of facing west but the U-turn is a half turn farther.
+        gamma, lambda_s, safety_threshold: safety penalty ``λ_s Σ γ max(s_0 − s, 0)`` (HJ value
+            or clearance ``s``, threshold ``s_0``).
     """
 
     q_diag: tuple[float, float, float, float] = (0.0, 20.0, 5.0, 1.0)
@@ -55,13 +65,17 @@ class CostWeights:
     c_v: float = 5.0
     y_min: float = Y_MIN
     y_max: float = Y_MAX
+    gamma_opening: float = 0.0
+    opening_x: float = OPENING_X_MIN + 1.0
+    gamma_edge: float = 0.0
     gamma: float = 10.0
     lambda_s: float = 1.0
+    safety_threshold: float = 0.0
 
     def __post_init__(self) -> None:
         if len(self.q_diag) != 4 or len(self.goal) != 4:
             raise ValueError("q_diag and goal must have 4 entries ([px, py, θ, v])")
-        if min(self.q_diag) < 0 or min(self.w_goal, self.w_reg, self.gamma, self.lambda_s) < 0:
+        if min(self.q_diag) < 0 or min(self.w_goal, self.w_reg, self.gamma, self.lambda_s, self.gamma_opening, self.gamma_edge) < 0:
             raise ValueError("cost weights must be non-negative")
         if not self.y_min < self.y_max:
             raise ValueError(f"need y_min < y_max, got {self.y_min}, {self.y_max}")
@@ -107,16 +121,20 @@ def performance_cost(controls: Array, states: Array, weights: CostWeights) -> Ar
     rule = weights.gamma_turn * jnp.maximum(0.0, py) * jnp.maximum(0.0, jnp.cos(theta))
     boundary = weights.gamma_b * (jnp.maximum(0.0, py - weights.y_max) ** 2 + jnp.maximum(0.0, weights.y_min - py) ** 2)
     spin = weights.gamma_spin * omega**2 * jnp.exp(-weights.c_v * v**2)
-    return jnp.sum(weights.w_goal * goal + weights.w_reg * (rule + boundary + spin), axis=-1)
+    wait = jnp.maximum(0.0, py) * (
+        weights.gamma_opening * jnp.maximum(0.0, weights.opening_x - px) + weights.gamma_edge * jnp.maximum(0.0, jnp.sin(theta))
+    )
+    return jnp.sum(weights.w_goal * goal + weights.w_reg * (rule + boundary + spin + wait), axis=-1)
 
 
 def safety_penalty(margins: Array, weights: CostWeights) -> Array:
-    """``λ_s Σ_k γ max(−s_k, 0)`` over the last axis of ``margins`` ``(..., N)``."""
+    """``λ_s Σ_k γ max(s_0 − s_k, 0)`` over the last axis of ``margins`` ``(..., N)``."""
     # ``where`` rather than ``maximum``: XLA's CPU reduction fusion (YNNPACK) takes a
     # ``maximum`` into the sum and with it the tail of every interpolation feeding the
     # margins, which splits the value queries into ~40 small fusions; a ``select`` stops it
     # there (DualShield's queries 17 -> 10 ms per denoising step, benchmarks/bench_planner.py).
-    hinge = jnp.where(margins < 0.0, -margins, 0.0)
+    deficit = weights.safety_threshold - margins
+    hinge = jnp.where(deficit > 0.0, deficit, 0.0)
     return weights.lambda_s * jnp.sum(weights.gamma * hinge, axis=-1)
 
 

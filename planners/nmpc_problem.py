@@ -217,7 +217,12 @@ def state_cost(state: Any, config: NMPCConfig, xp: Any = np) -> Any:
     eps = config.smooth_eps
     rule = w.gamma_turn * smooth_max0(py, eps, xp) * smooth_max0(xp.cos(theta), eps, xp)
     boundary = w.gamma_b * (smooth_max0(py - w.y_max, eps, xp) ** 2 + smooth_max0(w.y_min - py, eps, xp) ** 2)
-    return w.w_goal * goal + w.w_reg * (rule + boundary)
+    wait = 0.0
+    if w.gamma_opening or w.gamma_edge:
+        wait = smooth_max0(py, eps, xp) * (
+            w.gamma_opening * smooth_max0(w.opening_x - px, eps, xp) + w.gamma_edge * smooth_max0(xp.sin(theta), eps, xp)
+        )
+    return w.w_goal * goal + w.w_reg * (rule + boundary + wait)
 
 
 def spin_cost(speed: Any, yaw_rate: Any, config: NMPCConfig, xp: Any = np) -> Any:

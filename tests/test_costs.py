@@ -33,6 +33,7 @@ def test_paper_weights():
     assert (W.gamma_turn, W.gamma_b, W.gamma_spin, W.c_v, W.gamma, W.lambda_s) == (50, 20, 1, 5, 10, 1)
     np.testing.assert_array_equal(W.goal, GOAL_STATE)
     assert (W.y_min, W.y_max) == (-1.5, 1.5)
+    assert (W.gamma_opening, W.gamma_edge, W.safety_threshold) == (0.0, 0.0, 0.0)  # ours, off in the paper's setting
 
 
 def test_goal_cost_ignores_px_and_wraps_heading():
@@ -87,7 +88,11 @@ def _np_performance(controls, states, weights):
         under = np.clip(weights.y_min - x[..., 1], 0, None)
         boundary = weights.gamma_b * (over**2 + under**2)
         spin = weights.gamma_spin * w**2 * np.exp(-weights.c_v * x[..., 3] ** 2)
-        total += weights.w_goal * goal_term + weights.w_reg * (rule + boundary + spin)
+        wait = np.clip(x[..., 1], 0, None) * (
+            weights.gamma_opening * np.clip(weights.opening_x - x[..., 0], 0, None)
+            + weights.gamma_edge * np.clip(np.sin(x[..., 2]), 0, None)
+        )
+        total += weights.w_goal * goal_term + weights.w_reg * (rule + boundary + spin + wait)
     return total
 
 
@@ -114,9 +119,9 @@ def test_performance_cost_sums_parts_with_u_k_paired_to_x_k_plus_1():
     states[..., 1] *= 1.5  # some states beyond the road boundaries
     states[..., 2] = rng.uniform(-2 * math.pi, 2 * math.pi, size=(3, 6))  # errors to wrap
     controls = rng.normal(size=(3, 5, 2))
-    weights = CostWeights(w_goal=0.3, w_reg=2.0)
-    got = np.asarray(performance_cost(jnp.asarray(controls), jnp.asarray(states), weights))
-    np.testing.assert_allclose(got, _np_performance(controls, states, weights), rtol=1e-5)
+    for weights in (CostWeights(w_goal=0.3, w_reg=2.0), CostWeights(w_goal=0.3, w_reg=2.0, gamma_opening=7.0, opening_x=0.5, gamma_edge=3.0)):
+        got = np.asarray(performance_cost(jnp.asarray(controls), jnp.asarray(states), weights))
+        np.testing.assert_allclose(got, _np_performance(controls, states, weights), rtol=1e-5)
     # The current state x_0 does not matter.
     states2 = states.copy()
     states2[:, 0] += 10.0
@@ -128,6 +133,25 @@ def test_safety_penalty_is_gamma_lambda_hinge():
     np.testing.assert_allclose(np.asarray(safety_penalty(margins, W)), [10 * 0.3, 0.0], rtol=1e-5)
     half = CostWeights(lambda_s=0.5)
     np.testing.assert_allclose(np.asarray(safety_penalty(margins, half)), [1.5, 0.0], rtol=1e-5)
+    # A threshold s_0 charges max(s_0 − s, 0): here 0.3 − 0.5 < 0, then 0.5, 0.4, 0.3; 0 above
+    raised = CostWeights(safety_threshold=0.3)
+    np.testing.assert_allclose(np.asarray(safety_penalty(margins, raised)), [10 * 1.2, 0.0], rtol=1e-5)
+
+
+def test_wait_cost_charges_rolling_past_the_opening_and_turning_north_in_the_westbound_lane():
+    weights = CostWeights(w_goal=0.0, gamma_turn=0.0, gamma_opening=4.0, opening_x=1.0, gamma_edge=2.0)
+    controls = jnp.zeros((1, 1, 2))
+
+    def cost(px, py, theta=math.pi):
+        states = jnp.asarray([[[0.0, 0.0, math.pi, 1.0], [px, py, theta, 1.0]]])
+        return float(performance_cost(controls, states, weights)[0])
+
+    assert cost(-0.5, 0.75) == pytest.approx(4.0 * 0.75 * 1.5, rel=1e-5)  # 1.5 m past, in the lane
+    assert cost(1.5, 0.75) == pytest.approx(0.0, abs=1e-6)  # east of the line, facing west
+    assert cost(-0.5, -0.75) == 0.0  # in the target lane: past the opening is where it drives
+    assert cost(1.5, 0.75, math.pi / 2) == pytest.approx(2.0 * 0.75, rel=1e-5)  # facing north
+    assert cost(1.5, 0.75, -math.pi / 2) == 0.0  # facing south, into the U-turn
+    assert cost(1.5, -0.75, math.pi / 2) == 0.0  # north in the target lane: the rule is the westbound lane's
 
 
 def test_constant_velocity_prediction():
