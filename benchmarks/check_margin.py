@@ -17,14 +17,14 @@ import time
 import numpy as np
 
 
-def _share(args: tuple[str, str, float, int, int, float]) -> tuple[int, int, int, float]:
+def _share(args: tuple[str, str, float, int, int, float]) -> tuple[int, int, int, int, float]:
     game, grid, delta, n, seed, horizon = args
     from dualshield.margin import check_margin
     from shield import load_value_functions
 
     result = check_margin(load_value_functions(grid, game=game, progress=False), delta, n, seed=seed,
                           horizon_s=horizon)
-    return result.rollouts, result.collisions, result.drawn, result.min_clearance
+    return result.rollouts, result.collisions, result.unsafe, result.drawn, result.min_clearance
 
 
 def main() -> None:
@@ -46,14 +46,15 @@ def main() -> None:
     started = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         results = pool.map(_share, jobs)
-    for i, (n, collisions, drawn, clearance) in enumerate(results):
-        print(f"worker {i} (seed {args.seed + i}): {n} rollouts, {collisions} collisions, "
-              f"{drawn} states drawn, min clearance {clearance:.3f} m")
+    for i, (n, collisions, unsafe, drawn, clearance) in enumerate(results):
+        print(f"worker {i} (seed {args.seed + i}): {n} rollouts, {collisions} collisions, {unsafe} unsafe "
+              f"(dual-circle clearance < 0), {drawn} states drawn, min clearance {clearance:.3f} m")
     n = sum(r[0] for r in results)
     collisions = sum(r[1] for r in results)
-    bound = 1 - 1e-6 ** (1 / n) if collisions == 0 else float("inf")
-    print(f"game {args.game}, grid {args.grid}, delta {args.delta}: {collisions} collisions in {n} rollouts of "
-          f"{args.horizon:g} s ({time.perf_counter() - started:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6")
+    unsafe = sum(r[2] for r in results)
+    bound = 1 - 1e-6 ** (1 / n) if unsafe == 0 else float("inf")
+    print(f"game {args.game}, grid {args.grid}, delta {args.delta}: {collisions} collisions and {unsafe} unsafe rollouts "
+          f"in {n} of {args.horizon:g} s ({time.perf_counter() - started:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6")
 
 
 if __name__ == "__main__":

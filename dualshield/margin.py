@@ -13,9 +13,11 @@ that; ``δ`` covers the difference, and it is chosen by sampling, not by hand:
    value function's HJ-optimal HV (:class:`shield.adversary.WorstCaseHVPolicy`: in the lane
    game, it brakes or accelerates and keeps its lane);
 3. count collisions of the two 1.0 m × 0.4 m rectangles (separating axes, checked at every
-   step and ``substeps`` times in between).
+   step and ``substeps`` times in between), and *unsafe* rollouts: those whose dual-circle
+   clearance, the failure function the certificate is about, went below 0 (a collision, or
+   a graze of the circles that the rectangles survive: the state left the safe set either way).
 
-Zero collisions in ``n`` independent rollouts bound the violation rate ``p`` by
+Zero unsafe rollouts in ``n`` independent ones bound the violation rate ``p`` by
 ``1 − (1 − confidence)^(1/n)`` at that confidence (``n = 14 000``: ``p ≤ 1e-3`` at
 ``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
 
@@ -60,6 +62,7 @@ class MarginCheck:
         delta: the margin checked (units of V).
         rollouts: closed-loop rollouts run (all from states with ``V ≥ δ``).
         collisions: rollouts that ended in a rectangle overlap.
+        unsafe: rollouts that collided or whose dual-circle clearance went below 0.
         drawn: states drawn to find them (the rest had ``V < δ``).
         min_clearance: smallest dual-circle clearance over every rollout (m).
         worst: ``(ego (4,), hv (4,))`` of the rollout with that clearance.
@@ -68,13 +71,14 @@ class MarginCheck:
     delta: float
     rollouts: int
     collisions: int
+    unsafe: int
     drawn: int
     min_clearance: float
     worst: tuple[np.ndarray, np.ndarray]
 
     def violation_bound(self, confidence: float = 1 - 1e-6) -> float:
-        """Upper bound on the violation rate at ``confidence`` (zero collisions; else +inf)."""
-        if self.collisions:
+        """Upper bound on the violation rate at ``confidence`` (zero unsafe rollouts; else +inf)."""
+        if self.unsafe:
             return math.inf
         return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
 
@@ -155,10 +159,11 @@ def check_margin(vfs: Any, delta: float, n: int, seed: int = 0, horizon_s: float
     rng = np.random.default_rng(seed)
     egos, hvs, drawn = sample_states(vfs.hv, n, delta, rng)
     steps = int(round(horizon_s / DT))
-    collisions, worst, best = 0, (egos[0], hvs[0]), math.inf
+    collisions, unsafe, worst, best = 0, 0, (egos[0], hvs[0]), math.inf
     for ego, hv in zip(egos, hvs):
         collided, clearance = rollout(shield, policy, ego, hv, steps, rng)
         collisions += collided
+        unsafe += collided or clearance < 0.0
         if clearance < best:
             best, worst = clearance, (ego, hv)
-    return MarginCheck(float(delta), n, collisions, drawn, best, worst)
+    return MarginCheck(float(delta), n, collisions, unsafe, drawn, best, worst)

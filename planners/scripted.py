@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE
+from highway_uturn.constants import EV_CONTROL_BOX, GOAL_STATE, SPEED_MAX, SPEED_MIN
 from highway_uturn.kinematics import clip_control, unicycle_step, wrap_angle
 from planners.base import PlanRecord
 
@@ -32,10 +32,13 @@ class UTurnFeedbackController:
 
     name = "scripted"
 
-    def __init__(self, preview_steps: int = PREVIEW_STEPS) -> None:
+    def __init__(self, preview_steps: int = PREVIEW_STEPS, cruise_speed: float = CRUISE_SPEED) -> None:
         if preview_steps < 1:
             raise ValueError(f"preview_steps must be >= 1, got {preview_steps}")
+        if not SPEED_MIN < cruise_speed <= SPEED_MAX:
+            raise ValueError(f"cruise_speed must be in ({SPEED_MIN}, {SPEED_MAX}] m/s, got {cruise_speed}")
         self.preview_steps = preview_steps
+        self.cruise_speed = float(cruise_speed)
         self._turning = False
 
     def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
@@ -47,7 +50,7 @@ class UTurnFeedbackController:
             self._turning = not self._must_wait(hvs)
         if not self._turning:  # brake to a stop on the spot, heading unchanged
             return clip_control(np.array([0.0, -SPEED_GAIN * ev[3]]), EV_CONTROL_BOX)
-        return self._track(ev)
+        return self.track(ev)
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         started = time.perf_counter()
@@ -55,7 +58,7 @@ class UTurnFeedbackController:
         action = self.control(ev, hvs)
         controls, states = [action], [ev, unicycle_step(ev, action)]
         for _ in range(self.preview_steps - 1):  # preview: the tracking law alone
-            controls.append(self._track(states[-1]))
+            controls.append(self.track(states[-1]))
             states.append(unicycle_step(states[-1], controls[-1]))
         record = PlanRecord(
             nominal_controls=np.array(controls),
@@ -75,12 +78,13 @@ class UTurnFeedbackController:
                 return True
         return False
 
-    @staticmethod
-    def _track(ev: np.ndarray) -> np.ndarray:
+    def track(self, ev: np.ndarray) -> np.ndarray:
+        """The turn and lane-tracking law ``[w, a]`` at EV state ``ev`` (4,), toward the
+        target lane at :attr:`cruise_speed`."""
         px, py, theta, v = ev
         reference = -math.atan(LATERAL_GAIN * (py - GOAL_STATE[1]))
         error = float(wrap_angle(reference - theta))  # facing west it is > 0: turn left
         max_rate = max(v, 0.05) / TURN_RADIUS
         w = float(np.clip(HEADING_GAIN * error, -max_rate, max_rate))
-        a = SPEED_GAIN * (CRUISE_SPEED - v)
+        a = SPEED_GAIN * (self.cruise_speed - v)
         return clip_control(np.array([w, a]), EV_CONTROL_BOX)

@@ -12,10 +12,12 @@ from highway_uturn.constants import LOWER_LANE_Y
 
 
 def test_violation_bound():
-    check = MarginCheck(0.1, 14_000, 0, 20_000, 0.2, (np.zeros(4), np.zeros(4)))
+    check = MarginCheck(0.1, 14_000, 0, 0, 20_000, 0.2, (np.zeros(4), np.zeros(4)))
     assert check.violation_bound() == pytest.approx(1 - 1e-6 ** (1 / 14_000))
     assert check.violation_bound() < 1e-3  # the 14 000: p <= 1e-3 at 1 - 1e-6
-    assert MarginCheck(0.1, 100, 1, 200, -0.1, (np.zeros(4), np.zeros(4))).violation_bound() == math.inf
+    assert MarginCheck(0.1, 100, 1, 1, 200, -0.1, (np.zeros(4), np.zeros(4))).violation_bound() == math.inf
+    # a graze of the circles without a rectangle collision still voids the bound
+    assert MarginCheck(0.1, 100, 0, 1, 200, -0.01, (np.zeros(4), np.zeros(4))).violation_bound() == math.inf
 
 
 def test_samples_respect_the_margin(tiny_lane_value_functions):
@@ -50,5 +52,7 @@ def test_rollouts_detect_a_collision_and_the_shield_avoids_it(tiny_lane_value_fu
     assert collided and clearance < 0
     result = check_margin(tiny_lane_value_functions, 0.5, 20, seed=1, horizon_s=2.0)
     assert result.rollouts == 20 and result.drawn >= 20 and result.delta == 0.5
+    assert result.collisions <= result.unsafe <= result.rollouts
+    assert (result.unsafe > 0) == (result.min_clearance < 0) or result.collisions > 0
     with pytest.raises(ValueError, match="delta"):
         check_margin(tiny_lane_value_functions, -1.0, 10)

@@ -55,16 +55,22 @@ def test_waiting_brakes_on_the_spot_then_the_turn_is_latched():
 def test_the_tracking_law_by_hand():
     # Facing west at y = 0.7: reference −atan(1.4), error wrap(−atan(1.4) − π) = π − atan(1.4) > 0,
     # 2 · error = 4.4 rad/s, limited to v / R = 0.5 / 0.7; at the cruise speed a = 0.
-    np.testing.assert_allclose(UTurnFeedbackController._track(EV), [0.5 / TURN_RADIUS, 0.0])
+    np.testing.assert_allclose(UTurnFeedbackController().track(EV), [0.5 / TURN_RADIUS, 0.0])
     # In the target lane, heading east, 0.1 m left of its centre and slow: a gentle right turn.
     state = np.array([4.0, -0.6, 0.0, 0.3])
     w = 2.0 * -math.atan(0.1)
-    np.testing.assert_allclose(UTurnFeedbackController._track(state), [w, 2.0 * 0.2], rtol=1e-12)
+    np.testing.assert_allclose(UTurnFeedbackController().track(state), [w, 2.0 * 0.2], rtol=1e-12)
     # Standing still: the turn-rate limit uses 0.05 m/s; the speed error saturates the box.
     state = np.array([2.0, 0.7, math.pi, 0.0])
-    np.testing.assert_allclose(UTurnFeedbackController._track(state), [0.05 / TURN_RADIUS, 1.0])
+    np.testing.assert_allclose(UTurnFeedbackController().track(state), [0.05 / TURN_RADIUS, 1.0])
     fast = np.array([4.0, -0.7, math.pi / 2, 3.0])  # heading north: turn right as hard as the box lets
-    np.testing.assert_allclose(UTurnFeedbackController._track(fast), [EV_CONTROL_BOX.w_min, -1.0])
+    np.testing.assert_allclose(UTurnFeedbackController().track(fast), [EV_CONTROL_BOX.w_min, -1.0])
+    # A faster cruise: the same slow state accelerates harder toward 0.6 m/s
+    np.testing.assert_allclose(UTurnFeedbackController(cruise_speed=0.6).track(np.array([4.0, -0.7, 0.0, 0.3])),
+                               [0.0, 2.0 * 0.3], atol=1e-12)
+    for bad in (0.0, -1.0, 5.0):
+        with pytest.raises(ValueError, match="cruise_speed"):
+            UTurnFeedbackController(cruise_speed=bad)
 
 
 def test_act_returns_the_control_and_its_preview():
@@ -73,7 +79,7 @@ def test_act_returns_the_control_and_its_preview():
     obs["ego"] = np.array([4.0, -0.4, 0.2, 0.3])  # in the target lane, off its centre, slow
     controller.reset(obs, seed=0)
     action, record = controller.act(obs)
-    np.testing.assert_allclose(action, UTurnFeedbackController._track(obs["ego"]))
+    np.testing.assert_allclose(action, UTurnFeedbackController().track(obs["ego"]))
     np.testing.assert_array_equal(record.executed_control, action)
     assert record.nominal_controls.shape == (4, 2) and record.nominal_states.shape == (5, 4)
     np.testing.assert_array_equal(record.nominal_states[0], obs["ego"])
@@ -82,7 +88,7 @@ def test_act_returns_the_control_and_its_preview():
                                       unicycle_step(record.nominal_states[k], record.nominal_controls[k]))
         # The preview plays the tracking law from each previewed state.
         np.testing.assert_array_equal(record.nominal_controls[k],
-                                      UTurnFeedbackController._track(record.nominal_states[k]))
+                                      UTurnFeedbackController().track(record.nominal_states[k]))
     assert not np.allclose(record.nominal_controls[0], record.nominal_controls[3])
     assert record.candidate_states.shape == (0, 5, 4)
     assert record.info == {"turning": True} and record.timings["total"] >= 0

@@ -1,0 +1,126 @@
+"""How often does a certificate let the EV make its U-turn at all? An upper bound on success.
+
+Usage: ``python benchmarks/certified_turns.py [--game lane] [--grid default] [--seed 1]
+[--configs 5] [--trials 4] [--deltas 0,0.1,0.2,0.3]``.
+
+For each trial of the benchmark's plan (``dualshield.trials.trial_plan``; master seed 1 by
+default, held out from Table I's 0), the EV brakes to a stop and waits while the HVs drive as
+they do (an HV in its own lane does not react to a waiting EV). Then, for every start step
+``t0`` and cruise speed, the scripted U-turn (``planners.scripted``'s tracking law) is rolled
+out from the waiting pose against the HVs as recorded. A trial counts as *certified* for a
+margin ``δ`` when some ``(t0, cruise speed)`` reaches the target state and holds it before the
+episode ends while the HV values stay ``≥ δ`` all along, waiting included, and the post values
+``≥ 0``.
+
+A planner behind the shield cannot succeed more often than this on the same HVs unless it
+turns differently; one that succeeds less often leaves certified gaps unused. The check uses
+the HVs' actual motion, not the worst case, so it says which stalls the certificate forces.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium
+import jax.numpy as jnp
+import numpy as np
+
+CRUISE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 3.0)  # m/s after the turn: the goal's 0.5 and faster
+
+
+def waiting_run(seed: int, options: dict) -> tuple[np.ndarray, np.ndarray]:
+    """EV states ``(T+1, 4)`` while it brakes and waits, and the HV states ``(T+1, M, 4)``."""
+    from highway_uturn.constants import EV_CONTROL_BOX
+    from highway_uturn.kinematics import clip_control
+
+    env = gymnasium.make("uturn-v0")
+    try:
+        observation, _ = env.reset(seed=seed, options=options)
+        evs, hvs = [observation["ego"]], [observation["hvs"]]
+        terminated = truncated = False
+        while not (terminated or truncated):
+            brake = clip_control(np.array([0.0, -2.0 * observation["ego"][3]]), EV_CONTROL_BOX)
+            observation, _, terminated, truncated, _ = env.step(brake)
+            evs.append(observation["ego"])
+            hvs.append(observation["hvs"])
+    finally:
+        env.close()
+    return np.array(evs), np.array(hvs)
+
+
+def turn_from(state: np.ndarray, steps: int, cruise: float) -> np.ndarray:
+    """``(steps + 1, 4)`` states of the scripted U-turn from ``state`` at ``cruise`` m/s."""
+    from highway_uturn.kinematics import unicycle_step
+    from planners.scripted import UTurnFeedbackController
+
+    controller = UTurnFeedbackController(cruise_speed=cruise)
+    states = [np.asarray(state, dtype=float)]
+    for _ in range(steps):
+        states.append(unicycle_step(states[-1], controller.track(states[-1])))
+    return np.array(states)
+
+
+def earliest_certified_start(vfs, evs: np.ndarray, hvs: np.ndarray, deltas: list[float]) -> dict[float, int | None]:
+    """For each ``δ`` the first start step of a certified U-turn (module docstring), or ``None``."""
+    from highway_uturn.constants import POSTS_XY, SUCCESS_HOLD_STEPS
+    from highway_uturn.task import in_target_state
+    from shield.value_function import world_values
+
+    posts = jnp.asarray(POSTS_XY, jnp.float32)
+    waiting = world_values(vfs, jnp.asarray(evs, jnp.float32), jnp.asarray(hvs, jnp.float32), posts)
+    waiting_hv = np.minimum.accumulate(np.asarray(waiting.hv).min(axis=-1))  # worst V_hv up to each step
+    last = len(evs) - 1
+    found: dict[float, int | None] = {delta: None for delta in deltas}
+    for t0 in range(last):
+        for cruise in CRUISE_SPEEDS:
+            states = turn_from(evs[t0], last - t0, cruise)
+            held = np.convolve(in_target_state(states).astype(int), np.ones(SUCCESS_HOLD_STEPS, int), "valid")
+            if not (held == SUCCESS_HOLD_STEPS).any():
+                continue
+            values = world_values(vfs, jnp.asarray(states, jnp.float32), jnp.asarray(hvs[t0:], jnp.float32), posts)
+            v_hv = min(float(np.asarray(values.hv).min()), float(waiting_hv[t0]))
+            if float(np.asarray(values.post).min()) < 0.0:
+                continue
+            for delta in deltas:
+                if found[delta] is None and v_hv >= delta:
+                    found[delta] = t0
+        if all(step is not None for step in found.values()):
+            break
+    return found
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--game", default="lane", choices=("paper", "lane"))
+    parser.add_argument("--grid", default="default")
+    parser.add_argument("--seed", type=int, default=1, help="master seed of the trial plan (Table I's is 0)")
+    parser.add_argument("--configs", type=int, default=5)
+    parser.add_argument("--trials", type=int, default=4)
+    parser.add_argument("--deltas", default="0,0.1,0.2,0.3", help="comma list of HV margins δ")
+    args = parser.parse_args()
+    deltas = [float(d) for d in args.deltas.split(",")]
+
+    import highway_uturn  # noqa: F401  (registers uturn-v0)
+    from dualshield.trials import trial_plan
+    from highway_uturn.constants import DT
+    from shield import load_value_functions
+
+    vfs = load_value_functions(args.grid, game=args.game, progress=False)
+    started = time.perf_counter()
+    counts = {delta: 0 for delta in deltas}
+    plan = trial_plan(["analysis"], args.configs, args.trials, args.seed)
+    for trial in plan:
+        evs, hvs = waiting_run(trial.seed, trial.reset_options(args.grid))
+        found = earliest_certified_start(vfs, evs, hvs, deltas)
+        for delta, step in found.items():
+            counts[delta] += step is not None
+        starts = ", ".join(f"δ {d:g}: {'-' if s is None else f'{s * DT:.1f} s'}" for d, s in found.items())
+        print(f"trial {trial.config},{trial.trial}: earliest certified start {starts}", flush=True)
+    summary = ", ".join(f"δ {d:g}: {counts[d]}/{len(plan)}" for d in deltas)
+    print(f"game {args.game}, grid {args.grid}, seed {args.seed}: trials with a certified U-turn {summary} "
+          f"({time.perf_counter() - started:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
