@@ -52,13 +52,20 @@ def cache_key(
     t_hj: float | None,
     ev_box: ControlBox = EV_CONTROL_BOX,
     hv_box: ControlBox = HV_CONTROL_BOX,
+    solver: str = "hj",
 ) -> dict[str, Any]:
     """The metadata that must match for a cached lattice to be used (``t_hj=None``: solved to
-    convergence, whose tolerance and, for the lane game, lane band join the key)."""
+    convergence, whose tolerance and, for the lane game, lane band join the key).
+
+    ``solver="discrete"`` (the lane game, converged, only): the one-hold dynamic programme of
+    :mod:`shield.discrete`, whose control and disturbance sets, hold ``DT`` and tolerance join
+    the key as ``"solver"`` (the hj solver's keys have no such entry, so their files stay valid).
+    """
     from shield.precompute import CONVERGENCE_TOL, CONVERGENCE_WINDOW_S, GAMES
 
     if game not in GAMES:
         raise ValueError(f"unknown game {game!r}; choose one of {GAMES}")
+    check_solver(game, solver, t_hj)
     if failure not in FAILURE_SETS:
         raise ValueError(f"unknown failure set {failure!r}; choose one of {FAILURE_SETS}")
     key = {
@@ -72,12 +79,27 @@ def cache_key(
         "accuracy": grid.accuracy,
         "dtype": "float32",
     }
-    if t_hj is None:
+    if solver == "discrete":
+        from shield.discrete import key_fields
+
+        key["solver"] = key_fields()
+    elif t_hj is None:
         key["convergence"] = {"tolerance": CONVERGENCE_TOL, "window_s": CONVERGENCE_WINDOW_S}
     if game == "lane":
         key["lane_band"] = {"offset": DEFAULT_BAND.offset, "heading": DEFAULT_BAND.heading,
                             "circle_reach": DEFAULT_BAND.circle_reach}
     return key
+
+
+def check_solver(game: str, solver: str, t_hj: float | None = None) -> None:
+    """``ValueError`` unless ``solver`` is one of :data:`shield.precompute.SOLVERS` and, for
+    ``"discrete"``, the game is the (converged, horizon-free) lane game."""
+    from shield.precompute import SOLVERS
+
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; choose one of {SOLVERS}")
+    if solver == "discrete" and (game != "lane" or t_hj is not None):
+        raise ValueError(f"the discrete solver solves the converged lane game only; got game {game!r}, t_hj {t_hj!r}")
 
 
 def _canonical(data: Any) -> str:
@@ -177,6 +199,7 @@ def load_or_compute(
     packed_axes: int | None = None,
     t_hj: float | None = None,
     converged: bool = False,
+    solver: str = "hj",
 ) -> ValueFunction:
     """The :class:`~shield.value_function.ValueFunction` of ``game`` (``"hv"``, ``"post"`` or
     ``"lane"``) on ``preset``.
@@ -185,7 +208,9 @@ def load_or_compute(
     hj-reachability and written to the cache first. ``on_corrupt``: ``"recompute"`` (warn and
     recompute) or ``"raise"`` (raise :class:`CacheError`). ``t_hj``: the game's horizon in s
     (default: the paper's ``T_HJ = 1``); ``converged``: solve to convergence instead (no
-    horizon; the lane game always is). Each setting is cached on its own.
+    horizon; the lane game always is). ``solver``: ``"hj"`` (hj-reachability) or, for the lane
+    game, ``"discrete"`` (:mod:`shield.discrete`, the one-hold dynamic programme). Each setting
+    is cached on its own; nothing is cached unless a converged solve converged.
     """
     from shield.precompute import GAMES, T_HJ, check_horizon, solve  # lazy: pulls in hj-reachability
 
@@ -195,12 +220,15 @@ def load_or_compute(
     if converged and t_hj is not None:
         raise ValueError(f"a converged {game!r} game has no horizon; got t_hj={t_hj!r}")
     t_hj = None if converged else (T_HJ if t_hj is None else check_horizon(t_hj))
+    check_solver(game, solver, t_hj)
 
     if on_corrupt not in ("recompute", "raise"):
         raise ValueError(f"on_corrupt must be 'recompute' or 'raise', got {on_corrupt!r}")
     preset = GridPreset.from_name(preset) if isinstance(preset, str) else preset
     grid = getattr(preset, game)
-    key = cache_key(game, grid, failure, t_hj, ev_box, hv_box)
+    if solver == "discrete" and (tuple(ev_box) != tuple(EV_CONTROL_BOX) or tuple(hv_box) != tuple(HV_CONTROL_BOX)):
+        raise ValueError("the discrete lane game is built for the scenario's control boxes only")
+    key = cache_key(game, grid, failure, t_hj, ev_box, hv_box, solver)
     path = cache_path(key, preset.name, cache_dir)
     values = metadata = None
     if path.exists() and not force:
@@ -210,6 +238,17 @@ def load_or_compute(
             if on_corrupt == "raise":
                 raise
             warnings.warn(f"{error}; recomputing it", RuntimeWarning, stacklevel=2)
+    if values is None and solver == "discrete":
+        if failure != "footprint":
+            raise ValueError(f"the lane game has the footprint failure set only, got {failure!r}")
+        from shield import discrete
+
+        result = discrete.solve(grid, progress=progress)  # raises NotConvergedError: nothing cached
+        info = _info(result.seconds, preset.name)
+        info.update(converged_after_s=round(result.game_seconds, 3), iterations=result.iterations,
+                    residual=result.residual)
+        save(path, result.values, key, info)
+        values, metadata = result.values, {"key": key, "info": info}
     if values is None:
         result = solve(game, grid, failure, ev_box, hv_box, t_hj, progress=progress)
         info = _info(result.seconds, preset.name)
@@ -241,6 +280,7 @@ def load_value_functions(
     progress: bool = True,
     t_hj: float | None = None,
     game: str = "paper",
+    solver: str = "hj",
 ) -> SafetyValueFunctions:
     """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
     computing and caching them first if absent (a corrupt or mismatched file is reported with a
@@ -254,12 +294,15 @@ def load_value_functions(
         t_hj: the paper games' horizon in s (default: the paper's 1 s); not for ``"lane"``.
         game: ``"paper"`` (the relative EV–HV game and the post game over ``t_hj``) or
             ``"lane"`` (the lane-aware EV–HV game and the post game, both converged).
+        solver: how the EV–HV game is solved: ``"hj"`` (hj-reachability) or, for ``"lane"``,
+            ``"discrete"`` (:mod:`shield.discrete`); the post game is always hj's.
     """
     check_setting(game, t_hj)
     hv, converged = ("lane", True) if game == "lane" else ("hv", False)
+    check_solver(hv, solver, None if converged else t_hj)
     options = dict(cache_dir=cache_dir, progress=progress, t_hj=t_hj, converged=converged)
     return SafetyValueFunctions(
-        hv=load_or_compute(hv, preset, failure, **options),
+        hv=load_or_compute(hv, preset, failure, solver=solver, **options),
         post=load_or_compute("post", preset, failure, **options),
     )
 

@@ -36,6 +36,9 @@ from shield.lane import lane_failure
 T_HJ = 1.0  # s, the paper's time horizon of the reachability game (§IV-C)
 CHUNK_S = 0.05  # s of game time per jitted hj.step call of a horizon's solve
 GAMES = ("hv", "post", "lane")
+# How a game is solved: "hj" (hj-reachability, continuous time: a horizon's tube or converged)
+# or "discrete" (the lane game only: the one-hold dynamic programme of shield.discrete).
+SOLVERS = ("hj", "discrete")
 # Convergence (t_hj=None): the largest change of V (m) over a window of game time (s).
 CONVERGENCE_TOL = 2e-3
 CONVERGENCE_WINDOW_S = 0.5

@@ -1,0 +1,119 @@
+"""A sampled-data (discrete-time) CBVF filter for the lane game: the condition is checked where
+the state is at the end of, and inside, the 0.1 s zero-order hold, with the executed,
+speed-clipped flow, for every disturbance of a finite set, instead of as the continuous-time
+derivative at the start of the hold. Ported from the margin diagnosis (branch ``margin-diag``).
+
+For a candidate control ``u`` held over ``dt`` and every lane-game disturbance
+``d = [c, a_h]`` of :data:`shield.discrete.DISTURBANCES` the EV's and the HV's states inside
+the hold are computed exactly (the simulator's held-control flow for the EV; the HV
+progressing ``c ·`` its speed-clipped travel along its lane), and::
+
+    h⁺(u) = min_d min( l(x(dt/2)), V(x(dt)) ) − δ   must satisfy   h⁺(u) ≥ max(0, h − dt · α(h))
+
+(``h = V(x) − δ``; for ``h < 0`` the requirement is ``h − dt·α(h)``). Inside the hold the exact
+failure ``l`` is checked (no contact by the footprint bound), at its end the value: the very
+quantity the discrete lane game's one-hold programme (:mod:`shield.discrete`) maximises, so
+that for its value function a feasible candidate exists at every lattice node by construction.
+(``mid="value"`` checks ``V`` inside the hold instead, as the diagnosis branch did.)
+
+Among the candidates — a ``9 × 5`` lattice of the EV box (holding :data:`shield.discrete.CONTROLS`),
+the clipped nominal and the continuous CBVF-QP's answer — the feasible one closest to the
+nominal is returned; with none feasible, the one with the largest ``h⁺``. Any lane value
+function works (the hj-solved or the discrete one); the game's transform comes from
+:mod:`shield.games`. One HV or several (the minimum over them); posts are not checked here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from highway_uturn.constants import DT, EV_CONTROL_BOX
+from highway_uturn.kinematics import held_control_flow
+from shield.discrete import DISTURBANCES, control_set, hv_travel
+from shield.games import hv_game
+from shield.lane import lane_failure
+
+MID_CHECKS = ("failure", "value")
+
+
+@partial(jax.jit, static_argnames=("mid",))
+def worst_next_values(vf: Any, ego: jax.Array, hv: jax.Array, controls: jax.Array, disturbances: jax.Array,
+                      mid: str = "failure") -> jax.Array:
+    """``(U,)``: ``min_d min(l or V at dt/2, V at dt)`` for each held control (world states
+    ``ego (4,)``, ``hv (4,)``, the HV in its lane)."""
+    game = hv_game(vf)
+    times = jnp.asarray([DT / 2, DT], jnp.float32)
+    ego_t = held_control_flow(ego[None, None, :], controls[:, None, :], times[None, :], DT, EV_CONTROL_BOX, jnp)
+    travel, v_h = hv_travel(hv[3], disturbances[:, 1, None], times[None, :], DT, jnp)  # (D, T)
+    direction = jnp.where(hv[1] >= 0, -1.0, 1.0)
+    hv_x = hv[0] + direction * disturbances[:, 0, None] * travel
+    hv_t = jnp.stack([hv_x, jnp.broadcast_to(hv[1], hv_x.shape), jnp.broadcast_to(hv[2], hv_x.shape), v_h], -1)
+    x = game.state(ego_t[:, None, :, :], hv_t[None, :, :, :])  # (U, D, T, 5)
+    end = vf.value(x[:, :, 1])
+    inside = lane_failure(x[:, :, 0]) if mid == "failure" else vf.value(x[:, :, 0])
+    return jnp.min(jnp.minimum(inside, end), axis=1)
+
+
+@dataclass
+class SampledDataFilter:
+    """Wraps a :class:`shield.filter.SafetyFilter` (its ``α``, ``δ`` and its QP's answer as a
+    candidate); call it like the filter: ``(ego, hvs, posts, u_nom) -> result`` with ``.control``."""
+
+    base: Any
+    n_w: int = 9
+    n_a: int = 5
+    mid: str = "failure"
+    _u: np.ndarray = field(init=False, repr=False)
+    _d: jax.Array = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.mid not in MID_CHECKS:
+            raise ValueError(f"mid must be one of {MID_CHECKS}, got {self.mid!r}")
+        if hv_game(self.base.hv_vf).name != "lane":
+            raise ValueError("the sampled-data filter checks the lane game only")
+        self._u = control_set(EV_CONTROL_BOX, self.n_w, self.n_a).astype(np.float32)
+        self._d = jnp.asarray(DISTURBANCES, jnp.float32)
+
+    def required(self, h: float) -> float:
+        """``h⁺`` needed from ``h``: ``h − dt·α(h)``, and at least 0 where ``h ≥ 0``."""
+        need = h - DT * float(self.base.alpha(np.array(h)))
+        return max(need, 0.0) if h >= 0 else need
+
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> "SampledResult":
+        res = self.base(ego, hvs, posts, u_nom)
+        clipped = np.clip(u_nom, EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+        candidates = np.vstack([clipped, res.control, self._u]).astype(np.float32)
+        vf, delta = self.base.hv_vf, self.base.value_margin
+        h_plus, h = np.full(len(candidates), np.inf), np.inf
+        ego32 = jnp.asarray(np.asarray(ego, np.float32))
+        for hv in np.asarray(hvs, np.float32):
+            h = min(h, float(vf.value_between(ego32, jnp.asarray(hv))) - delta)
+            worst = worst_next_values(vf, ego32, jnp.asarray(hv), jnp.asarray(candidates), self._d, mid=self.mid)
+            h_plus = np.minimum(h_plus, np.asarray(worst) - delta)
+        need = self.required(h)
+        ok = h_plus >= need
+        if ok.any():
+            cost = np.sum((candidates - clipped) ** 2, axis=1)
+            i = int(np.argmin(np.where(ok, cost, np.inf)))
+        else:
+            i = int(np.argmax(h_plus))
+        return SampledResult(candidates[i].astype(float), res, bool(ok.any()), float(h), float(h_plus[i]), need)
+
+
+@dataclass
+class SampledResult:
+    """The chosen ``control``, the wrapped filter's result ``qp``, whether a candidate met the
+    requirement, ``h``, the chosen candidate's ``h⁺`` and the requirement ``need``."""
+
+    control: np.ndarray
+    qp: Any
+    feasible: bool
+    h: float
+    h_plus: float
+    need: float
