@@ -6,21 +6,37 @@ to ``DIR/trials.csv`` (rerunning resumes and skips finished trials), and writes 
 ``DIR/table.md``. ``dualshield bench --table-only --out DIR`` redraws it from the results alone.
 One benchmark at a time writes a directory: a second one on the same ``--out`` is refused
 (:func:`dualshield.results.locked`); a killed run leaves no stale lock.
+
+:func:`run_jobs` is the machinery (lock, sidecar, resume, worker pool, one row per episode)
+that ``dualshield tune`` shares: a :class:`Job` is a trial of the plan and the planner's tuned
+parameters (none here).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Mapping
 
 from dualshield.cli import check_writable_directory, integer_at_least, positive_int, positive_number, seed_int
 from dualshield.metrics import format_table, table_row
-from dualshield.results import ResultsFile, locked, read_sidecar, trial_row, write_sidecar
-from dualshield.trials import ADVERSARIES, PAPER_SUITE, SUITES, Trial, parse_suite, trial_plan
+from dualshield.results import SIDECAR_FILE, ResultsFile, locked, parameter_column, read_sidecar, trial_row, write_sidecar
+from dualshield.trials import (
+    ADVERSARIES,
+    PAPER_SUITE,
+    SUITES,
+    TABLE_I_CONFIGS,
+    TABLE_I_SEED,
+    TABLE_I_TRIALS,
+    Trial,
+    parse_suite,
+    trial_plan,
+)
 
 TABLE_FILE = "table.md"
 
@@ -45,12 +61,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planners", type=parse_planners, default="dualshield,mbd", help="comma-separated planner names")
-    parser.add_argument("--configs", type=positive_int, default=10, help="scenario configurations (HV speeds, positions)")
-    parser.add_argument("--trials", type=positive_int, default=10, help="trials per configuration (behaviours, seeds)")
+    parser.add_argument("--configs", type=positive_int, default=TABLE_I_CONFIGS,
+                        help="scenario configurations (HV speeds, positions)")
+    parser.add_argument("--trials", type=positive_int, default=TABLE_I_TRIALS,
+                        help="trials per configuration (behaviours, seeds)")
     parser.add_argument("--workers", type=positive_int, default=2, help="parallel worker processes")
     parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
-    parser.add_argument("--seed", type=seed_int, default=0, help="master seed of configurations and trials")
+    parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
     parser.add_argument("--game", choices=SETTINGS, default="paper",
                         help="HJ games of the planners' value functions: the paper's relative 1 s game, or the "
@@ -105,7 +123,7 @@ def run_benchmark(
     workers: int,
     out: Path,
     suite: str = PAPER_SUITE,
-    master_seed: int = 0,
+    master_seed: int = TABLE_I_SEED,
     planner_options: Mapping[str, Any] | None = None,
     progress: bool = True,
     fast_noise: bool = False,
@@ -135,19 +153,64 @@ def run_benchmark(
         "planner_options": planner_options,
     }
     plan = trial_plan(planners, configs, trials, master_seed, suite)
+    return run_jobs(
+        [Job(trial) for trial in plan], out, settings, planner_options, workers=workers, progress=progress,
+        fast_noise=fast_noise, table=redraw_table,
+    )
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode: a trial of the plan, run by its planner with ``params`` set.
+
+    Attributes:
+        trial: the trial (planner name, configuration, seed, suite).
+        params: ``(parameter, canonical text)`` pairs of a tuning setting
+            (:meth:`planners.tunables.Tunable.format`); empty for the benchmark.
+    """
+
+    trial: Trial
+    params: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def key(self) -> tuple[Any, ...]:
+        """The results file's key of this episode (:meth:`ResultsFile.finished_keys`)."""
+        return (*self.trial.key, *(text for _, text in self.params))
+
+
+def run_jobs(
+    jobs: Sequence[Job],
+    out: Path,
+    settings: Mapping[str, Any],
+    planner_options: Mapping[str, Any],
+    *,
+    workers: int,
+    progress: bool,
+    fast_noise: bool,
+    table: Callable[[Path], str],
+) -> Path:
+    """Run (or resume) ``jobs`` into ``out``: the lock, the sidecar (``settings``), the jobs not
+    yet in the results file on ``workers`` processes, one row each as it finishes, then
+    ``out/table.md`` from ``table(out)``. Every job has the same parameter names (the results
+    file's columns). Returns the results file's path."""
+    if not jobs:
+        raise ValueError("no trials to run")
+    parameters = [name for name, _ in jobs[0].params]
+    suite = jobs[0].trial.suite
+    planners = list(dict.fromkeys(job.trial.planner for job in jobs))
     with locked(out):
         grid_metadata = _prepare_value_functions(planners, suite, planner_options)
         write_sidecar(out, settings, {"grid": grid_metadata})
-        results = ResultsFile(out)
+        results = ResultsFile(out, parameters)
         done = results.finished_keys()
-        todo = [trial for trial in plan if trial.key not in done]
+        todo = [job for job in jobs if job.key not in done]
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="trials", disable=not progress)
+        bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="trials", disable=not progress)
         if workers == 1 or len(todo) <= 1:
             _init_worker(planner_options, fast_noise)
-            for trial in todo:
-                results.append(_run_trial(trial))
+            for job in todo:
+                results.append(_run_trial(job))
                 bar.update()
         else:
             # Spawned, not forked: JAX's threads do not survive a fork.
@@ -158,7 +221,7 @@ def run_benchmark(
                 initargs=(planner_options, fast_noise),
             )
             try:
-                futures = [pool.submit(_run_trial, trial) for trial in todo]
+                futures = [pool.submit(_run_trial, job) for job in todo]
                 for future in as_completed(futures):
                     results.append(future.result())
                     bar.update()
@@ -166,16 +229,19 @@ def run_benchmark(
                 # On an error, the trials not yet started are dropped rather than run for nothing.
                 pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
-        (out / TABLE_FILE).write_text(redraw_table(out) + "\n")
+        (out / TABLE_FILE).write_text(table(out) + "\n")
     return results.path
 
 
 def redraw_table(out: Path, clearance: str = "paper") -> str:
     """Table I from the results file in ``out`` alone."""
-    rows = ResultsFile(Path(out)).read()
+    out = Path(out)
+    if (out / SIDECAR_FILE).exists() and read_sidecar(out)["settings"].get("command") == "tune":
+        raise ValueError(f"{out} holds a tuning sweep, not a benchmark (dualshield tune --table-only)")
+    rows = ResultsFile(out).read()
     if not rows:
-        raise ValueError(f"no finished trials in {Path(out)}")
-    settings = read_sidecar(Path(out))["settings"]
+        raise ValueError(f"no finished trials in {out}")
+    settings = read_sidecar(out)["settings"]
     order = [name for name in settings["planners"] if any(row["planner"] == name for row in rows)]
     by_planner = _rows_by_planner(rows)
     table = format_table([table_row(name, by_planner[name], clearance) for name in order])
@@ -219,14 +285,17 @@ def _init_worker(planner_options: Mapping[str, Any], fast_noise: bool) -> None:
     _WORKER["planners"] = {}
 
 
-def _run_trial(trial: Trial) -> dict[str, Any]:
+def _run_trial(job: Job) -> dict[str, Any]:
     from dualshield.episode import run_episode
-    from planners.registry import make_planner
+    from planners.registry import make_planner, parse_parameters
 
-    planners = _WORKER["planners"]
-    if trial.planner not in planners:
-        planners[trial.planner] = make_planner(trial.planner, **_WORKER["options"])
+    trial, planners = job.trial, _WORKER["planners"]
+    name = (trial.planner, job.params)
+    if name not in planners:
+        params = parse_parameters(trial.planner, dict(job.params))
+        planners[name] = make_planner(trial.planner, params=params, **_WORKER["options"])
     options = trial.reset_options(_WORKER["options"].get("grid") or "default")
     started = time.perf_counter()
-    log = run_episode(planners[trial.planner], trial.seed, options)
-    return trial_row(trial, log.hv_modes, log.metrics(), time.perf_counter() - started)
+    log = run_episode(planners[name], trial.seed, options)
+    row = trial_row(trial, log.hv_modes, log.metrics(), time.perf_counter() - started)
+    return {**row, **{parameter_column(key): text for key, text in job.params}}

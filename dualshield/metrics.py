@@ -140,14 +140,15 @@ def table_row(method: str, trials: Iterable[Mapping[str, Any]], clearance: str =
     )
 
 
-def format_table(rows: Iterable[TableRow]) -> str:
-    """Markdown table in the paper's format (``–`` where a mean has no sample)."""
+def format_table(rows: Iterable[TableRow], label: str = "method") -> str:
+    """Markdown table in the paper's format (``–`` where a mean has no sample); ``label`` heads
+    the first column (``"setting"`` for a tuning sweep)."""
 
     def number(value: float, digits: int) -> str:
         return "–" if math.isnan(value) else f"{value:.{digits}f}"
 
     lines = [
-        "| method | P_s | P_c | l_r,min (m) | T_m (s) | j (m/s³) | T_c (s) | trials |",
+        f"| {label} | P_s | P_c | l_r,min (m) | T_m (s) | j (m/s³) | T_c (s) | trials |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:

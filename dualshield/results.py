@@ -1,5 +1,10 @@
 """The benchmark's results on disk: one CSV row per finished trial plus a JSON sidecar.
 
+A tuning sweep (``dualshield tune``) writes the same file with one more column per tuned
+parameter, ``param.<name>``, holding the setting's value as canonical text
+(:meth:`planners.tunables.Tunable.format`); its rows are keyed by
+``(planner, config, trial, *parameter values)``.
+
 Rows are appended by one writer, one whole line per ``write`` followed by ``fsync``, so an
 interrupted run loses at most the trials that were running; a torn last line is dropped when
 the file is read back. Rows arrive in the order trials finish, so readers key them by
@@ -22,7 +27,7 @@ import tempfile
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 from dualshield.metrics import TrialMetrics
 from dualshield.trials import Trial
@@ -36,6 +41,12 @@ COLUMNS = TRIAL_COLUMNS + METRIC_COLUMNS + ("wall_time_s",)
 _BOOLEAN = {"success", "collision"}
 _INTEGER = {"config", "trial", "seed", "steps"}
 _TEXT = {"planner", "suite", "hv_modes", "hv_speeds", "hv_x", "collided_with"}
+PARAMETER_PREFIX = "param."  # columns of tuned parameters: text, read back as written
+
+
+def parameter_column(name: str) -> str:
+    """The results-file column of tuned parameter ``name``."""
+    return f"{PARAMETER_PREFIX}{name}"
 
 
 class ResultsLockedError(OSError):
@@ -130,10 +141,13 @@ def trial_row(trial: Trial, hv_modes: Iterable[str], metrics: TrialMetrics, wall
 
 
 class ResultsFile:
-    """Append-only CSV of finished trials in ``directory``."""
+    """Append-only CSV of finished trials in ``directory``; ``parameters`` names the tuned
+    parameters whose columns follow the benchmark's (none for ``dualshield bench``)."""
 
-    def __init__(self, directory: Path) -> None:
+    def __init__(self, directory: Path, parameters: Sequence[str] = ()) -> None:
         self.path = Path(directory) / RESULTS_FILE
+        self.parameter_columns = tuple(parameter_column(name) for name in parameters)
+        self.columns = COLUMNS + self.parameter_columns
 
     def read(self) -> list[dict[str, Any]]:
         """Every complete row, typed; a torn last line (an interrupted write) is dropped."""
@@ -144,8 +158,8 @@ class ResultsFile:
         if lines and not lines[-1].endswith("\n"):
             lines = lines[:-1]
         reader = csv.DictReader(io.StringIO("".join(lines)))
-        if reader.fieldnames is not None and tuple(reader.fieldnames) != COLUMNS:
-            raise ValueError(f"{self.path} has columns {reader.fieldnames}, expected {list(COLUMNS)}")
+        if reader.fieldnames is not None and tuple(reader.fieldnames) != self.columns:
+            raise ValueError(f"{self.path} has columns {reader.fieldnames}, expected {list(self.columns)}")
         rows = []
         for number, raw in enumerate(reader, start=2):
             if None in raw or any(value is None for value in raw.values()):
@@ -153,17 +167,19 @@ class ResultsFile:
             rows.append({key: _parse(key, value) for key, value in raw.items()})
         return rows
 
-    def finished_keys(self) -> set[tuple[str, int, int]]:
-        return {(row["planner"], row["config"], row["trial"]) for row in self.read()}
+    def finished_keys(self) -> set[tuple[Any, ...]]:
+        """``(planner, config, trial, *parameter values)`` of every finished row."""
+        keys = ("planner", "config", "trial", *self.parameter_columns)
+        return {tuple(row[key] for key in keys) for row in self.read()}
 
     def append(self, row: Mapping[str, Any]) -> None:
         self._drop_torn_tail()
         new_file = not self.path.exists() or self.path.stat().st_size == 0
         buffer = io.StringIO()
-        writer = csv.DictWriter(buffer, fieldnames=COLUMNS, lineterminator="\n")
+        writer = csv.DictWriter(buffer, fieldnames=self.columns, lineterminator="\n")
         if new_file:
             writer.writeheader()
-        writer.writerow({key: _format(row[key]) for key in COLUMNS})
+        writer.writerow({key: _format(row[key]) for key in self.columns})
         with open(self.path, "a", encoding="utf-8") as handle:
             handle.write(buffer.getvalue())
             handle.flush()
@@ -186,6 +202,8 @@ def _format(value: Any) -> str:
 
 
 def _parse(key: str, value: str) -> Any:
+    if key.startswith(PARAMETER_PREFIX):
+        return value
     if key in _TEXT:
         return (value or None) if key == "collided_with" else value
     if key in _BOOLEAN:

@@ -20,6 +20,11 @@ import highway_uturn  # noqa: F401  (registers uturn-v0)
 from highway_uturn.constants import HV_COUNT, HV_MODES
 
 PAPER_SUITE = "paper"
+# Table I as reported (docs/results.md): 10 configurations × 10 trials from master seed 0.
+# Tuning draws its trials from another master seed (dualshield.tune), never these.
+TABLE_I_SEED = 0
+TABLE_I_CONFIGS = 10
+TABLE_I_TRIALS = 10
 # Environment behaviours, and the caller-supplied HJ-optimal adversary of the shield package.
 ENV_MODES = HV_MODES
 WORST_CASE = "worst_case"  # the paper game's adversary: swerves anywhere its box allows
@@ -114,9 +119,18 @@ def trial_plan(
         raise ValueError("no planners given")
     suite = parse_suite(suite)
     plan = []
-    for c, config_sequence in enumerate(np.random.SeedSequence(master_seed).spawn(configs)):
-        speeds, xs = configuration(int(config_sequence.generate_state(1)[0]))
-        trial_seeds = [int(s.generate_state(1)[0]) for s in config_sequence.spawn(trials)]
+    for c, (config_seed, trial_seeds) in enumerate(plan_seeds(master_seed, configs, trials)):
+        speeds, xs = configuration(config_seed)
         for t, seed in enumerate(trial_seeds):
             plan.extend(Trial(p, c, t, seed, speeds, xs, suite) for p in planners)
     return plan
+
+
+def plan_seeds(master_seed: int, configs: int, trials: int) -> list[tuple[int, list[int]]]:
+    """``(configuration seed, its trial seeds)`` per configuration: the seeds of
+    :func:`trial_plan`, without the environment (cheap: for comparing plans)."""
+    seeds = []
+    for config_sequence in np.random.SeedSequence(master_seed).spawn(configs):
+        config_seed = int(config_sequence.generate_state(1)[0])
+        seeds.append((config_seed, [int(s.generate_state(1)[0]) for s in config_sequence.spawn(trials)]))
+    return seeds

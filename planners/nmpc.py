@@ -306,10 +306,11 @@ class NMPCPlanner:
         }
 
 
-def make_nmpc(**options: Any) -> NMPCPlanner:
-    """Factory for ``planners.registry``: ``NMPCConfig`` fields as keyword options.
+def make_nmpc(config: NMPCConfig | None = None, **options: Any) -> NMPCPlanner:
+    """Factory for ``planners.registry``: an ``NMPCConfig``, or its fields as keyword options
+    (not both). The ``config`` keyword is how the registry finds NMPC's tunable parameters.
 
     An unknown option raises ``ValueError``.
     """
-    return NMPCPlanner(**options)
+    return NMPCPlanner(config, **options)
 

@@ -11,15 +11,25 @@ shares without knowing each planner:
 Every other option goes to the factory as is (an unknown one raises ``ValueError`` there).
 Factories are ``"module:function"`` paths imported on first use, so building one planner
 does not load the others' dependencies (CasADi, the value functions).
+
+A planner's *tunable parameters* (:func:`tunable_parameters`) are read off its factory: the
+fields of the config dataclasses it takes (``DiffusionConfig``, ``MPPIConfig``,
+``NMPCConfig``, ``CostWeights``, ...) and its plain keywords (DualShield's ``k_alpha``), by the
+rules and names of :mod:`planners.tunables`; the shared options above are not among them.
+``make_planner(name, params={"gamma": 5.0})`` builds the planner with those values and every
+other at its default; :func:`parse_parameters` reads them from text (``dualshield tune``).
 """
 
 from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, Mapping
 
 from planners.base import Planner
+from planners.tunables import Tunable, factory_arguments, tunables_of
+
+SHARED_OPTIONS = ("grid", "game", "t_hj", "n_samples")  # passed by make_planner where they apply
 
 
 @dataclass(frozen=True)
@@ -69,6 +79,62 @@ def uses_value_functions(name: str) -> bool:
     return _REGISTRY[name].uses_value_functions
 
 
+def tunables(name: str) -> dict[str, Tunable]:
+    """The tunable parameters of planner ``name`` by name, sorted (:mod:`planners.tunables`)."""
+    check_planner_names([name])
+    found = tunables_of(_factory(_REGISTRY[name]), skip=SHARED_OPTIONS)
+    return dict(sorted(found.items()))
+
+
+def tunable_parameters(name: str) -> dict[str, Any]:
+    """``{parameter: type}`` of planner ``name`` (``{"gamma": float, "n_warm": int | None, ...}``)."""
+    return {key: tunable.type for key, tunable in tunables(name).items()}
+
+
+def describe_tunables(name: str) -> str:
+    """One line listing the tunable parameters of ``name`` with their types."""
+    listing = ", ".join(f"{key} ({tunable.describe()})" for key, tunable in tunables(name).items())
+    return f"tunable parameters of {name}: {listing or 'none'}"
+
+
+def parse_parameters(name: str, texts: Mapping[str, str]) -> dict[str, Any]:
+    """``{parameter: value}`` from ``{parameter or its dotted path: text}``, keyed by the
+    parameter names of :func:`tunables`, values parsed by each field's type.
+
+    Raises:
+        ValueError: one line naming an unknown parameter or a value of the wrong type, and
+            listing the tunable parameters of ``name`` (:func:`describe_tunables`).
+    """
+    known = tunables(name)
+    aliases = {tunable.dotted: key for key, tunable in known.items()}
+    values: dict[str, Any] = {}
+    for given, text in texts.items():
+        key = given if given in known else aliases.get(given)
+        if key is None:
+            raise ValueError(f"unknown parameter {given!r} of planner {name!r}; {describe_tunables(name)}")
+        if key in values:
+            raise ValueError(f"parameter {key!r} of planner {name!r} given twice; {describe_tunables(name)}")
+        try:
+            values[key] = known[key].parse(text)
+        except ValueError as wrong:
+            raise ValueError(f"parameter {given!r} of planner {name!r} {wrong}; {describe_tunables(name)}") from None
+    return values
+
+
+def planner_arguments(name: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """The factory keyword arguments of planner ``name`` that set ``params`` (parameter names of
+    :func:`tunables`, typed values), everything else at the factory's defaults.
+
+    Raises:
+        ValueError: an unknown parameter, or a value the planner's dataclasses refuse.
+    """
+    known = tunables(name)
+    unknown = [key for key in params if key not in known]
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {', '.join(map(repr, unknown))} of planner {name!r}; {describe_tunables(name)}")
+    return factory_arguments(known, params)
+
+
 def make_planner(
     name: str,
     *,
@@ -76,16 +142,26 @@ def make_planner(
     game: str | None = None,
     t_hj: float | None = None,
     n_samples: int | None = None,
+    params: Mapping[str, Any] | None = None,
     **options: Any,
 ) -> Planner:
     """Build planner ``name``; ``grid``, ``game``, ``t_hj`` and ``n_samples`` go where they apply
-    (module docstring).
+    (module docstring); ``params`` sets tunable parameters (:func:`planner_arguments`).
 
     Raises:
-        ValueError: ``name`` is not registered, or the factory refuses an option.
+        ValueError: ``name`` is not registered, the factory refuses an option, or ``params``
+            holds an unknown parameter or a refused value.
     """
     check_planner_names([name])
     entry = _REGISTRY[name]
+    if params:
+        arguments = planner_arguments(name, params)
+        clash = sorted(set(arguments) & set(options))
+        if clash:
+            raise ValueError(f"options {clash} of planner {name!r} given both as options and as parameters")
+        if n_samples is not None and "n_samples" in params:
+            raise ValueError(f"n_samples of planner {name!r} given both as a shared option and as a parameter")
+        options.update(arguments)
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
     if game is not None and entry.uses_value_functions:
@@ -94,8 +170,12 @@ def make_planner(
         options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:
         options["n_samples"] = n_samples
-    factory = entry.factory
-    if not callable(factory):
-        module_name, _, attribute = factory.partition(":")
-        factory = getattr(importlib.import_module(module_name), attribute)
-    return factory(**options)
+    return _factory(entry)(**options)
+
+
+def _factory(entry: PlannerEntry) -> Callable[..., Planner]:
+    """The entry's factory, imported on first use."""
+    if callable(entry.factory):
+        return entry.factory
+    module_name, _, attribute = entry.factory.partition(":")
+    return getattr(importlib.import_module(module_name), attribute)
