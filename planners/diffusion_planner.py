@@ -286,14 +286,21 @@ def make_dualshield(
     )
 
 
+# MBD's clearance penalty charges γ max(d_safe − l, 0) with d_safe = 0.1 m (ours; the paper's
+# form is d_safe = 0, which charges only penetration, so a plan grazing an HV at 1 cm costs
+# nothing): chosen by `dualshield tune` on held-out master seed 1 (docs/results.md, "Tuning").
+MBD_WEIGHTS = CostWeights(safety_threshold=0.1)
+
+
 def make_mbd(
     *,
     config: DiffusionConfig | None = None,
-    weights: CostWeights = CostWeights(),
+    weights: CostWeights = MBD_WEIGHTS,
     options: PlannerOptions = PlannerOptions(),
     **config_overrides: Any,
 ) -> DiffusionPlanner:
-    """The paper's MBD baseline: the same diffusion and warm start, distance penalty, no shield.
+    """The paper's MBD baseline: the same diffusion and warm start, distance penalty, no shield;
+    its penalty keeps a safety distance (:data:`MBD_WEIGHTS`).
 
     ``config_overrides`` replace fields of ``config`` as in :func:`make_dualshield`.
     """

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +51,18 @@ def test_mbd_scene_holds_the_nearest_posts_nearest_first():
     got = np.asarray(planner.scene(np.array([2.0, 0.7, 0.0, 0.0]), HVS, POSTS_XY).posts)
     np.testing.assert_allclose(got[0], [3.0, 0.0])
     assert got.shape == (3, 2) and {tuple(p) for p in got[1:]} == {(0.0, 0.0), (4.0, 0.0)}
+
+
+def test_mbd_penalty_keeps_a_safety_distance():
+    """MBD charges a plan that passes within d_safe of an HV, not only one that penetrates it;
+    DualShield keeps the paper's hinge at 0."""
+    from planners.costs import CostWeights, safety_penalty
+
+    mbd = make_mbd(config=SMALL)
+    assert mbd.weights.safety_threshold == pytest.approx(0.1) and mbd.weights == replace(CostWeights(), safety_threshold=0.1)
+    grazing = jnp.asarray([[0.5, 0.05, 0.5]])  # 5 cm of clearance at one step
+    assert float(safety_penalty(grazing, mbd.weights)[0]) == pytest.approx(10.0 * 0.05, rel=1e-5)
+    assert float(safety_penalty(grazing, CostWeights())[0]) == 0.0
 
 
 def test_registry():
