@@ -41,6 +41,10 @@ def _share(job):
         if collided or clearance < 0:
             v0 = float(vfs.hv.value_between(ego.astype(np.float32), hv.astype(np.float32)))
             hits.append((i, bool(collided), round(clearance, 3), round(v0, 3), np.round(ego, 3).tolist(), np.round(hv, 3).tolist()))
+            print("  HIT", hits[-1], flush=True)
+        if (i + 1) % 250 == 0:
+            print(f"  seed {seed}: {i + 1} done, {collisions} collisions, {sum(c < 0 for c in clearances)} with clearance < 0, "
+                  f"{stats}", flush=True)
     clearances = np.array(clearances)
     return dict(n=n, collisions=collisions, negative=int((clearances < 0).sum()), min_clearance=float(clearances.min()),
                 drawn=drawn, hits=hits, **stats)
