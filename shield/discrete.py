@@ -34,8 +34,10 @@ per iteration, i.e. per 0.1 s of game time; the returned lattice is the last ite
   ``y ∈ [−4, 2.4]``, both edges outside the band) than the clamped point with the same heading
   and speeds, and the EV's escapes from there never cross back past the HV, so the clamped
   value — the value of a state that is the same but closer to the band — is the smaller one.
-  (That is an argument about this lattice, not a proof for any lattice; the continuous solver's
-  extrapolating boundary is the optimistic one of the two.)
+  That last step is an argument about this lattice's ranges, not a proof (it assumes the
+  optimal escape from beyond an edge does not pass the HV); hj's boundary condition for the
+  continuous solve extrapolates away from zero, the more optimistic of the two. Not measured:
+  the solution's change when the ranges grow.
 
 Monotone: ``V_1 ≤ V_0`` and the operator is monotone, so the iterates decrease, and they are
 bounded below by ``min l``: the iteration converges. At the result every node has, by
