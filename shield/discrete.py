@@ -48,7 +48,7 @@ The operator is fully vectorised and uses the lattice's structure: the heading, 
 speed of ``x⁺`` depend only on the node's own heading and speeds (a 2-tap interpolation per
 axis, shared by all ``(s, y)``), and ``s⁺ − s``, ``y⁺ − y`` do not depend on ``(s, y)``, so the
 ``(s, y)`` interpolation is a shift of the whole ``(s, y)`` slab by a few nodes, done by
-weighted slices of the edge-padded lattice (the padding is the clamping). No gathers; float32;
+weighted slices of the edge-padded lattice (the padding is the clamping). No per-node gathers; float32;
 about ``15 × 6`` successor evaluations per node and iteration.
 """
 
