@@ -3,7 +3,8 @@
 rollouts whose dual-circle clearance went below 0.
 
 Usage: ``python benchmarks/discrete_lane/check_sampled.py --solver discrete --delta 0.3
---rollouts 2000 [--seed 0] [--workers 1] [--mid failure]``.
+--rollouts 2000 [--seed 0] [--workers 1] [--mid failure] [--filter sampled|qp]`` (``qp``: the
+CBVF-QP shield alone, as :func:`dualshield.margin.check_margin` runs it).
 """
 import argparse
 import multiprocessing
@@ -13,7 +14,7 @@ import numpy as np
 
 
 def _share(job):
-    solver, grid, delta, n, seed, mid = job
+    solver, grid, delta, n, seed, mid, kind = job
     from dualshield.margin import rollout, sample_states
     from shield import load_value_functions
     from shield.adversary import WorstCaseHVPolicy
@@ -21,10 +22,14 @@ def _share(job):
     from shield.sampled import SampledDataFilter
 
     vfs = load_value_functions(grid, game="lane", solver=solver, progress=False)
-    inner = SampledDataFilter(SafetyFilter.from_value_functions(vfs, value_margin=delta), mid=mid)
+    base = SafetyFilter.from_value_functions(vfs, value_margin=delta)
+    inner = SampledDataFilter(base, mid=mid) if kind == "sampled" else None
     stats = dict(steps=0, infeasible=0)
 
     def shield(ego, hvs, posts, u_nom):
+        if inner is None:  # the CBVF-QP shield itself (dualshield.margin's check)
+            stats["steps"] += 1
+            return base(ego, hvs, posts, u_nom)
         r = inner(ego, hvs, posts, u_nom)
         stats["steps"] += 1
         stats["infeasible"] += not r.feasible
@@ -59,9 +64,12 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--mid", default="failure", choices=("failure", "value"))
+    parser.add_argument("--filter", default="sampled", choices=("sampled", "qp"),
+                        help="the sampled-data filter (shield.sampled) or the CBVF-QP shield alone")
     args = parser.parse_args()
     shares = np.array_split(np.arange(args.rollouts), args.workers)
-    jobs = [(args.solver, args.grid, args.delta, len(s), args.seed + i, args.mid) for i, s in enumerate(shares)]
+    jobs = [(args.solver, args.grid, args.delta, len(s), args.seed + i, args.mid, args.filter)
+            for i, s in enumerate(shares)]
     started = time.perf_counter()
     if args.workers == 1:
         results = [_share(jobs[0])]
@@ -75,7 +83,7 @@ def main():
         for hit in r["hits"]:
             print("   ", hit)
     n = sum(r["n"] for r in results)
-    print(f"solver {args.solver}, grid {args.grid}, delta {args.delta}, mid {args.mid}: {n} rollouts, "
+    print(f"solver {args.solver}, filter {args.filter}, grid {args.grid}, delta {args.delta}, mid {args.mid}: {n} rollouts, "
           f"{sum(r['collisions'] for r in results)} collisions, {sum(r['negative'] for r in results)} with clearance < 0, "
           f"min clearance {min(r['min_clearance'] for r in results):.3f} m ({time.perf_counter() - started:.0f} s)")
 
