@@ -7,19 +7,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from _cli_helpers import one_line_error
 
 from dualshield.bench import parse_planners
 from dualshield.cli import main
-
-
-def _one_line_error(capsys: pytest.CaptureFixture[str], prog: str) -> str:
-    """The single stderr line of a refused command (stdout empty); returns its message."""
-    captured = capsys.readouterr()
-    assert captured.out == ""
-    lines = captured.err.splitlines()
-    assert len(lines) == 1 and captured.err.endswith("\n"), captured.err
-    assert lines[0].startswith(f"{prog}: error: "), lines[0]
-    return lines[0][len(f"{prog}: error: "):]
 
 
 @pytest.mark.parametrize(
@@ -43,7 +34,7 @@ def test_bench_refuses_bad_input_in_one_line(tmp_path, capsys, flags, says):
     out = tmp_path / "results"
     out.mkdir()
     assert main(["bench", "--planners", "scripted", "--out", str(out), *flags]) == 2
-    assert says in _one_line_error(capsys, "dualshield bench")
+    assert says in one_line_error(capsys, "dualshield bench")
     assert list(out.iterdir()) == []
 
 
@@ -51,7 +42,7 @@ def test_bench_refuses_an_out_below_a_file(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     assert main(["bench", "--planners", "scripted", "--configs", "1", "--trials", "1", "--out", str(blocker / "r")]) == 2
-    assert "is not a writable directory" in _one_line_error(capsys, "dualshield bench")
+    assert "is not a writable directory" in one_line_error(capsys, "dualshield bench")
     assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == "not a directory"
 
 
@@ -73,13 +64,13 @@ def test_bench_refuses_an_out_below_a_file(tmp_path, capsys):
 def test_run_refuses_bad_input_in_one_line(tmp_path, capsys, flags, says):
     gif = tmp_path / "episode.gif"
     assert main(["run", "--planner", "scripted", "--out", str(gif), *flags]) == 2
-    assert says in _one_line_error(capsys, "dualshield run")
+    assert says in one_line_error(capsys, "dualshield run")
     assert list(tmp_path.iterdir()) == []
 
 
 def test_run_refuses_an_out_that_is_a_directory(tmp_path, capsys):
     assert main(["run", "--planner", "scripted", "--out", str(tmp_path)]) == 2
-    assert "is a directory" in _one_line_error(capsys, "dualshield run")
+    assert "is a directory" in one_line_error(capsys, "dualshield run")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -95,7 +86,7 @@ def test_precompute_refuses_bad_input_in_one_line(tmp_path, capsys, flags, says)
     cache = tmp_path / "cache"
     cache.mkdir()
     assert main(["precompute", "--grid", "tiny", "--no-progress", "--cache-dir", str(cache), *flags]) == 2
-    assert says in _one_line_error(capsys, "dualshield precompute")
+    assert says in one_line_error(capsys, "dualshield precompute")
     assert list(cache.iterdir()) == []
 
 
@@ -103,15 +94,15 @@ def test_precompute_refuses_an_unwritable_cache_before_solving(tmp_path, capsys)
     blocker = tmp_path / "file"
     blocker.write_text("x")
     assert main(["precompute", "--grid", "tiny", "--no-progress", "--cache-dir", str(blocker / "cache")]) == 2
-    assert f"{blocker} is not a writable directory" in _one_line_error(capsys, "dualshield precompute")
+    assert f"{blocker} is not a writable directory" in one_line_error(capsys, "dualshield precompute")
     assert sorted(tmp_path.iterdir()) == [blocker]
 
 
 def test_a_missing_or_unknown_subcommand_is_one_line(capsys):
     assert main([]) == 2
-    assert "required: command" in _one_line_error(capsys, "dualshield")
+    assert "required: command" in one_line_error(capsys, "dualshield")
     assert main(["frobnicate"]) == 2
-    assert "invalid choice: 'frobnicate'" in _one_line_error(capsys, "dualshield")
+    assert "invalid choice: 'frobnicate'" in one_line_error(capsys, "dualshield")
 
 
 @pytest.mark.parametrize("where", ["before", "after"])

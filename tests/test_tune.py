@@ -8,6 +8,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import pytest
+from _cli_helpers import one_line_error
 
 from dualshield import bench, tune
 from dualshield.cli import main
@@ -27,13 +28,7 @@ SWEEP = ["tune", "--planner", "scripted", "--configs", "1", "--trials", "2", "--
 
 
 def _one_line_error(capsys: pytest.CaptureFixture[str], prog: str = "dualshield tune") -> str:
-    """The single stderr line of a refused command (stdout empty); returns its message."""
-    captured = capsys.readouterr()
-    assert captured.out == ""
-    lines = captured.err.splitlines()
-    assert len(lines) == 1 and captured.err.endswith("\n"), captured.err
-    assert lines[0].startswith(f"{prog}: error: "), lines[0]
-    return lines[0][len(f"{prog}: error: "):]
+    return one_line_error(capsys, prog)
 
 
 def _table_i_seeds() -> set[int]:
