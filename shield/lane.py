@@ -88,6 +88,12 @@ class LaneBand:
 DEFAULT_BAND = LaneBand()
 
 
+def lane_sign(other: Array) -> Array:
+    """``(...)``: the direction of travel along x of the lane an HV ``other (..., 4)`` is in,
+    ``+1`` in the lower half of the road (eastbound), ``−1`` in the upper half (westbound)."""
+    return jnp.where(jnp.asarray(other)[..., 1] >= 0, -1.0, 1.0)
+
+
 def lane_state(ego: Array, other: Array) -> Array:
     """Lane state ``(..., 5)`` of the EV ``ego (..., 4)`` against an HV ``other (..., 4)``.
 
@@ -95,11 +101,10 @@ def lane_state(ego: Array, other: Array) -> Array:
     half is seen in the westbound lane's frame (the road turned by π).
     """
     ego, other = jnp.asarray(ego), jnp.asarray(other)
-    westbound = other[..., 1] >= 0
-    sign = jnp.where(westbound, -1.0, 1.0).astype(ego.dtype)
+    sign = lane_sign(other).astype(ego.dtype)
     s = sign * (ego[..., 0] - other[..., 0])
     y = sign * ego[..., 1]
-    psi = jnp.mod(ego[..., 2] + jnp.where(westbound, jnp.pi, 0.0), 2 * jnp.pi)
+    psi = jnp.mod(ego[..., 2] + jnp.where(sign < 0, jnp.pi, 0.0), 2 * jnp.pi)
     v = jnp.broadcast_to(ego[..., 3], s.shape)
     v_h = jnp.broadcast_to(other[..., 3], s.shape)
     return jnp.stack([s, y, psi, v, v_h], axis=-1)

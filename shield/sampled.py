@@ -37,7 +37,7 @@ from highway_uturn.constants import DT, EV_CONTROL_BOX
 from highway_uturn.kinematics import held_control_flow
 from shield.discrete import DISTURBANCES, control_set, hv_travel
 from shield.games import hv_game
-from shield.lane import lane_failure
+from shield.lane import lane_failure, lane_sign
 
 MID_CHECKS = ("failure", "value")
 
@@ -51,8 +51,7 @@ def worst_next_values(vf: Any, ego: jax.Array, hv: jax.Array, controls: jax.Arra
     times = jnp.asarray([DT / 2, DT], jnp.float32)
     ego_t = held_control_flow(ego[None, None, :], controls[:, None, :], times[None, :], DT, EV_CONTROL_BOX, jnp)
     travel, v_h = hv_travel(hv[3], disturbances[:, 1, None], times[None, :], DT, jnp)  # (D, T)
-    direction = jnp.where(hv[1] >= 0, -1.0, 1.0)
-    hv_x = hv[0] + direction * disturbances[:, 0, None] * travel
+    hv_x = hv[0] + lane_sign(hv) * disturbances[:, 0, None] * travel
     hv_t = jnp.stack([hv_x, jnp.broadcast_to(hv[1], hv_x.shape), jnp.broadcast_to(hv[2], hv_x.shape), v_h], -1)
     x = game.state(ego_t[:, None, :, :], hv_t[None, :, :, :])  # (U, D, T, 5)
     end = vf.value(x[:, :, 1])
