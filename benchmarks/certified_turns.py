@@ -31,8 +31,7 @@ CRUISE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 3.0)  # m/s after the turn: the goal's 0.5 
 
 def waiting_run(seed: int, options: dict) -> tuple[np.ndarray, np.ndarray]:
     """EV states ``(T+1, 4)`` while it brakes and waits, and the HV states ``(T+1, M, 4)``."""
-    from highway_uturn.constants import EV_CONTROL_BOX
-    from highway_uturn.kinematics import clip_control
+    from planners.scripted import UTurnFeedbackController
 
     env = gymnasium.make("uturn-v0")
     try:
@@ -40,8 +39,7 @@ def waiting_run(seed: int, options: dict) -> tuple[np.ndarray, np.ndarray]:
         evs, hvs = [observation["ego"]], [observation["hvs"]]
         terminated = truncated = False
         while not (terminated or truncated):
-            brake = clip_control(np.array([0.0, -2.0 * observation["ego"][3]]), EV_CONTROL_BOX)
-            observation, _, terminated, truncated, _ = env.step(brake)
+            observation, _, terminated, truncated, _ = env.step(UTurnFeedbackController.brake(observation["ego"]))
             evs.append(observation["ego"])
             hvs.append(observation["hvs"])
     finally:
@@ -51,14 +49,9 @@ def waiting_run(seed: int, options: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def turn_from(state: np.ndarray, steps: int, cruise: float) -> np.ndarray:
     """``(steps + 1, 4)`` states of the scripted U-turn from ``state`` at ``cruise`` m/s."""
-    from highway_uturn.kinematics import unicycle_step
     from planners.scripted import UTurnFeedbackController
 
-    controller = UTurnFeedbackController(cruise_speed=cruise)
-    states = [np.asarray(state, dtype=float)]
-    for _ in range(steps):
-        states.append(unicycle_step(states[-1], controller.track(states[-1])))
-    return np.array(states)
+    return UTurnFeedbackController(cruise_speed=cruise).track_rollout(state, steps)[1]
 
 
 def earliest_certified_start(vfs, evs: np.ndarray, hvs: np.ndarray, deltas: list[float]) -> dict[float, int | None]:

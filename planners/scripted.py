@@ -48,22 +48,23 @@ class UTurnFeedbackController:
         """``[w, a]`` for EV state ``ev`` (4,) and HV states ``hvs`` (M, 4)."""
         if not self._turning:
             self._turning = not self._must_wait(hvs)
-        if not self._turning:  # brake to a stop on the spot, heading unchanged
-            return clip_control(np.array([0.0, -SPEED_GAIN * ev[3]]), EV_CONTROL_BOX)
-        return self.track(ev)
+        return self.track(ev) if self._turning else self.brake(ev)
+
+    @staticmethod
+    def brake(ev: np.ndarray) -> np.ndarray:
+        """Brake to a stop on the spot, heading unchanged (``[w, a]``): how it waits."""
+        return clip_control(np.array([0.0, -SPEED_GAIN * ev[3]]), EV_CONTROL_BOX)
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         started = time.perf_counter()
         ev, hvs = np.asarray(observation["ego"], dtype=float), np.asarray(observation["hvs"], dtype=float)
         action = self.control(ev, hvs)
-        controls, states = [action], [ev, unicycle_step(ev, action)]
-        for _ in range(self.preview_steps - 1):  # preview: the tracking law alone
-            controls.append(self.track(states[-1]))
-            states.append(unicycle_step(states[-1], controls[-1]))
+        after = unicycle_step(ev, action)
+        preview_controls, preview_states = self.track_rollout(after, self.preview_steps - 1)  # the tracking law alone
         record = PlanRecord(
-            nominal_controls=np.array(controls),
-            nominal_states=np.array(states),
-            candidate_states=np.zeros((0, len(states), 4)),
+            nominal_controls=np.vstack([action[None], preview_controls]),
+            nominal_states=np.vstack([ev[None], preview_states]),
+            candidate_states=np.zeros((0, self.preview_steps + 1, 4)),
             executed_control=action.copy(),
             timings={"total": time.perf_counter() - started},
             info={"turning": self._turning},
@@ -77,6 +78,15 @@ class UTurnFeedbackController:
             if -1.0 < distance and distance < GAP_TIME * max(v, 1e-6):
                 return True
         return False
+
+    def track_rollout(self, state: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """The tracking law rolled out from ``state`` (4,) for ``steps``: controls ``(steps, 2)``
+        and states ``(steps + 1, 4)``, ``state`` first."""
+        controls, states = [], [np.asarray(state, dtype=float)]
+        for _ in range(steps):
+            controls.append(self.track(states[-1]))
+            states.append(unicycle_step(states[-1], controls[-1]))
+        return np.array(controls).reshape(steps, 2), np.array(states)
 
     def track(self, ev: np.ndarray) -> np.ndarray:
         """The turn and lane-tracking law ``[w, a]`` at EV state ``ev`` (4,), toward the
