@@ -8,8 +8,9 @@ scale suits both channels (rad/s and m/s²) and clipping to the box is clipping 
 Forward process: ``z⁽ⁱ⁾ ~ N(√ᾱ_i z⁽⁰⁾, (1 − ᾱ_i) I)``. Reverse step ``i → i−1``:
 
 1. draw ``N_m`` clean candidates ``z_k ~ N(z⁽ⁱ⁾/√ᾱ_i, (1 − ᾱ_i)/ᾱ_i I)`` (the first one is the
-   noiseless centre ``z⁽ⁱ⁾/√ᾱ_i`` itself, so the step never loses the current best guess), clip
-   them to the box, roll them out and cost them;
+   noiseless centre ``z⁽ⁱ⁾/√ᾱ_i`` itself, so the step never loses the current best guess; the
+   caller's fixed *anchors*, if any, take the places after it), clip them to the box, roll
+   them out and cost them;
 2. weights ``w_k = softmax(−(J_k − mean J) / max(std J, floor) / λ)``;
 3. ``z̄ = Σ w_k z_k`` and, with the Monte-Carlo score
    ``∇ log p⁽ⁱ⁾ ≈ (−z⁽ⁱ⁾ + √ᾱ_i z̄) / (1 − ᾱ_i)``, the reverse step
@@ -206,12 +207,17 @@ def _denoise_impl(
     params: Any,
     key: Array,
     n_steps: Array,
+    anchors: Array | None = None,
 ) -> DenoiseResult:
     schedule = noise_schedule(config)
     alpha_bar = jnp.asarray(schedule.alpha_bar, dtype=z_start.dtype)
     box = config.control_box
     batch_rollout = jax.vmap(rollout, in_axes=(None, 0))
-    n_noisy = config.n_samples - 1
+    if anchors is None:
+        anchors = jnp.zeros((0,) + z_start.shape, z_start.dtype)
+    n_noisy = config.n_samples - 1 - anchors.shape[0]
+    if n_noisy < 1:
+        raise ValueError(f"{anchors.shape[0]} anchors leave no noisy candidate of n_samples = {config.n_samples}")
 
     def evaluate(z_batch: Array) -> tuple[Array, CostOutput]:
         controls = to_physical(z_batch, box)
@@ -226,7 +232,7 @@ def _denoise_impl(
         key, sub = jax.random.split(key)
         eps = jax.random.normal(sub, (n_noisy,) + z.shape, z.dtype)
         sigma = jnp.sqrt((1.0 - ab) / ab)
-        samples = jnp.clip(jnp.concatenate([centre[None], centre[None] + sigma * eps], axis=0), -1.0, 1.0)
+        samples = jnp.clip(jnp.concatenate([centre[None], anchors, centre[None] + sigma * eps], axis=0), -1.0, 1.0)
         states, out = evaluate(samples)
         weights = normalised_weights(out.total, config.temperature, config.std_floor)
         z_bar = jnp.tensordot(weights, samples, axes=1)
@@ -260,21 +266,24 @@ def _denoise_impl(
 def make_denoiser(
     config: DiffusionConfig, rollout: RolloutFn, cost: CostFn
 ) -> Callable[[Array, Array, Any, Array, Any], DenoiseResult]:
-    """A jitted ``denoise(z_start (N,2), x0 (d,), params, key, n_steps) -> DenoiseResult``.
+    """A jitted ``denoise(z_start (N,2), x0 (d,), params, key, n_steps, anchors=None) -> DenoiseResult``.
 
     ``z_start`` is the level-``n_steps`` sequence in normalised space (``N(0, I)`` for a cold
     start, :func:`warm_start` for a warm one); ``n_steps`` in ``1..N_d`` is traced, so cold and
     warm starts share one compilation. ``params`` is any pytree the cost reads (HV
     predictions, posts, value functions); it is an argument, not a constant, so a new scene
-    does not recompile. Cached on ``(config, rollout, cost)``: pass module-level or cached
-    functions to share compilations between planners.
+    does not recompile. ``anchors`` ``(P, N, 2)`` (normalised) are fixed candidates that every
+    denoising step costs beside its ``N_m − 1 − P`` noisy ones (proposals from a prior, as MBD
+    with demonstrations); the weighting pulls the mean toward them only as far as they are
+    cheaper. Cached on ``(config, rollout, cost)``: pass module-level or cached functions to
+    share compilations between planners.
     """
     impl = functools.partial(_denoise_impl, config, rollout, cost)
 
     @jax.jit
-    def denoise(z_start: Array, x0: Array, params: Any, key: Array, n_steps: Any) -> DenoiseResult:
+    def denoise(z_start: Array, x0: Array, params: Any, key: Array, n_steps: Any, anchors: Array | None = None) -> DenoiseResult:
         n_steps = jnp.clip(jnp.asarray(n_steps, jnp.int32), 1, config.n_denoise)
-        return impl(z_start, x0, params, key, n_steps)
+        return impl(z_start, x0, params, key, n_steps, anchors)
 
     return denoise
 

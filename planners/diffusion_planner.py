@@ -19,12 +19,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from highway_uturn.constants import DT, EV_CONTROL_BOX
+from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN
 from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import clip_control, effective_acceleration, speed_after, unicycle_flow, wrap_angle
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
-from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, warm_start
+from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, to_normalised, warm_start
 
 
 def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
@@ -69,16 +69,26 @@ class PlannerOptions:
         post_field_spacing, post_field_headings: lattice of the world-frame post field that
             DualShield's HJ guidance queries for all posts at once (:mod:`shield.post_field`;
             ours, docs/value_functions.md "Post field"): position spacing (m) and heading nodes.
+        proposal_speeds: cruise speeds (m/s) of the scripted U-turns started now that every
+            denoising step costs as fixed candidates, with braking to a stop
+            (:func:`planners.scripted.uturn_proposals`); ``()`` none (the paper's). Ours: behind
+            a sound certificate the EV must wait and then take a gap within a step or two, and
+            a sampler around a turn-now or wait-now guess finds neither reliably.
     """
 
     guidance_posts: int = 4
     shield_posts: int = 3
     post_field_spacing: float = 0.2
     post_field_headings: int = 32
+    proposal_speeds: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.guidance_posts < 0 or self.shield_posts < 0:
             raise ValueError("post counts must be >= 0")
+        speeds = tuple(float(c) for c in self.proposal_speeds)
+        if not all(SPEED_MIN < c <= SPEED_MAX for c in speeds):
+            raise ValueError(f"proposal_speeds must lie in ({SPEED_MIN}, {SPEED_MAX}] m/s, got {self.proposal_speeds}")
+        object.__setattr__(self, "proposal_speeds", speeds)
         if not self.post_field_spacing > 0 or self.post_field_headings < 4:
             raise ValueError(
                 f"need post_field_spacing > 0 and post_field_headings >= 4, got "
@@ -192,6 +202,16 @@ class DiffusionPlanner:
             self._post_field = (posts.tobytes(), field)
         return self._post_field[1]
 
+    def anchors(self, ego: np.ndarray) -> jax.Array | None:
+        """The fixed candidates ``(P, N, 2)`` (normalised controls) of
+        :attr:`PlannerOptions.proposal_speeds` from ``ego (4,)``, or ``None``."""
+        if not self.options.proposal_speeds:
+            return None
+        from planners.scripted import uturn_proposals
+
+        controls = uturn_proposals(ego, self.config.horizon, self.options.proposal_speeds)
+        return to_normalised(jnp.asarray(controls, jnp.float32), self.config.control_box)
+
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         """Plan from ``observation``; return the action ``(2,)`` and the step's record."""
         if self._key is None:
@@ -203,7 +223,7 @@ class DiffusionPlanner:
             z_start, n_steps = cold_start(self.config, k_init), self.config.n_denoise
         else:
             z_start, n_steps = warm_start(self.config, self._z_prev, k_init), self.config.warm_steps
-        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps)
+        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps, self.anchors(ego))
         result = jax.block_until_ready(result)
         self._z_prev = result.z
         t_plan = time.perf_counter()
@@ -253,7 +273,12 @@ def make_dualshield(
     grid: str = "default",
     game: str = "paper",
     t_hj: float | None = None,
+    solver: str = "hj",
     k_alpha: float | None = None,
+    value_margin: float | None = None,
+    post_value_margin: float | None = None,
+    sampled_shield: bool = False,
+    decay: float | None = None,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -268,12 +293,16 @@ def make_dualshield(
     if value_functions is None:
         from shield import load_value_functions
 
-        value_functions = load_value_functions(preset=grid, game=game, t_hj=t_hj)
+        value_functions = load_value_functions(preset=grid, game=game, t_hj=t_hj, solver=solver)
     if shield is None:
         from shield.filter import SafetyFilter
 
-        kwargs = {} if k_alpha is None else {"k_alpha": k_alpha}
+        kwargs = {name: value for name, value in (("k_alpha", k_alpha), ("value_margin", value_margin), ("post_value_margin", post_value_margin)) if value is not None}
         shield = SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts, **kwargs)
+        if sampled_shield:
+            from shield.sampled import SampledDataFilter
+
+            shield = SampledDataFilter(shield, decay=decay)
     return DiffusionPlanner(
         "dualshield",
         _config_with(config, config_overrides),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -82,11 +82,7 @@ class UTurnFeedbackController:
     def track_rollout(self, state: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """The tracking law rolled out from ``state`` (4,) for ``steps``: controls ``(steps, 2)``
         and states ``(steps + 1, 4)``, ``state`` first."""
-        controls, states = [], [np.asarray(state, dtype=float)]
-        for _ in range(steps):
-            controls.append(self.track(states[-1]))
-            states.append(unicycle_step(states[-1], controls[-1]))
-        return np.array(controls).reshape(steps, 2), np.array(states)
+        return law_rollout(self.track, state, steps)
 
     def track(self, ev: np.ndarray) -> np.ndarray:
         """The turn and lane-tracking law ``[w, a]`` at EV state ``ev`` (4,), toward the
@@ -98,3 +94,23 @@ class UTurnFeedbackController:
         w = float(np.clip(HEADING_GAIN * error, -max_rate, max_rate))
         a = SPEED_GAIN * (self.cruise_speed - v)
         return clip_control(np.array([w, a]), EV_CONTROL_BOX)
+
+
+def law_rollout(law: Callable[[np.ndarray], np.ndarray], state: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """A feedback law ``state (4,) -> [w, a]`` rolled out in the simulator's step from ``state``
+    for ``steps``: controls ``(steps, 2)`` and states ``(steps + 1, 4)``, ``state`` first."""
+    controls, states = [], [np.asarray(state, dtype=float)]
+    for _ in range(steps):
+        controls.append(law(states[-1]))
+        states.append(unicycle_step(states[-1], controls[-1]))
+    return np.array(controls).reshape(steps, 2), np.array(states)
+
+
+def uturn_proposals(state: np.ndarray, steps: int, cruise_speeds: Sequence[float]) -> np.ndarray:
+    """Control sequences ``(1 + S, steps, 2)`` from ``state`` (4,): braking to a stop where it
+    is (how the scripted controller waits), then the U-turn started now at each of the ``S``
+    cruise speeds (m/s). The two manoeuvres a planner behind a certificate chooses between at
+    every step: wait for the gap, or take it."""
+    sequences = [law_rollout(UTurnFeedbackController.brake, state, steps)[0]]
+    sequences += [UTurnFeedbackController(cruise_speed=c).track_rollout(state, steps)[0] for c in cruise_speeds]
+    return np.stack(sequences)

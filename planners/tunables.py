@@ -11,7 +11,8 @@ type hints:
   planner shares, passed by the caller: the grid, the game) are not tunable.
 
 Types a parameter may have: ``bool``, ``int``, ``float``, ``str``, one of them ``| None``,
-and fixed-length tuples of numbers (``q_diag``, MPPI's ``noise_std``). Other field types
+fixed-length tuples of numbers (``q_diag``, MPPI's ``noise_std``) and tuples of numbers of any
+length (``proposal_speeds``; empty text for ``()``). Other field types
 (``ControlBox``) are left out.
 
 **Names.** A parameter goes by its field name (``gamma``, ``temperature``) where that is
@@ -69,7 +70,9 @@ class Tunable:
     def describe(self) -> str:
         """The type in words: ``float``, ``int or none``, ``float:float``."""
         inner, optional = _without_none(self.type)
-        if typing.get_origin(inner) is tuple:
+        if _variadic(inner):
+            text = f"{typing.get_args(inner)[0].__name__}{TUPLE_SEPARATOR}..."
+        elif typing.get_origin(inner) is tuple:
             text = TUPLE_SEPARATOR.join(arg.__name__ for arg in typing.get_args(inner))
         else:
             text = inner.__name__
@@ -81,6 +84,11 @@ class Tunable:
         stripped = text.strip()
         if optional and stripped.lower() == NONE_TEXT:
             return None
+        if _variadic(inner):
+            if not stripped:
+                return ()
+            kind = typing.get_args(inner)[0]
+            return tuple(_parse_plain(kind, part, self.describe(), text) for part in stripped.split(TUPLE_SEPARATOR))
         if typing.get_origin(inner) is tuple:
             kinds = typing.get_args(inner)
             parts = stripped.split(TUPLE_SEPARATOR)
@@ -174,7 +182,15 @@ def _supported(hint: Any) -> bool:
     if inner in PLAIN_TYPES:
         return True
     args = typing.get_args(inner)
+    if _variadic(inner):
+        return args[0] in (int, float)
     return typing.get_origin(inner) is tuple and bool(args) and Ellipsis not in args and all(a in (int, float) for a in args)
+
+
+def _variadic(hint: Any) -> bool:
+    """Whether ``hint`` is ``tuple[T, ...]``."""
+    args = typing.get_args(hint)
+    return typing.get_origin(hint) is tuple and len(args) == 2 and args[1] is Ellipsis
 
 
 def _parse_plain(kind: type, text: str, described: str, original: str) -> Any:

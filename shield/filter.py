@@ -215,6 +215,11 @@ class SafetyFilter:
         value_margin: ``δ`` (units of V): the filter keeps ``h = V − δ ≥ 0`` invariant; ``None``
             (default): the HV game's own (:mod:`shield.games`: 0 for the paper's game, the
             measured margin for the lane game).
+        post_value_margin: ``δ`` of the post constraints; ``None`` (default): ``value_margin``.
+            A post neither moves nor plays, so its value errs only by the post game's
+            discretisation, which the HV game's measured margin overstates: at the target
+            lane's centre the footprint clearance to the posts is 0.32 m, next to the lane
+            game's δ = 0.3.
         n_posts: how many nearest posts get a constraint.
         c_eps: weight of ``ε²``.
         max_iter: PIQP's iteration limit (beyond it: the fallback).
@@ -230,6 +235,7 @@ class SafetyFilter:
     k_alpha: float = DEFAULT_K_ALPHA
     k_cubic: float = DEFAULT_K_CUBIC
     value_margin: float | None = None
+    post_value_margin: float | None = None
     n_posts: int = DEFAULT_N_POSTS
     c_eps: float = DEFAULT_C_EPS
     max_iter: int = DEFAULT_MAX_ITER
@@ -242,10 +248,13 @@ class SafetyFilter:
                 raise ValueError(f"{name} must have a value_and_grad(x) method")
         if self.value_margin is None:
             object.__setattr__(self, "value_margin", hv_game(self.hv_vf).value_margin)
+        if self.post_value_margin is None:
+            object.__setattr__(self, "post_value_margin", self.value_margin)
         checks: tuple[tuple[str, type, Callable[[float], bool], str], ...] = (
             ("k_alpha", float, lambda x: math.isfinite(x) and x > 0, "a positive finite number (1/s)"),
             ("k_cubic", float, lambda x: math.isfinite(x) and x >= 0, "a finite number >= 0 (1/(s·V²))"),
             ("value_margin", float, lambda x: math.isfinite(x) and x >= 0, "a finite number >= 0"),
+            ("post_value_margin", float, lambda x: math.isfinite(x) and x >= 0, "a finite number >= 0"),
             ("c_eps", float, lambda x: math.isfinite(x) and x > 0, "a positive finite number"),
             ("n_posts", int, lambda x: x >= 0, "a non-negative integer"),
             ("max_iter", int, lambda x: x >= 1, "a positive integer"),
@@ -261,7 +270,8 @@ class SafetyFilter:
     def from_value_functions(cls, vfs: Any, **options: Any) -> "SafetyFilter":
         """Filter over ``vfs`` (attributes ``hv`` and ``post``, e.g.
         :class:`shield.value_function.SafetyValueFunctions`); ``options`` are the other fields
-        (``k_alpha``, ``k_cubic``, ``value_margin``, ``n_posts``, ``c_eps``, ``max_iter``)."""
+        (``k_alpha``, ``k_cubic``, ``value_margin``, ``post_value_margin``, ``n_posts``, ``c_eps``,
+        ``max_iter``)."""
         if not (hasattr(vfs, "hv") and hasattr(vfs, "post")):
             raise ValueError("vfs must have the value functions .hv and .post")
         return cls(hv_vf=vfs.hv, post_vf=vfs.post, **options)
@@ -294,6 +304,10 @@ class SafetyFilter:
             return self._fallback(t0, u_nom, unknown, f"exception: {type(error).__name__}: {error}",
                                   FilterTimings(), "FALLBACK", 0)
 
+    def margins(self, n_hv: int, n_post: int) -> np.ndarray:
+        """``δ`` of each constraint ``(n_hv + n_post,)``: the HVs first, then the posts."""
+        return np.concatenate([np.full(n_hv, self.value_margin), np.full(n_post, self.post_value_margin)])
+
     def constraints(self, ego: Any, hvs: Any, posts: Any) -> Constraints:
         """The constraints the filter would impose at this state (inputs validated as in
         :meth:`__call__`); for diagnostics, plots and tests."""
@@ -308,8 +322,8 @@ class SafetyFilter:
                                        n_posts=n_post), dtype=float)
         values, rows, offsets = terms[:, 0], terms[:, 1:3], terms[:, 3]
         rows[np.abs(rows) < ROW_NOISE] = 0.0  # in place: ``terms`` is this call's own array
-        offsets += self.alpha(values - self.value_margin)
         n_hv = hvs.shape[0]
+        offsets += self.alpha(values - self.margins(n_hv, n_post))
         return Constraints(_kinds(n_hv, n_post), _labels(n_hv, tuple(terms[n_hv:, 4].tolist())),
                            values, rows, offsets)
 

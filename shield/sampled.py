@@ -20,7 +20,8 @@ Among the candidates — a ``9 × 5`` lattice of the EV box (holding :data:`shie
 the clipped nominal and the continuous CBVF-QP's answer — the feasible one closest to the
 nominal is returned; with none feasible, the one with the largest ``h⁺``. Any lane value
 function works (the hj-solved or the discrete one); the game's transform comes from
-:mod:`shield.games`. One HV or several (the minimum over them); posts are not checked here.
+:mod:`shield.games`. One HV or several, and the ``n_posts`` nearest posts (their value at ``dt/2`` and ``dt``; a post
+does not move).
 """
 
 from __future__ import annotations
@@ -34,10 +35,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX
+from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import held_control_flow
 from shield.discrete import DISTURBANCES, control_set, hv_travel
 from shield.games import hv_game
 from shield.lane import lane_failure, lane_sign
+from shield.relative import post_relative_state
 
 MID_CHECKS = ("failure", "value")
 
@@ -59,56 +62,96 @@ def worst_next_values(vf: Any, ego: jax.Array, hv: jax.Array, controls: jax.Arra
     return jnp.min(jnp.minimum(inside, end), axis=1)
 
 
+@jax.jit
+def next_post_values(post_vf: Any, ego: jax.Array, posts: jax.Array, controls: jax.Array) -> jax.Array:
+    """``(U, P)``: ``min`` of the post values at ``dt/2`` and ``dt`` for each held control (world
+    state ``ego (4,)``, posts ``(P, 2)``; posts do not move, so there is no disturbance)."""
+    times = jnp.asarray([DT / 2, DT], jnp.float32)
+    ego_t = held_control_flow(ego[None, None, :], controls[:, None, :], times[None, :], DT, EV_CONTROL_BOX, jnp)
+    values = post_vf.value(post_relative_state(ego_t[:, :, None, :], posts[None, None, :, :]))  # (U, T, P)
+    return jnp.min(values, axis=1)
+
+
 @dataclass
 class SampledDataFilter:
-    """Wraps a :class:`shield.filter.SafetyFilter` (its ``α``, ``δ`` and its QP's answer as a
-    candidate); call it like the filter: ``(ego, hvs, posts, u_nom) -> result`` with ``.control``."""
+    """Wraps a :class:`shield.filter.SafetyFilter` (its ``α``, ``δ``, post count and its QP's
+    answer as a candidate); call it like the filter: ``(ego, hvs, posts, u_nom) -> result``
+    with ``.control``.
+
+    Every HV and each of the ``base.n_posts`` nearest posts is one constraint ``i`` with its own
+    ``h_i = V_i(x) − δ`` and requirement ``h⁺_i ≥ need(h_i)``. ``decay``: the share of ``h ≥ 0``
+    one hold may lose, ``need(h) = max(0, (1 − decay) h)``; ``None`` takes ``dt · α(h) / h`` of
+    the base filter's ``α``. ``decay = 1`` is the least restrictive sound condition of a
+    discrete-time certificate (the next value ``≥ δ``): the one-hold programme guarantees no
+    more, and a rate limit would veto manoeuvres that stay certified but approach the margin.
+    """
 
     base: Any
     n_w: int = 9
     n_a: int = 5
     mid: str = "failure"
+    decay: float | None = None
     _u: np.ndarray = field(init=False, repr=False)
     _d: jax.Array = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mid not in MID_CHECKS:
             raise ValueError(f"mid must be one of {MID_CHECKS}, got {self.mid!r}")
+        if self.decay is not None and not 0.0 < self.decay <= 1.0:
+            raise ValueError(f"decay must be in (0, 1] or None, got {self.decay!r}")
         if hv_game(self.base.hv_vf).name != "lane":
             raise ValueError("the sampled-data filter checks the lane game only")
         self._u = control_set(EV_CONTROL_BOX, self.n_w, self.n_a).astype(np.float32)
         self._d = jnp.asarray(DISTURBANCES, jnp.float32)
 
-    def required(self, h: float) -> float:
-        """``h⁺`` needed from ``h``: ``h − dt·α(h)``, and at least 0 where ``h ≥ 0``."""
-        need = h - DT * float(self.base.alpha(np.array(h)))
-        return max(need, 0.0) if h >= 0 else need
+    def required(self, h: Any) -> np.ndarray:
+        """``h⁺`` needed from ``h`` (elementwise): ``h − dt·α(h)`` (or ``(1 − decay) h``), and
+        at least 0 where ``h ≥ 0``."""
+        h = np.asarray(h, dtype=float)
+        if self.decay is None:
+            need = h - DT * np.asarray(self.base.alpha(h), dtype=float)
+        else:
+            need = np.where(h >= 0, (1.0 - self.decay) * h, h - self.decay * np.abs(h))
+        return np.where(h >= 0, np.maximum(need, 0.0), need)
 
     def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> "SampledResult":
         res = self.base(ego, hvs, posts, u_nom)
         clipped = np.clip(u_nom, EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
         candidates = np.vstack([clipped, res.control, self._u]).astype(np.float32)
-        vf, delta = self.base.hv_vf, self.base.value_margin
-        h_plus, h = np.full(len(candidates), np.inf), np.inf
+        delta, post_delta = self.base.value_margin, self.base.post_value_margin
         ego32 = jnp.asarray(np.asarray(ego, np.float32))
-        for hv in np.asarray(hvs, np.float32):
-            h = min(h, float(vf.value_between(ego32, jnp.asarray(hv))) - delta)
-            worst = worst_next_values(vf, ego32, jnp.asarray(hv), jnp.asarray(candidates), self._d, mid=self.mid)
-            h_plus = np.minimum(h_plus, np.asarray(worst) - delta)
+        cand = jnp.asarray(candidates)
+        h_now, h_next = [], []  # one entry per constraint: h (scalar), h⁺ (U,)
+        for hv in np.asarray(hvs, np.float32).reshape(-1, 4):
+            h_now.append(float(self.base.hv_vf.value_between(ego32, jnp.asarray(hv))) - delta)
+            h_next.append(np.asarray(worst_next_values(self.base.hv_vf, ego32, jnp.asarray(hv), cand, self._d, mid=self.mid)) - delta)
+        posts = np.asarray(posts, np.float32).reshape(-1, 2)
+        if self.base.n_posts > 0 and len(posts):
+            near = jnp.asarray(posts[nearest_posts(np.asarray(ego, float), posts, self.base.n_posts)])
+            now = np.asarray(self.base.post_vf.value(post_relative_state(ego32[None], near)))
+            h_now.extend(now - post_delta)
+            h_next.extend((np.asarray(next_post_values(self.base.post_vf, ego32, near, cand)) - post_delta).T)
+        if not h_now:
+            return SampledResult(clipped.astype(float), res, True, np.inf, np.inf, 0.0)
+        h = np.asarray(h_now)
         need = self.required(h)
-        ok = h_plus >= need
+        slack = np.min(np.stack(h_next, axis=1) - need[None, :], axis=1)  # (U,): the worst constraint
+        ok = slack >= 0
         if ok.any():
             cost = np.sum((candidates - clipped) ** 2, axis=1)
             i = int(np.argmin(np.where(ok, cost, np.inf)))
         else:
-            i = int(np.argmax(h_plus))
-        return SampledResult(candidates[i].astype(float), res, bool(ok.any()), float(h), float(h_plus[i]), need)
+            i = int(np.argmax(slack))
+        worst = int(np.argmin(np.stack(h_next, axis=1)[i] - need))
+        return SampledResult(candidates[i].astype(float), res, bool(ok.any()), float(h.min()),
+                             float(h_next[worst][i]), float(need[worst]))
 
 
 @dataclass
 class SampledResult:
-    """The chosen ``control``, the wrapped filter's result ``qp``, whether a candidate met the
-    requirement, ``h``, the chosen candidate's ``h⁺`` and the requirement ``need``."""
+    """The chosen ``control``, the wrapped filter's result ``qp``, whether a candidate met every
+    requirement, the smallest ``h`` now, and ``h⁺`` and the requirement ``need`` of the chosen
+    candidate's tightest constraint."""
 
     control: np.ndarray
     qp: Any
@@ -116,3 +159,8 @@ class SampledResult:
     h: float
     h_plus: float
     need: float
+
+    @property
+    def min_value(self) -> float:
+        """The smallest ``h`` now (as :attr:`shield.filter.FilterResult.min_value` reads ``V``)."""
+        return self.h
