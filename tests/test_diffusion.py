@@ -227,3 +227,21 @@ def test_bounded_defaults_follow_their_bound():
 def test_warm_start_rejects_wrong_shape():
     with pytest.raises(ValueError):
         warm_start(small_config(), jnp.zeros((3, 2)), jax.random.PRNGKey(0))
+
+
+def test_an_anchor_at_the_optimum_is_taken_and_no_anchors_change_nothing():
+    """A few cheap steps from a poor start cannot find the optimum alone; with the optimum as
+    an anchor they return it (the softmax puts nearly all weight on the cheapest candidate).
+    Without anchors the result equals that of an empty anchor array, bit for bit."""
+    u_star, j_star = di_optimum(np.zeros(4))
+    config = small_config(n_samples=64)
+    denoise = make_denoiser(config, di_rollout, di_cost)
+    z_start, x0, key = jnp.zeros((DI_HORIZON, 2)), jnp.zeros(4), jax.random.PRNGKey(2)
+    alone = denoise(z_start, x0, jnp.asarray(DI_TARGET), key, 3)
+    anchor = to_normalised(jnp.asarray(u_star, jnp.float32), DI_BOX)[None]
+    anchored = denoise(z_start, x0, jnp.asarray(DI_TARGET), key, 3, anchor)
+    assert float(anchored.cost) < j_star + 0.01 < float(alone.cost)
+    empty = denoise(z_start, x0, jnp.asarray(DI_TARGET), key, 3, jnp.zeros((0, DI_HORIZON, 2)))
+    np.testing.assert_array_equal(np.asarray(empty.controls), np.asarray(alone.controls))
+    with pytest.raises(ValueError, match="anchors leave no noisy candidate"):
+        denoise(z_start, x0, jnp.asarray(DI_TARGET), key, 3, jnp.zeros((63, DI_HORIZON, 2)))

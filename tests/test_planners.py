@@ -287,3 +287,31 @@ def test_shared_options_reach_only_the_planners_they_apply_to(monkeypatch):
     monkeypatch.setitem(registry._REGISTRY, "probe_plain", PlannerEntry(lambda **kw: kw))
     assert make_planner("probe_hj", grid="tiny", t_hj=2.0, n_samples=8) == {"grid": "tiny", "t_hj": 2.0}
     assert make_planner("probe_plain", grid="tiny", t_hj=2.0, n_samples=8, other=1) == {"other": 1}
+
+
+def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_value_functions, monkeypatch):
+    """The proposals (braking, the U-turn now at each cruise speed) reach every denoising step
+    as anchors, decoded back to the scripted sequences; the executed control is the sampled
+    filter's."""
+    from planners.diffusion import to_physical
+    from planners.scripted import uturn_proposals
+    from shield.sampled import SampledResult
+
+    options = PlannerOptions(proposal_speeds=(1.0, 2.0))
+    planner = make_dualshield(tiny_lane_value_functions, config=SMALL, options=options, sampled_shield=True, decay=1.0)
+    ego = np.asarray(EV_INITIAL_STATE, dtype=float)
+    anchors = planner.anchors(ego)
+    assert anchors.shape == (3, SMALL.horizon, 2)
+    np.testing.assert_allclose(np.asarray(to_physical(anchors, SMALL.control_box)),
+                               uturn_proposals(ego, SMALL.horizon, (1.0, 2.0)), atol=1e-5)
+    seen = []
+    denoise = planner._denoise
+    monkeypatch.setattr(planner, "_denoise", lambda *args: seen.append(args[-1]) or denoise(*args))
+    planner.reset(observation(), 0)
+    action, record = planner.act(observation())
+    assert len(seen) == 1 and seen[0].shape == (3, SMALL.horizon, 2)
+    assert isinstance(record.shield, SampledResult)
+    np.testing.assert_allclose(action, record.shield.control)
+    assert make_dualshield(tiny_lane_value_functions, config=SMALL).anchors(ego) is None
+    with pytest.raises(ValueError, match="proposal_speeds"):
+        PlannerOptions(proposal_speeds=(5.0,))

@@ -112,3 +112,18 @@ def test_an_episode_against_cooperative_hvs_waits_then_succeeds():
         assert info["success"] and not info["collision"]
     finally:
         env.close()
+
+
+def test_proposals_are_braking_then_the_turn_at_each_cruise_speed():
+    from planners.scripted import law_rollout, uturn_proposals
+
+    ego = np.array([2.0, 0.7, math.pi, 1.2])
+    proposals = uturn_proposals(ego, 40, (0.5, 2.0))
+    assert proposals.shape == (3, 40, 2)
+    np.testing.assert_array_equal(proposals[0], law_rollout(UTurnFeedbackController.brake, ego, 40)[0])
+    for sequence, cruise in zip(proposals[1:], (0.5, 2.0)):
+        controls, states = UTurnFeedbackController(cruise_speed=cruise).track_rollout(ego, 40)
+        np.testing.assert_array_equal(sequence, controls)
+        assert abs(states[-1, 3] - cruise) < 0.05 and states[-1, 1] < 0  # turned, at its speed
+    stopped = law_rollout(UTurnFeedbackController.brake, ego, 40)[1]
+    assert stopped[-1, 3] < 0.01 and np.allclose(np.cos(stopped[:, 2]), -1.0)  # braked on the spot, facing west

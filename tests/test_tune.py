@@ -271,6 +271,9 @@ def test_a_name_in_two_dataclasses_goes_by_its_dotted_path():
         (bool, "0", False, "False"),
         (int | None, "None", None, "none"),
         (tuple[float, float], "0.3:1", (0.3, 1.0), "0.3:1.0"),
+        (tuple[float, ...], "0.5:1:3", (0.5, 1.0, 3.0), "0.5:1.0:3.0"),
+        (tuple[float, ...], "2", (2.0,), "2.0"),
+        (tuple[float, ...], "", (), ""),
         (str, "footprint", "footprint", "footprint"),
     ],
 )
