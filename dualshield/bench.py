@@ -292,7 +292,7 @@ def _run_trial(job: Job) -> dict[str, Any]:
     trial, planners = job.trial, _WORKER["planners"]
     name = (trial.planner, job.params)
     if name not in planners:
-        params = parse_parameters(trial.planner, dict(job.params))
+        params = parse_parameters(trial.planner, dict(job.params), _WORKER["options"].get("game"))
         planners[name] = make_planner(trial.planner, params=params, **_WORKER["options"])
     options = trial.reset_options(_WORKER["options"].get("grid") or "default")
     started = time.perf_counter()

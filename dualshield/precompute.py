@@ -31,6 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from shield.cache import check_setting, load_or_compute
     from shield.paths import cache_directory
+    from shield.precompute import DEFAULT_SOLVERS
 
     check_setting(args.game, args.t_hj)
     check_writable_directory(cache_directory(args.cache_dir), "--cache-dir")
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     for game in (("lane", "post") if converged else ("hv", "post")):
         vf = load_or_compute(
             game, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force,
-            t_hj=args.t_hj, converged=converged,
+            t_hj=args.t_hj, converged=converged, solver=DEFAULT_SOLVERS[args.game] if game != "post" else "hj",
         )
         meta = vf.metadata
         horizon = (f"converged after {meta['converged_after_s']:g} s (max |dV| {meta['residual']:.2g})"

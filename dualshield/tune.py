@@ -47,12 +47,12 @@ def parse_param_flag(text: str) -> tuple[str, list[str]]:
     planner's, checked by :func:`sweep_settings`)."""
     key, equals, values = text.partition("=")
     texts = [value.strip() for value in values.split(",")]
-    if not equals or not key.strip() or not all(texts):
+    if not equals or not key.strip() or (len(texts) > 1 and not all(texts)):  # "KEY=": one empty value
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE[,VALUE...], got {text!r}")
     return key.strip(), texts
 
 
-def sweep_settings(planner: str, flags: Sequence[tuple[str, list[str]]]) -> tuple[list[str], list[Setting]]:
+def sweep_settings(planner: str, flags: Sequence[tuple[str, list[str]]], game: str | None = None) -> tuple[list[str], list[Setting]]:
     """The parameter names and the settings (their Cartesian product, in flag order) of a sweep.
 
     Each value is parsed by its field's type and kept as canonical text (``10`` of a float is
@@ -65,20 +65,20 @@ def sweep_settings(planner: str, flags: Sequence[tuple[str, list[str]]]) -> tupl
     """
     from planners.registry import describe_tunables, parse_parameters, planner_arguments, tunables
 
-    known = tunables(planner)
+    known = tunables(planner, game)
     names: list[str] = []
     columns: list[list[str]] = []
     for given, texts in flags:
-        values = [parse_parameters(planner, {given: text}) for text in texts]
+        values = [parse_parameters(planner, {given: text}, game) for text in texts]
         name = next(iter(values[0]))
         if name in names:
-            raise ValueError(f"parameter {name!r} given twice; {describe_tunables(planner)}")
+            raise ValueError(f"parameter {name!r} given twice; {describe_tunables(planner, game)}")
         names.append(name)
         columns.append(list(dict.fromkeys(known[name].format(value[name]) for value in values)))
     settings = [tuple(zip(names, combination)) for combination in itertools.product(*columns)]
     for setting in settings:
         try:
-            planner_arguments(planner, parse_parameters(planner, dict(setting)))
+            planner_arguments(planner, parse_parameters(planner, dict(setting), game), game)
         except ValueError as refused:
             raise ValueError(f"setting {setting_label(setting)} of {planner}: {refused}") from None
     return names, settings
@@ -144,12 +144,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else DEFAULT_OUT / args.planner
     if args.list:
-        print(list_tunables(args.planner))
+        print(list_tunables(args.planner, args.game))
         return 0
     if args.table_only:
         print(tuning_table(out))
         return 0
-    names, settings = sweep_settings(args.planner, args.param)
+    names, settings = sweep_settings(args.planner, args.param, args.game)
     check_tuning_seed(args.seed, args.configs, args.trials, args.force)
     check_writable_directory(out, "--out")
     from shield.cache import check_setting
@@ -234,11 +234,12 @@ def tuning_table(out: Path, clearance: str = "paper") -> str:
     return f"{header}\n\n{table}"
 
 
-def list_tunables(planner: str) -> str:
-    """The tunable parameters of ``planner``, one a line: name, type, default, where it lives."""
+def list_tunables(planner: str, game: str | None = None) -> str:
+    """The tunable parameters of ``planner`` (for HJ ``game``), one a line: name, type, default,
+    where it lives."""
     from planners.registry import tunables
 
-    known = tunables(planner)
+    known = tunables(planner, game)
     lines = [f"tunable parameters of {planner} (--param NAME=V1,V2,...):"]
     width = max((len(name) for name in known), default=0)
     for name, tunable in known.items():

@@ -25,6 +25,7 @@ from highway_uturn.kinematics import clip_control, effective_acceleration, speed
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, to_normalised, warm_start
+from shield.games import LANE_VALUE_MARGIN
 
 
 def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
@@ -273,7 +274,7 @@ def make_dualshield(
     grid: str = "default",
     game: str = "paper",
     t_hj: float | None = None,
-    solver: str = "hj",
+    solver: str | None = None,
     k_alpha: float | None = None,
     value_margin: float | None = None,
     post_value_margin: float | None = None,
@@ -335,4 +336,40 @@ def make_mbd(
     """
     return DiffusionPlanner(
         "mbd", _config_with(config, config_overrides), weights, safety="distance", options=options
+    )
+
+
+# DualShield behind the lane certificate (ours; docs/planners.md, "Behind the lane certificate"):
+# guidance that charges values below the shield's margin δ (``s_0 = δ``) at a weight that
+# outweighs the goal term; J_wait against rolling west past the opening while waiting; and the
+# two manoeuvres of a certified U-turn, waiting and turning now, as proposals.
+LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0)
+LANE_OPTIONS = PlannerOptions(proposal_speeds=(0.5, 1.0, 2.0, 3.0))
+LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
+
+
+def make_dualshield_lane(
+    value_functions: Any = None,
+    shield: Callable[..., Any] | None = None,
+    *,
+    config: DiffusionConfig | None = None,
+    weights: CostWeights = LANE_WEIGHTS,
+    options: PlannerOptions = LANE_OPTIONS,
+    grid: str = "default",
+    solver: str | None = None,
+    value_margin: float | None = None,
+    post_value_margin: float = LANE_POST_VALUE_MARGIN,
+    decay: float = 1.0,
+    values_fn: WorldValuesFn | None = None,
+    **config_overrides: Any,
+) -> DiffusionPlanner:
+    """DualShield on the lane game (``dualshield ... --game lane``): :func:`make_dualshield` with
+    the lane certificate's value functions (``solver=None``: the game's default, the one-hold
+    programme), the sampled-data shield (:class:`shield.sampled.SampledDataFilter`) with
+    ``decay`` (1: the next worst-case value ``≥ δ``, no rate limit), and the cost and proposals
+    of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`."""
+    return make_dualshield(
+        value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
+        solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,
+        decay=decay, values_fn=values_fn, **config_overrides,
     )

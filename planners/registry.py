@@ -23,7 +23,7 @@ other at its default; :func:`parse_parameters` reads them from text (``dualshiel
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
 from planners.base import Planner
@@ -34,15 +34,21 @@ SHARED_OPTIONS = ("grid", "game", "t_hj", "n_samples")  # passed by make_planner
 
 @dataclass(frozen=True)
 class PlannerEntry:
-    """How to build a planner and which shared options apply to it."""
+    """How to build a planner and which shared options apply to it.
+
+    ``by_game``: a factory per HJ game where the planner's settings depend on the game (the
+    factory then fixes the game itself and is not passed ``game``); other games use ``factory``.
+    """
 
     factory: str | Callable[..., Planner]
     uses_value_functions: bool = False
     samples: bool = False
+    by_game: Mapping[str, str | Callable[..., Planner]] = field(default_factory=dict)
 
 
 _REGISTRY: dict[str, PlannerEntry] = {
-    "dualshield": PlannerEntry("planners.diffusion_planner:make_dualshield", uses_value_functions=True, samples=True),
+    "dualshield": PlannerEntry("planners.diffusion_planner:make_dualshield", uses_value_functions=True, samples=True,
+                               by_game={"lane": "planners.diffusion_planner:make_dualshield_lane"}),
     "mbd": PlannerEntry("planners.diffusion_planner:make_mbd", samples=True),
     "dualguard_mppi": PlannerEntry(
         "planners.dualguard_mppi:make_dualguard_mppi", uses_value_functions=True, samples=True
@@ -79,25 +85,26 @@ def uses_value_functions(name: str) -> bool:
     return _REGISTRY[name].uses_value_functions
 
 
-def tunables(name: str) -> dict[str, Tunable]:
-    """The tunable parameters of planner ``name`` by name, sorted (:mod:`planners.tunables`)."""
+def tunables(name: str, game: str | None = None) -> dict[str, Tunable]:
+    """The tunable parameters of planner ``name`` (built for HJ ``game``, default the paper's)
+    by name, sorted (:mod:`planners.tunables`), with the defaults of the factory that game uses."""
     check_planner_names([name])
-    found = tunables_of(_factory(_REGISTRY[name]), skip=SHARED_OPTIONS)
+    found = tunables_of(_factory(_REGISTRY[name], game), skip=SHARED_OPTIONS)
     return dict(sorted(found.items()))
 
 
-def tunable_parameters(name: str) -> dict[str, Any]:
+def tunable_parameters(name: str, game: str | None = None) -> dict[str, Any]:
     """``{parameter: type}`` of planner ``name`` (``{"gamma": float, "n_warm": int | None, ...}``)."""
-    return {key: tunable.type for key, tunable in tunables(name).items()}
+    return {key: tunable.type for key, tunable in tunables(name, game).items()}
 
 
-def describe_tunables(name: str) -> str:
+def describe_tunables(name: str, game: str | None = None) -> str:
     """One line listing the tunable parameters of ``name`` with their types."""
-    listing = ", ".join(f"{key} ({tunable.describe()})" for key, tunable in tunables(name).items())
+    listing = ", ".join(f"{key} ({tunable.describe()})" for key, tunable in tunables(name, game).items())
     return f"tunable parameters of {name}: {listing or 'none'}"
 
 
-def parse_parameters(name: str, texts: Mapping[str, str]) -> dict[str, Any]:
+def parse_parameters(name: str, texts: Mapping[str, str], game: str | None = None) -> dict[str, Any]:
     """``{parameter: value}`` from ``{parameter or its dotted path: text}``, keyed by the
     parameter names of :func:`tunables`, values parsed by each field's type.
 
@@ -105,33 +112,33 @@ def parse_parameters(name: str, texts: Mapping[str, str]) -> dict[str, Any]:
         ValueError: one line naming an unknown parameter or a value of the wrong type, and
             listing the tunable parameters of ``name`` (:func:`describe_tunables`).
     """
-    known = tunables(name)
+    known = tunables(name, game)
     aliases = {tunable.dotted: key for key, tunable in known.items()}
     values: dict[str, Any] = {}
     for given, text in texts.items():
         key = given if given in known else aliases.get(given)
         if key is None:
-            raise ValueError(f"unknown parameter {given!r} of planner {name!r}; {describe_tunables(name)}")
+            raise ValueError(f"unknown parameter {given!r} of planner {name!r}; {describe_tunables(name, game)}")
         if key in values:
-            raise ValueError(f"parameter {key!r} of planner {name!r} given twice; {describe_tunables(name)}")
+            raise ValueError(f"parameter {key!r} of planner {name!r} given twice; {describe_tunables(name, game)}")
         try:
             values[key] = known[key].parse(text)
         except ValueError as wrong:
-            raise ValueError(f"parameter {given!r} of planner {name!r} {wrong}; {describe_tunables(name)}") from None
+            raise ValueError(f"parameter {given!r} of planner {name!r} {wrong}; {describe_tunables(name, game)}") from None
     return values
 
 
-def planner_arguments(name: str, params: Mapping[str, Any]) -> dict[str, Any]:
+def planner_arguments(name: str, params: Mapping[str, Any], game: str | None = None) -> dict[str, Any]:
     """The factory keyword arguments of planner ``name`` that set ``params`` (parameter names of
     :func:`tunables`, typed values), everything else at the factory's defaults.
 
     Raises:
         ValueError: an unknown parameter, or a value the planner's dataclasses refuse.
     """
-    known = tunables(name)
+    known = tunables(name, game)
     unknown = [key for key in params if key not in known]
     if unknown:
-        raise ValueError(f"unknown parameter(s) {', '.join(map(repr, unknown))} of planner {name!r}; {describe_tunables(name)}")
+        raise ValueError(f"unknown parameter(s) {', '.join(map(repr, unknown))} of planner {name!r}; {describe_tunables(name, game)}")
     return factory_arguments(known, params)
 
 
@@ -155,7 +162,7 @@ def make_planner(
     check_planner_names([name])
     entry = _REGISTRY[name]
     if params:
-        arguments = planner_arguments(name, params)
+        arguments = planner_arguments(name, params, game)
         clash = sorted(set(arguments) & set(options))
         if clash:
             raise ValueError(f"options {clash} of planner {name!r} given both as options and as parameters")
@@ -164,18 +171,19 @@ def make_planner(
         options.update(arguments)
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
-    if game is not None and entry.uses_value_functions:
+    if game is not None and entry.uses_value_functions and game not in entry.by_game:
         options["game"] = game
     if t_hj is not None and entry.uses_value_functions:
         options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:
         options["n_samples"] = n_samples
-    return _factory(entry)(**options)
+    return _factory(entry, game)(**options)
 
 
-def _factory(entry: PlannerEntry) -> Callable[..., Planner]:
-    """The entry's factory, imported on first use."""
-    if callable(entry.factory):
-        return entry.factory
-    module_name, _, attribute = entry.factory.partition(":")
+def _factory(entry: PlannerEntry, game: str | None = None) -> Callable[..., Planner]:
+    """The entry's factory for ``game``, imported on first use."""
+    factory = entry.by_game.get(game, entry.factory) if game is not None else entry.factory
+    if callable(factory):
+        return factory
+    module_name, _, attribute = factory.partition(":")
     return getattr(importlib.import_module(module_name), attribute)

@@ -280,7 +280,7 @@ def load_value_functions(
     progress: bool = True,
     t_hj: float | None = None,
     game: str = "paper",
-    solver: str = "hj",
+    solver: str | None = None,
 ) -> SafetyValueFunctions:
     """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
     computing and caching them first if absent (a corrupt or mismatched file is reported with a
@@ -295,9 +295,14 @@ def load_value_functions(
         game: ``"paper"`` (the relative EV–HV game and the post game over ``t_hj``) or
             ``"lane"`` (the lane-aware EV–HV game and the post game, both converged).
         solver: how the EV–HV game is solved: ``"hj"`` (hj-reachability) or, for ``"lane"``,
-            ``"discrete"`` (:mod:`shield.discrete`); the post game is always hj's.
+            ``"discrete"`` (:mod:`shield.discrete`); ``None``: the game's default
+            (:data:`shield.precompute.DEFAULT_SOLVERS`: ``"discrete"`` for the lane game). The
+            post game is always hj's.
     """
+    from shield.precompute import DEFAULT_SOLVERS
+
     check_setting(game, t_hj)
+    solver = DEFAULT_SOLVERS[game] if solver is None else solver
     hv, converged = ("lane", True) if game == "lane" else ("hv", False)
     check_solver(hv, solver, None if converged else t_hj)
     options = dict(cache_dir=cache_dir, progress=progress, t_hj=t_hj, converged=converged)

@@ -105,14 +105,15 @@ class SampledDataFilter:
         self._d = jnp.asarray(DISTURBANCES, jnp.float32)
 
     def required(self, h: Any) -> np.ndarray:
-        """``h⁺`` needed from ``h`` (elementwise): ``h − dt·α(h)`` (or ``(1 − decay) h``), and
-        at least 0 where ``h ≥ 0``."""
+        """``h⁺`` needed from ``h`` (elementwise). At or above the margin ``h − dt·α(h)`` (or
+        ``(1 − decay) h``), and at least 0. Below it (``h < 0``, ``α(h) < 0``) always the base
+        filter's recovery ``h − dt·α(h) > h``: ``decay`` says how fast ``V`` may approach the
+        margin, not how fast it must return (asking for ``h⁺ ≥ 0`` at once is mostly
+        infeasible and hands the EV to the most-recovering candidate, whatever the nominal)."""
         h = np.asarray(h, dtype=float)
-        if self.decay is None:
-            need = h - DT * np.asarray(self.base.alpha(h), dtype=float)
-        else:
-            need = np.where(h >= 0, (1.0 - self.decay) * h, h - self.decay * np.abs(h))
-        return np.where(h >= 0, np.maximum(need, 0.0), need)
+        recovery = h - DT * np.asarray(self.base.alpha(h), dtype=float)
+        approach = recovery if self.decay is None else (1.0 - self.decay) * h
+        return np.where(h >= 0, np.maximum(approach, 0.0), recovery)
 
     def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> "SampledResult":
         res = self.base(ego, hvs, posts, u_nom)

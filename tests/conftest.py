@@ -25,10 +25,11 @@ def tiny_value_functions(shield_cache_dir):
 @pytest.fixture(scope="session")
 def tiny_lane_value_functions(shield_cache_dir):
     """``SafetyValueFunctions`` of the ``tiny`` preset's lane game (lane-aware EV–HV game and
-    post game, both converged), built once."""
+    post game, both converged by hj-reachability: the lane game's default solver is the
+    discrete one, which tests/test_shield_discrete.py builds itself), built once."""
     from shield import load_value_functions
 
-    return load_value_functions("tiny", cache_dir=shield_cache_dir, progress=False, game="lane")
+    return load_value_functions("tiny", cache_dir=shield_cache_dir, progress=False, game="lane", solver="hj")
 
 
 # --- shield: safety filter (closed loop) ---------------------------------------------

@@ -289,6 +289,24 @@ def test_shared_options_reach_only_the_planners_they_apply_to(monkeypatch):
     assert make_planner("probe_plain", grid="tiny", t_hj=2.0, n_samples=8, other=1) == {"other": 1}
 
 
+def test_a_game_of_its_own_gets_its_own_factory_and_defaults(monkeypatch):
+    """DualShield on the lane game is built by its own factory (which fixes the game), and
+    its tunable parameters carry that factory's defaults: a swept parameter leaves the others
+    at the lane settings, not at the paper's."""
+    from planners import diffusion_planner, registry
+
+    assert registry.tunables("dualshield", "lane")["gamma"].default == diffusion_planner.LANE_WEIGHTS.gamma != CostWeights().gamma
+    assert "decay" in registry.tunables("dualshield", "lane") and "sampled_shield" not in registry.tunables("dualshield", "lane")
+    assert registry.tunables("dualshield")["gamma"].default == CostWeights().gamma
+    assert registry.planner_arguments("dualshield", {"gamma": 30.0}, "lane") == {
+        "weights": replace(diffusion_planner.LANE_WEIGHTS, gamma=30.0)}
+    monkeypatch.setattr(diffusion_planner, "make_dualshield_lane", lambda **kw: ("lane", kw))
+    monkeypatch.setattr(diffusion_planner, "make_dualshield", lambda **kw: ("paper", kw))
+    kind, kw = make_planner("dualshield", grid="tiny", game="lane", n_samples=8)
+    assert kind == "lane" and kw == {"grid": "tiny", "n_samples": 8}  # no game: the factory fixes it
+    assert make_planner("dualshield", game="paper") == ("paper", {"game": "paper"})
+
+
 def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_value_functions, monkeypatch):
     """The proposals (braking, the U-turn now at each cruise speed) reach every denoising step
     as anchors, decoded back to the scripted sequences; the executed control is the sampled

@@ -31,8 +31,10 @@ def test_refuses_a_bad_decay_and_the_paper_game(base, tiny_value_functions):
 
 def test_requirement(base):
     h = np.array([-0.2, 0.0, 0.05, 0.4])
-    np.testing.assert_allclose(SampledDataFilter(base, decay=1.0).required(h), [-0.4, 0.0, 0.0, 0.0])
-    np.testing.assert_allclose(SampledDataFilter(base, decay=0.25).required(h), [-0.25, 0.0, 0.0375, 0.3])
+    recovery = -0.2 - DT * float(base.alpha(np.array(-0.2)))
+    assert recovery > -0.2  # below the margin every requirement is a recovery, at the base α
+    np.testing.assert_allclose(SampledDataFilter(base, decay=1.0).required(h), [recovery, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(SampledDataFilter(base, decay=0.25).required(h), [recovery, 0.0, 0.0375, 0.3])
     by_alpha = SampledDataFilter(base).required(h)
     expected = h - DT * base.alpha(h)
     np.testing.assert_allclose(by_alpha, np.where(h >= 0, np.maximum(expected, 0.0), expected))

@@ -105,6 +105,7 @@ def _tunables(planner):
     [
         (["gamma"], "argument --param: expected KEY=VALUE[,VALUE...], got 'gamma'"),
         (["gamma=1,"], "argument --param: expected KEY=VALUE[,VALUE...]"),
+        (["gamma="], "parameter 'gamma' of planner 'mbd' takes float, got ''"),
         (["gamma=1", "weights.gamma=2"], "parameter 'gamma' given twice"),
         (["temperature=0.1,-1"], "setting temperature=-1.0 of mbd: dt, temperature and std_floor must be positive"),
     ],

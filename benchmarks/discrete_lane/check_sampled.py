@@ -3,7 +3,7 @@
 rollouts whose dual-circle clearance went below 0.
 
 Usage: ``python benchmarks/discrete_lane/check_sampled.py --solver discrete --delta 0.3
---rollouts 2000 [--seed 0] [--workers 1] [--mid failure] [--filter sampled|qp]`` (``qp``: the
+--rollouts 2000 [--seed 0] [--workers 1] [--mid failure] [--filter sampled|qp] [--decay 1]`` (``qp``: the
 CBVF-QP shield alone, as :func:`dualshield.margin.check_margin` runs it).
 """
 import argparse
@@ -14,7 +14,7 @@ import numpy as np
 
 
 def _share(job):
-    solver, grid, delta, n, seed, mid, kind = job
+    solver, grid, delta, n, seed, mid, kind, decay = job
     from dualshield.margin import rollout, sample_states
     from shield import load_value_functions
     from shield.adversary import WorstCaseHVPolicy
@@ -23,7 +23,7 @@ def _share(job):
 
     vfs = load_value_functions(grid, game="lane", solver=solver, progress=False)
     base = SafetyFilter.from_value_functions(vfs, value_margin=delta)
-    inner = SampledDataFilter(base, mid=mid) if kind == "sampled" else None
+    inner = SampledDataFilter(base, mid=mid, decay=decay) if kind == "sampled" else None
     stats = dict(steps=0, infeasible=0)
 
     def shield(ego, hvs, posts, u_nom):
@@ -64,11 +64,13 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--mid", default="failure", choices=("failure", "value"))
+    parser.add_argument("--decay", type=float, default=None,
+                        help="the sampled filter's decay (1: the next worst value >= delta; default: the QP's alpha)")
     parser.add_argument("--filter", default="sampled", choices=("sampled", "qp"),
                         help="the sampled-data filter (shield.sampled) or the CBVF-QP shield alone")
     args = parser.parse_args()
     shares = np.array_split(np.arange(args.rollouts), args.workers)
-    jobs = [(args.solver, args.grid, args.delta, len(s), args.seed + i, args.mid, args.filter)
+    jobs = [(args.solver, args.grid, args.delta, len(s), args.seed + i, args.mid, args.filter, args.decay)
             for i, s in enumerate(shares)]
     started = time.perf_counter()
     if args.workers == 1:
@@ -83,7 +85,7 @@ def main():
         for hit in r["hits"]:
             print("   ", hit)
     n = sum(r["n"] for r in results)
-    print(f"solver {args.solver}, filter {args.filter}, grid {args.grid}, delta {args.delta}, mid {args.mid}: {n} rollouts, "
+    print(f"solver {args.solver}, filter {args.filter}, decay {args.decay}, grid {args.grid}, delta {args.delta}, mid {args.mid}: {n} rollouts, "
           f"{sum(r['collisions'] for r in results)} collisions, {sum(r['negative'] for r in results)} with clearance < 0, "
           f"min clearance {min(r['min_clearance'] for r in results):.3f} m ({time.perf_counter() - started:.0f} s)")
 
