@@ -1,7 +1,8 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
-Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta 0.3] [--configs 5]
-[--trials 5] [--suites paper,worst_case_lane] [--grid default]``.
+Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta D] [--post-delta D]
+[--filter qp|sampled] [--decay 0.2] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
+[--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
 throttle along the target lane: left alone it runs into HVs and posts. A safety layer that only
@@ -26,7 +27,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--game", default="lane", choices=("paper", "lane"))
     parser.add_argument("--grid", default="default")
-    parser.add_argument("--delta", type=float, default=0.3, help="the shield's value margin (m)")
+    parser.add_argument("--delta", type=float, default=None, help="the shield's value margin (m; default: the game's)")
+    parser.add_argument("--post-delta", type=float, default=None, help="the posts' margin (m; default: --delta)")
+    parser.add_argument("--filter", default="qp", choices=("qp", "sampled"),
+                        help="the CBVF-QP shield, or the sampled-data shield DualShield uses on the lane game")
+    parser.add_argument("--decay", type=float, default=None, help="the sampled shield's decay (default: the QP's alpha)")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=5)
     parser.add_argument("--suites", default="paper,worst_case_lane")
@@ -38,7 +43,12 @@ def main() -> None:
     from shield import load_value_functions
     from shield.filter import SafetyFilter
 
-    shield = SafetyFilter.from_value_functions(load_value_functions(args.grid, game=args.game), value_margin=args.delta)
+    shield = SafetyFilter.from_value_functions(load_value_functions(args.grid, game=args.game), value_margin=args.delta,
+                                               post_value_margin=args.post_delta)
+    if args.filter == "sampled":
+        from shield.sampled import SampledDataFilter
+
+        shield = SampledDataFilter(shield, decay=args.decay)
     env = gymnasium.make("uturn-v0").unwrapped
     started = time.perf_counter()
     total = crashes = 0
@@ -74,8 +84,14 @@ def main() -> None:
                   f"behind the shield in {counts['collisions']}; min footprint clearance {worst:.3f} m")
     finally:
         env.close()
-    print(f"game {args.game}, delta {args.delta}: {crashes} collisions in {total} shielded episodes "
+    print(f"game {args.game}, filter {args.filter}, decay {args.decay}, delta {shield_margins(shield)}: {crashes} collisions "
+          f"in {total} shielded episodes "
           f"({time.perf_counter() - started:.0f} s)")
+
+
+def shield_margins(shield) -> str:
+    base = getattr(shield, "base", shield)
+    return f"{base.value_margin:g} (posts {base.post_value_margin:g})"
 
 
 if __name__ == "__main__":

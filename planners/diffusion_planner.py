@@ -346,6 +346,10 @@ def make_mbd(
 LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0)
 LANE_OPTIONS = PlannerOptions(proposal_speeds=(0.5, 1.0, 2.0, 3.0))
 LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
+# The sampled-data shield lets h = V − δ fall by at most this share per hold: at 1 (down to δ in
+# one hold) the EV rides the margin, where the interpolant's off-node error shows (one unsafe
+# margin-check rollout in about 400); at 0.2 none in 14 000 (docs/value_functions.md).
+LANE_DECAY = 0.2
 
 
 def make_dualshield_lane(
@@ -359,14 +363,14 @@ def make_dualshield_lane(
     solver: str | None = None,
     value_margin: float | None = None,
     post_value_margin: float = LANE_POST_VALUE_MARGIN,
-    decay: float = 1.0,
+    decay: float = LANE_DECAY,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
     """DualShield on the lane game (``dualshield ... --game lane``): :func:`make_dualshield` with
     the lane certificate's value functions (``solver=None``: the game's default, the one-hold
     programme), the sampled-data shield (:class:`shield.sampled.SampledDataFilter`) with
-    ``decay`` (1: the next worst-case value ``≥ δ``, no rate limit), and the cost and proposals
+    ``decay`` (the share of ``V − δ`` one hold may lose), and the cost and proposals
     of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`."""
     return make_dualshield(
         value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",

@@ -47,7 +47,9 @@ class HVGame(NamedTuple):
     value_margin: float
 
 
-LANE_VALUE_MARGIN = 0.3  # m; chosen by closed-loop sampling on the default grid (docs/value_functions.md)
+# m; the default (discrete, one-hold) lane certificate behind the sampled-data shield, checked by
+# closed-loop sampling on the default grid (docs/value_functions.md, "The margin")
+LANE_VALUE_MARGIN = 0.2
 
 HV_GAMES: dict[str, HVGame] = {
     "hv": HVGame("hv", relative.relative_state, relative.hv_drift, relative.hv_control_jacobian,
