@@ -285,11 +285,15 @@ def make_dualshield(
 ) -> DiffusionPlanner:
     """DualShield: HJ-guided diffusion + CBVF-QP shield on the first control.
 
-    ``value_functions`` default to ``shield.load_value_functions(preset=grid,
-    game=game, t_hj=t_hj)`` (built and cached on first use; ``game`` ``"paper"`` or ``"lane"``, ``t_hj=None`` the paper's 1 s horizon); ``shield`` defaults to
-    ``SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts)``.
-    ``config_overrides`` (e.g. ``n_samples=200``) replace fields of ``config``; an unknown name
-    raises ``ValueError``.
+    ``value_functions`` default to ``shield.load_value_functions(preset=grid, game=game,
+    t_hj=t_hj, solver=solver)`` (built and cached on first use; ``game`` ``"paper"`` or
+    ``"lane"``, ``t_hj=None`` the paper's 1 s horizon, ``solver=None`` the game's default);
+    ``shield`` defaults to ``SafetyFilter.from_value_functions(value_functions,
+    n_posts=options.shield_posts)`` with ``k_alpha``, ``value_margin`` and ``post_value_margin``
+    where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay``) if
+    ``sampled_shield`` (the lane game only). ``config_overrides`` (e.g. ``n_samples=200``)
+    replace fields of ``config``; an unknown name raises ``ValueError``. On the lane game
+    :func:`make_dualshield_lane` holds the settings that work behind its certificate.
     """
     if value_functions is None:
         from shield import load_value_functions
@@ -298,7 +302,8 @@ def make_dualshield(
     if shield is None:
         from shield.filter import SafetyFilter
 
-        kwargs = {name: value for name, value in (("k_alpha", k_alpha), ("value_margin", value_margin), ("post_value_margin", post_value_margin)) if value is not None}
+        given = {"k_alpha": k_alpha, "value_margin": value_margin, "post_value_margin": post_value_margin}
+        kwargs = {name: value for name, value in given.items() if value is not None}
         shield = SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts, **kwargs)
         if sampled_shield:
             from shield.sampled import SampledDataFilter
@@ -347,8 +352,8 @@ LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamm
 LANE_OPTIONS = PlannerOptions(proposal_speeds=(0.5, 1.0, 2.0, 3.0))
 LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
 # The sampled-data shield lets h = V − δ fall by at most this share per hold: at 1 (down to δ in
-# one hold) the EV rides the margin, where the interpolant's off-node error shows (one unsafe
-# margin-check rollout in about 400); at 0.2 none in 14 000 (docs/value_functions.md).
+# one hold) the EV rides the margin, where the interpolant's off-node error shows most often
+# (docs/value_functions.md, "The certificate DualShield uses").
 LANE_DECAY = 0.2
 
 

@@ -1,27 +1,29 @@
 """A sampled-data (discrete-time) CBVF filter for the lane game: the condition is checked where
 the state is at the end of, and inside, the 0.1 s zero-order hold, with the executed,
 speed-clipped flow, for every disturbance of a finite set, instead of as the continuous-time
-derivative at the start of the hold. Ported from the margin diagnosis (branch ``margin-diag``).
+derivative at the start of the hold.
 
 For a candidate control ``u`` held over ``dt`` and every lane-game disturbance
 ``d = [c, a_h]`` of :data:`shield.discrete.DISTURBANCES` the EV's and the HV's states inside
 the hold are computed exactly (the simulator's held-control flow for the EV; the HV
-progressing ``c ·`` its speed-clipped travel along its lane), and::
+progressing ``c ·`` its speed-clipped travel along its lane), and for every constraint ``i``
+(each HV, each of the ``n_posts`` nearest posts)::
 
-    h⁺(u) = min_d min( l(x(dt/2)), V(x(dt)) ) − δ   must satisfy   h⁺(u) ≥ max(0, h − dt · α(h))
+    h⁺_i(u) = min_d min( l(x(dt/2)), V(x(dt)) ) − δ_i   must satisfy   h⁺_i(u) ≥ need(h_i)
 
-(``h = V(x) − δ``; for ``h < 0`` the requirement is ``h − dt·α(h)``). Inside the hold the exact
-failure ``l`` is checked (no contact by the footprint bound), at its end the value: the very
-quantity the discrete lane game's one-hold programme (:mod:`shield.discrete`) maximises, so
-that for its value function a feasible candidate exists at every lattice node by construction.
-(``mid="value"`` checks ``V`` inside the hold instead, as the diagnosis branch did.)
+with ``h_i = V_i(x) − δ_i`` now and ``need`` of :meth:`SampledDataFilter.required` (at most a
+share ``decay`` of ``h ≥ 0`` lost per hold; below the margin a recovery). Inside the hold the
+exact failure ``l`` is checked (no contact by the footprint bound), at its end the value: the
+very quantity the discrete lane game's one-hold programme (:mod:`shield.discrete`) maximises,
+so that for its value function a candidate with ``h⁺ ≥ 0`` exists at every lattice node by
+construction. (``mid="value"`` checks ``V`` inside the hold instead.) A post does not move: its
+value is read at ``dt/2`` and ``dt``.
 
 Among the candidates — a ``9 × 5`` lattice of the EV box (holding :data:`shield.discrete.CONTROLS`),
 the clipped nominal and the continuous CBVF-QP's answer — the feasible one closest to the
-nominal is returned; with none feasible, the one with the largest ``h⁺``. Any lane value
-function works (the hj-solved or the discrete one); the game's transform comes from
-:mod:`shield.games`. One HV or several, and the ``n_posts`` nearest posts (their value at ``dt/2`` and ``dt``; a post
-does not move).
+nominal is returned; with none feasible, the one whose worst constraint falls shortest of its
+requirement. Any lane value function works (the hj-solved or the discrete one); the game's
+transform comes from :mod:`shield.games`.
 """
 
 from __future__ import annotations
