@@ -15,6 +15,7 @@ parameters (none here).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -218,7 +219,7 @@ def run_jobs(
                 max_workers=workers,
                 mp_context=get_context("spawn"),
                 initializer=_init_worker,
-                initargs=(planner_options, fast_noise),
+                initargs=(planner_options, fast_noise, os.getpid()),
             )
             try:
                 futures = [pool.submit(_run_trial, job) for job in todo]
@@ -275,7 +276,26 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(planner_options: Mapping[str, Any], fast_noise: bool) -> None:
+PARENT_POLL_S = 0.5  # how often a worker checks that the benchmark that spawned it still runs
+
+
+def _exit_with_parent(parent: int) -> None:
+    """End this worker process soon after ``parent`` is gone, however it ended (SIGKILL
+    included): an orphaned worker would finish its trial for no one and then wait forever,
+    holding a core and a gigabyte while the resumed benchmark runs."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _init_worker(planner_options: Mapping[str, Any], fast_noise: bool, parent: int | None = None) -> None:
+    if parent is not None:
+        _exit_with_parent(parent)
     if fast_noise:
         from planners import enable_fast_noise
 

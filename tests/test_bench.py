@@ -119,8 +119,15 @@ def test_a_killed_bench_resumes_to_the_rows_of_an_uninterrupted_run(tmp_path, ca
         assert main([*SMALL, "--out", str(killed)]) == 2
         assert f"in use by another benchmark (pid {first.pid})" in capsys.readouterr().err
         _wait_until(lambda: results.exists() and results.read_bytes().count(b"\n") >= 3, first)  # header, 2 rows
+        workers = _children(first.pid)
+        assert workers, "the benchmark runs its trials in worker processes"
         os.kill(first.pid, signal.SIGKILL)
         first.wait()
+        # The orphaned workers notice and end themselves instead of finishing trials for no one.
+        deadline = time.monotonic() + 20
+        while any(_alive(pid) for pid in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(_alive(pid) for pid in workers), "orphaned benchmark workers kept running"
         # Two workers finish trials out of the plan's order; make it certain here: the plan's
         # first trial goes, as if its worker were still running it when the kill came ...
         lines = results.read_text().splitlines(keepends=True)
@@ -129,7 +136,7 @@ def test_a_killed_bench_resumes_to_the_rows_of_an_uninterrupted_run(tmp_path, ca
         assert 0 < finished < SMALL_TRIALS - 1, "the kill must land mid-run"
         with open(results, "a", encoding="utf-8") as handle:
             handle.write("scripted,1,5,4242")  # ... and the kill tore a line
-        # Resumed at once: the killed run's orphaned workers may still be finishing a trial.
+        # Resumed at once.
         resumed = subprocess.run(command, capture_output=True, text=True, timeout=300)
         assert resumed.returncode == 0, resumed.stderr
     finally:
@@ -140,6 +147,24 @@ def test_a_killed_bench_resumes_to_the_rows_of_an_uninterrupted_run(tmp_path, ca
     expected = _rows_by_trial(reference)
     assert len(expected) == SMALL_TRIALS
     assert _rows_by_trial(killed) == expected
+
+
+def _children(pid: int) -> list[int]:
+    """The pids of the live processes whose parent is ``pid`` (Linux ``/proc``)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, IndexError, ValueError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid:
+                found.append(int(stat.parent.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` is a process that has not ended (a zombie counts as ended)."""
+    with contextlib.suppress(OSError, IndexError):
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    return False
 
 
 _HOLD_LOCK = """
