@@ -348,7 +348,7 @@ def make_mbd(
 # guidance that charges values below the shield's margin δ (``s_0 = δ``) at a weight that
 # outweighs the goal term; J_wait against rolling west past the opening while waiting; and the
 # two manoeuvres of a certified U-turn, waiting and turning now, as proposals.
-LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0)
+LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0, gamma_edge=50.0)
 LANE_OPTIONS = PlannerOptions(proposal_speeds=(0.5, 1.0, 2.0, 3.0))
 LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
 # The sampled-data shield lets h = V − δ fall by at most this share per hold: at 1 (down to δ in
