@@ -53,11 +53,6 @@ class CostWeights:
             heading error is half that of facing west but the U-turn is a half turn farther.
         gamma, lambda_s, safety_threshold: safety penalty ``λ_s Σ γ max(s_0 − s, 0)`` (HJ value
             or clearance ``s``, threshold ``s_0``).
-        gamma_rate, rate_decay: ``λ_s Σ_k γ_rate max((1 − ρ) max(h_k, 0) − h_{k+1}, 0)`` with
-            ``h = s − s_0`` and ``ρ`` the rate decay, ours: a plan charged for falling toward
-            the threshold faster than a shield that lets a hold lose at most a share ``ρ`` of
-            ``h`` would let it (``shield.sampled.SampledDataFilter``'s ``decay``), so that the
-            planner does not commit to a manoeuvre the shield will slow down. Off by default.
     """
 
     q_diag: tuple[float, float, float, float] = (0.0, 20.0, 5.0, 1.0)
@@ -76,17 +71,12 @@ class CostWeights:
     gamma: float = 10.0
     lambda_s: float = 1.0
     safety_threshold: float = 0.0
-    gamma_rate: float = 0.0
-    rate_decay: float = 1.0
 
     def __post_init__(self) -> None:
         if len(self.q_diag) != 4 or len(self.goal) != 4:
             raise ValueError("q_diag and goal must have 4 entries ([px, py, θ, v])")
-        if min(self.q_diag) < 0 or min(self.w_goal, self.w_reg, self.gamma, self.lambda_s, self.gamma_opening,
-                                       self.gamma_edge, self.gamma_rate) < 0:
+        if min(self.q_diag) < 0 or min(self.w_goal, self.w_reg, self.gamma, self.lambda_s, self.gamma_opening, self.gamma_edge) < 0:
             raise ValueError("cost weights must be non-negative")
-        if not 0.0 < self.rate_decay <= 1.0:
-            raise ValueError(f"rate_decay must be in (0, 1], got {self.rate_decay}")
         if not self.y_min < self.y_max:
             raise ValueError(f"need y_min < y_max, got {self.y_min}, {self.y_max}")
 
@@ -138,21 +128,14 @@ def performance_cost(controls: Array, states: Array, weights: CostWeights) -> Ar
 
 
 def safety_penalty(margins: Array, weights: CostWeights) -> Array:
-    """``λ_s Σ_k γ max(s_0 − s_k, 0)`` over the last axis of ``margins`` ``(..., N)``, plus the
-    rate term of :class:`CostWeights` where ``γ_rate > 0``."""
+    """``λ_s Σ_k γ max(s_0 − s_k, 0)`` over the last axis of ``margins`` ``(..., N)``."""
     # ``where`` rather than ``maximum``: XLA's CPU reduction fusion (YNNPACK) takes a
     # ``maximum`` into the sum and with it the tail of every interpolation feeding the
     # margins, which splits the value queries into ~40 small fusions; a ``select`` stops it
     # there (DualShield's queries 17 -> 10 ms per denoising step, benchmarks/bench_planner.py).
     deficit = weights.safety_threshold - margins
     hinge = jnp.where(deficit > 0.0, deficit, 0.0)
-    penalty = weights.lambda_s * jnp.sum(weights.gamma * hinge, axis=-1)
-    if weights.gamma_rate == 0.0:  # static: the paper's cost, unchanged
-        return penalty
-    h = margins - weights.safety_threshold
-    allowed = (1.0 - weights.rate_decay) * jnp.maximum(h[..., :-1], 0.0)
-    too_fast = allowed - h[..., 1:]
-    return penalty + weights.lambda_s * weights.gamma_rate * jnp.sum(jnp.where(too_fast > 0.0, too_fast, 0.0), axis=-1)
+    return weights.lambda_s * jnp.sum(weights.gamma * hinge, axis=-1)
 
 
 @functools.partial(jax.jit, static_argnames=("n_steps", "dt"))

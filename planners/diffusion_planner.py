@@ -348,8 +348,7 @@ def make_mbd(
 # guidance that charges values below the shield's margin δ (``s_0 = δ``) at a weight that
 # outweighs the goal term; J_wait against rolling west past the opening while waiting; and the
 # two manoeuvres of a certified U-turn, waiting and turning now, as proposals.
-LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0, gamma_edge=50.0,
-                           gamma_rate=0.0)
+LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0, gamma_edge=50.0)
 LANE_OPTIONS = PlannerOptions(proposal_speeds=(0.5, 1.0, 2.0, 3.0))
 LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
 # The sampled-data shield lets h = V − δ fall by at most this share per hold: at 1 (down to δ in
@@ -377,8 +376,7 @@ def make_dualshield_lane(
     the lane certificate's value functions (``solver=None``: the game's default, the one-hold
     programme), the sampled-data shield (:class:`shield.sampled.SampledDataFilter`) with
     ``decay`` (the share of ``V − δ`` one hold may lose), and the cost and proposals
-    of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`; the cost's ``rate_decay`` is set to ``decay``."""
-    weights = replace(weights, rate_decay=decay)  # the cost's rate term reads the shield's decay
+    of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`."""
     return make_dualshield(
         value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
         solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,

@@ -138,20 +138,6 @@ def test_safety_penalty_is_gamma_lambda_hinge():
     np.testing.assert_allclose(np.asarray(safety_penalty(margins, raised)), [10 * 1.2, 0.0], rtol=1e-5)
 
 
-def test_the_rate_term_charges_falling_toward_the_threshold_faster_than_the_decay_allows():
-    # h = s − 0.2 = [0.8, 0.3, 0.25, −0.1]; allowed next h = 0.8 · max(h, 0) = [0.64, 0.24, 0.2]:
-    # too fast by 0.34, 0 and 0.3; the hinge charges 10 · 0.1 at the last step.
-    weights = CostWeights(safety_threshold=0.2, gamma_rate=5.0, rate_decay=0.2)
-    margins = jnp.asarray([[1.0, 0.5, 0.45, 0.1], [1.0, 0.9, 0.85, 0.8]])
-    np.testing.assert_allclose(np.asarray(safety_penalty(margins, weights)), [10 * 0.1 + 5 * 0.64, 0.0], rtol=1e-5)
-    # a decay of 1 allows any fall down to the threshold, and charges only the step below it
-    np.testing.assert_allclose(np.asarray(safety_penalty(margins, CostWeights(safety_threshold=0.2, gamma_rate=5.0))),
-                               [10 * 0.1 + 5 * 0.1, 0.0], rtol=1e-5)
-    for bad in (0.0, 1.5):
-        with pytest.raises(ValueError, match="rate_decay"):
-            CostWeights(rate_decay=bad)
-
-
 def test_wait_cost_charges_rolling_past_the_opening_and_turning_north_in_the_westbound_lane():
     weights = CostWeights(w_goal=0.0, gamma_turn=0.0, gamma_opening=4.0, opening_x=1.0, gamma_edge=2.0)
     controls = jnp.zeros((1, 1, 2))
