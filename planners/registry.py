@@ -182,7 +182,7 @@ def make_planner(
 
 def _factory(entry: PlannerEntry, game: str | None = None) -> Callable[..., Planner]:
     """The entry's factory for ``game``, imported on first use."""
-    factory = entry.by_game.get(game, entry.factory) if game is not None else entry.factory
+    factory = entry.by_game.get(game, entry.factory)
     if callable(factory):
         return factory
     module_name, _, attribute = factory.partition(":")

@@ -217,9 +217,8 @@ class SafetyFilter:
             measured margin for the lane game).
         post_value_margin: ``δ`` of the post constraints; ``None`` (default): ``value_margin``.
             A post neither moves nor plays, so its value errs only by the post game's
-            discretisation, which the HV game's measured margin overstates: at the target
-            lane's centre the footprint clearance to the posts is 0.32 m, next to the lane
-            game's δ = 0.3.
+            discretisation, which the HV game's measured margin overstates (docs/planners.md,
+            "Behind the lane certificate").
         n_posts: how many nearest posts get a constraint.
         c_eps: weight of ``ε²``.
         max_iter: PIQP's iteration limit (beyond it: the fallback).

@@ -138,14 +138,15 @@ class SampledDataFilter:
             return SampledResult(clipped.astype(float), res, True, np.inf, np.inf, 0.0)
         h = np.asarray(h_now)
         need = self.required(h)
-        slack = np.min(np.stack(h_next, axis=1) - need[None, :], axis=1)  # (U,): the worst constraint
+        short = np.stack(h_next, axis=1) - need[None, :]  # (U, constraints): ≥ 0 where met
+        slack = np.min(short, axis=1)  # (U,): the worst constraint
         ok = slack >= 0
         if ok.any():
             cost = np.sum((candidates - clipped) ** 2, axis=1)
             i = int(np.argmin(np.where(ok, cost, np.inf)))
         else:
             i = int(np.argmax(slack))
-        worst = int(np.argmin(np.stack(h_next, axis=1)[i] - need))
+        worst = int(np.argmin(short[i]))
         return SampledResult(candidates[i].astype(float), res, bool(ok.any()), float(h.min()),
                              float(h_next[worst][i]), float(need[worst]))
 
@@ -162,8 +163,3 @@ class SampledResult:
     h: float
     h_plus: float
     need: float
-
-    @property
-    def min_value(self) -> float:
-        """The smallest ``h`` now (as :attr:`shield.filter.FilterResult.min_value` reads ``V``)."""
-        return self.h
