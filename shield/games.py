@@ -34,8 +34,9 @@ class HVGame(NamedTuple):
             ``G_B (..., 5, 2)`` at game states.
         disturbance_box: ``hv_box -> box of d`` for the HV's control bounds.
         value_margin: the shield's default ``δ`` for this game (units of V): the paper game's 0,
-            the lane game's as measured on the ``default`` grid by closed-loop sampling
-            (``benchmarks/check_margin.py``, docs/value_functions.md).
+            the lane game's as measured on the ``default`` grid by closed-loop sampling behind
+            the sampled-data shield (``benchmarks/discrete_lane/check_sampled.py``,
+            docs/value_functions.md).
     """
 
     name: str
