@@ -1,7 +1,7 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
 Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta D] [--post-delta D]
-[--filter qp|sampled] [--decay 0.2] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
+[--filter qp|sampled] [--decay 0.2] [--post-decay 1] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
 [--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
@@ -32,6 +32,7 @@ def main() -> None:
     parser.add_argument("--filter", default="qp", choices=("qp", "sampled"),
                         help="the CBVF-QP shield, or the sampled-data shield DualShield uses on the lane game")
     parser.add_argument("--decay", type=float, default=None, help="the sampled shield's decay (default: the QP's alpha)")
+    parser.add_argument("--post-decay", type=float, default=None, help="the sampled shield's decay for posts (default: --decay)")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=5)
     parser.add_argument("--suites", default="paper,worst_case_lane")
@@ -48,7 +49,7 @@ def main() -> None:
     if args.filter == "sampled":
         from shield.sampled import SampledDataFilter
 
-        shield = SampledDataFilter(shield, decay=args.decay)
+        shield = SampledDataFilter(shield, decay=args.decay, post_decay=args.post_decay)
     env = gymnasium.make("uturn-v0").unwrapped
     started = time.perf_counter()
     total = crashes = 0

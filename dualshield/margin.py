@@ -21,6 +21,12 @@ Zero unsafe rollouts in ``n`` independent ones bound the violation rate ``p`` by
 ``1 − (1 − confidence)^(1/n)`` at that confidence (``n = 14 000``: ``p ≤ 1e-3`` at
 ``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
 
+:func:`check_post_margin` is the same check for the posts: the EV drawn near the post line
+(posts on both sides of the opening), kept where every post's value is ``≥ δ_post``, no HV,
+the shield (any ``(ego, hvs, posts, u_nom) -> result``) behind the same random nominal, and a
+rollout *unsafe* when the dual-circle clearance to a post went below 0 (the post game's
+failure set).
+
 :func:`reckless_nominal` is the nominal of the other check of the shield on its own
 (``benchmarks/reckless_shield.py``): one that crashes without it.
 """
@@ -47,11 +53,12 @@ from highway_uturn.constants import (
     Y_MAX,
     Y_MIN,
 )
-from highway_uturn.geometry import hv_clearance_footprint
+from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import held_control_flow, wrap_angle
 
 NOMINAL_HOLD_STEPS = 10  # the random nominal control is redrawn once a second
 GAP_RANGE = (-8.0, 12.0)  # x_ev − x_hv of the sampled states (m)
+POST_X_MARGIN = 3.0  # m: the post check draws the EV this far beyond the sampled posts' x range
 
 
 @dataclass(frozen=True)
@@ -167,3 +174,87 @@ def check_margin(vfs: Any, delta: float, n: int, seed: int = 0, horizon_s: float
         if clearance < best:
             best, worst = clearance, (ego, hv)
     return MarginCheck(float(delta), n, collisions, unsafe, drawn, best, worst)
+
+
+@dataclass(frozen=True)
+class PostMarginCheck:
+    """The outcome of :func:`check_post_margin`: ``rollouts`` from states with every post value
+    ``≥ delta``, ``unsafe`` those whose dual-circle clearance to a post went below 0, ``drawn``
+    states drawn to find them, the smallest clearance (m) and the start ``worst (4,)`` that
+    reached it."""
+
+    delta: float
+    rollouts: int
+    unsafe: int
+    drawn: int
+    min_clearance: float
+    worst: np.ndarray
+
+    def violation_bound(self, confidence: float = 1 - 1e-6) -> float:
+        """As :meth:`MarginCheck.violation_bound`."""
+        if self.unsafe:
+            return math.inf
+        return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
+
+
+def sample_post_states(post_vf: Any, posts: np.ndarray, n: int, delta: float, rng: np.random.Generator,
+                       batch: int = 4096) -> tuple[np.ndarray, int]:
+    """``n`` EV states ``(n, 4)`` near ``posts (P, 2)`` with every post value ``≥ δ``, and how many
+    were drawn: ``x`` within :data:`POST_X_MARGIN` of the posts, ``y`` on the road, any heading
+    and speed."""
+    from shield.relative import post_relative_state
+
+    posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
+    x_lo, x_hi = posts[:, 0].min() - POST_X_MARGIN, posts[:, 0].max() + POST_X_MARGIN
+    egos, drawn = [], 0
+    while sum(len(e) for e in egos) < n:
+        ego = np.column_stack([
+            rng.uniform(x_lo, x_hi, batch), rng.uniform(Y_MIN, Y_MAX, batch),
+            rng.uniform(-math.pi, math.pi, batch), rng.uniform(SPEED_MIN, SPEED_MAX, batch),
+        ])
+        values = np.asarray(post_vf.value(post_relative_state(ego[:, None, :].astype(np.float32), posts[None])))
+        egos.append(ego[values.min(axis=1) >= delta])
+        drawn += batch
+    return np.concatenate(egos)[:n], drawn
+
+
+def post_rollout(shield: Any, ego: np.ndarray, posts: np.ndarray, steps: int, rng: np.random.Generator,
+                 substeps: int = 4) -> float:
+    """One closed-loop rollout among ``posts (P, 2)`` with no HV; the smallest dual-circle
+    clearance (m) to any post, checked ``substeps`` times a step."""
+    no_hvs = np.zeros((0, 4))
+    clearance = float(post_clearance_footprint(ego[None], posts).min())
+    nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+    for k in range(steps):
+        if k % NOMINAL_HOLD_STEPS == 0:
+            nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
+        u = shield(ego, no_hvs, posts, nominal).control
+        for j in range(1, substeps + 1):
+            ego_t = held_control_flow(ego, u, DT * j / substeps, box=EV_CONTROL_BOX)
+            clearance = min(clearance, float(post_clearance_footprint(ego_t[None], posts).min()))
+        ego = ego_t
+    return clearance
+
+
+def check_post_margin(shield: Any, post_vf: Any, posts: np.ndarray, delta: float, n: int, seed: int = 0,
+                      horizon_s: float = 5.0) -> PostMarginCheck:
+    """Run ``n`` rollouts of ``horizon_s`` of ``shield`` among ``posts`` from sampled states whose
+    post values are all ``≥ δ`` (module docstring); ``post_vf`` is the shield's post value
+    function."""
+    if not (math.isfinite(delta) and delta >= 0):
+        raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    posts = np.asarray(posts, dtype=float).reshape(-1, 2)
+    if len(posts) == 0:
+        raise ValueError("the post check needs at least one post")
+    rng = np.random.default_rng(seed)
+    egos, drawn = sample_post_states(post_vf, posts, n, delta, rng)
+    steps = int(round(horizon_s / DT))
+    unsafe, best, worst = 0, math.inf, egos[0]
+    for ego in egos:
+        clearance = post_rollout(shield, ego, posts, steps, rng)
+        unsafe += clearance < 0.0
+        if clearance < best:
+            best, worst = clearance, ego
+    return PostMarginCheck(float(delta), n, unsafe, drawn, best, worst)

@@ -280,6 +280,7 @@ def make_dualshield(
     post_value_margin: float | None = None,
     sampled_shield: bool = False,
     decay: float | None = None,
+    post_decay: float | None = None,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -290,7 +291,7 @@ def make_dualshield(
     ``"lane"``, ``t_hj=None`` the paper's 1 s horizon, ``solver=None`` the game's default);
     ``shield`` defaults to ``SafetyFilter.from_value_functions(value_functions,
     n_posts=options.shield_posts)`` with ``k_alpha``, ``value_margin`` and ``post_value_margin``
-    where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay``) if
+    where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay`` and ``post_decay``) if
     ``sampled_shield`` (the lane game only). ``config_overrides`` (e.g. ``n_samples=200``)
     replace fields of ``config``; an unknown name raises ``ValueError``. On the lane game
     :func:`make_dualshield_lane` holds the settings that work behind its certificate.
@@ -308,7 +309,7 @@ def make_dualshield(
         if sampled_shield:
             from shield.sampled import SampledDataFilter
 
-            shield = SampledDataFilter(shield, decay=decay)
+            shield = SampledDataFilter(shield, decay=decay, post_decay=post_decay)
     return DiffusionPlanner(
         "dualshield",
         _config_with(config, config_overrides),
@@ -355,6 +356,7 @@ LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
 # one hold) the EV rides the margin, where the interpolant's off-node error shows most often
 # (docs/value_functions.md, "The certificate DualShield uses").
 LANE_DECAY = 0.2
+LANE_POST_DECAY = None
 
 
 def make_dualshield_lane(
@@ -369,6 +371,7 @@ def make_dualshield_lane(
     value_margin: float | None = None,
     post_value_margin: float = LANE_POST_VALUE_MARGIN,
     decay: float = LANE_DECAY,
+    post_decay: float | None = LANE_POST_DECAY,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -380,5 +383,5 @@ def make_dualshield_lane(
     return make_dualshield(
         value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
         solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,
-        decay=decay, values_fn=values_fn, **config_overrides,
+        decay=decay, post_decay=post_decay, values_fn=values_fn, **config_overrides,
     )

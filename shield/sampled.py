@@ -86,6 +86,9 @@ class SampledDataFilter:
     the base filter's ``α``. ``decay = 1`` is the least restrictive sound condition of a
     discrete-time certificate (the next value ``≥ δ``): the one-hold programme guarantees no
     more, and a rate limit would veto manoeuvres that stay certified but approach the margin.
+    ``post_decay``: the same for the post constraints (``None``: as ``decay``). A post does
+    not move, so its value falls only as fast as the EV closes in; a rate limit there slows
+    every U-turn through the opening, and the post game's error is not the lane game's.
     """
 
     base: Any
@@ -93,28 +96,33 @@ class SampledDataFilter:
     n_a: int = 5
     mid: str = "failure"
     decay: float | None = None
+    post_decay: float | None = None
     _u: np.ndarray = field(init=False, repr=False)
     _d: jax.Array = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mid not in MID_CHECKS:
             raise ValueError(f"mid must be one of {MID_CHECKS}, got {self.mid!r}")
-        if self.decay is not None and not 0.0 < self.decay <= 1.0:
-            raise ValueError(f"decay must be in (0, 1] or None, got {self.decay!r}")
+        for name in ("decay", "post_decay"):
+            value = getattr(self, name)
+            if value is not None and not 0.0 < value <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1] or None, got {value!r}")
         if hv_game(self.base.hv_vf).name != "lane":
             raise ValueError("the sampled-data filter checks the lane game only")
         self._u = control_set(EV_CONTROL_BOX, self.n_w, self.n_a).astype(np.float32)
         self._d = jnp.asarray(DISTURBANCES, jnp.float32)
 
-    def required(self, h: Any) -> np.ndarray:
-        """``h⁺`` needed from ``h`` (elementwise). At or above the margin ``h − dt·α(h)`` (or
+    def required(self, h: Any, post: bool = False) -> np.ndarray:
+        """``h⁺`` needed from ``h`` (elementwise) of an HV constraint (``post``: of a post
+        constraint, at ``post_decay``). At or above the margin ``h − dt·α(h)`` (or
         ``(1 − decay) h``), and at least 0. Below it (``h < 0``, ``α(h) < 0``) always the base
         filter's recovery ``h − dt·α(h) > h``: ``decay`` says how fast ``V`` may approach the
         margin, not how fast it must return (asking for ``h⁺ ≥ 0`` at once is mostly
         infeasible and hands the EV to the most-recovering candidate, whatever the nominal)."""
         h = np.asarray(h, dtype=float)
+        decay = self.decay if not post or self.post_decay is None else self.post_decay
         recovery = h - DT * np.asarray(self.base.alpha(h), dtype=float)
-        approach = recovery if self.decay is None else (1.0 - self.decay) * h
+        approach = recovery if decay is None else (1.0 - decay) * h
         return np.where(h >= 0, np.maximum(approach, 0.0), recovery)
 
     def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> "SampledResult":
@@ -124,20 +132,23 @@ class SampledDataFilter:
         delta, post_delta = self.base.value_margin, self.base.post_value_margin
         ego32 = jnp.asarray(np.asarray(ego, np.float32))
         cand = jnp.asarray(candidates)
-        h_now, h_next = [], []  # one entry per constraint: h (scalar), h⁺ (U,)
+        h_now, h_next, is_post = [], [], []  # one entry per constraint: h (scalar), h⁺ (U,), a post?
         for hv in np.asarray(hvs, np.float32).reshape(-1, 4):
             h_now.append(float(self.base.hv_vf.value_between(ego32, jnp.asarray(hv))) - delta)
             h_next.append(np.asarray(worst_next_values(self.base.hv_vf, ego32, jnp.asarray(hv), cand, self._d, mid=self.mid)) - delta)
+            is_post.append(False)
         posts = np.asarray(posts, np.float32).reshape(-1, 2)
         if self.base.n_posts > 0 and len(posts):
             near = jnp.asarray(posts[nearest_posts(np.asarray(ego, float), posts, self.base.n_posts)])
             now = np.asarray(self.base.post_vf.value(post_relative_state(ego32[None], near)))
             h_now.extend(now - post_delta)
             h_next.extend((np.asarray(next_post_values(self.base.post_vf, ego32, near, cand)) - post_delta).T)
+            is_post.extend([True] * len(now))
         if not h_now:
             return SampledResult(clipped.astype(float), res, True, np.inf, np.inf, 0.0)
         h = np.asarray(h_now)
-        need = self.required(h)
+        is_post = np.asarray(is_post)
+        need = np.where(is_post, self.required(h, post=True), self.required(h))
         short = np.stack(h_next, axis=1) - need[None, :]  # (U, constraints): ≥ 0 where met
         slack = np.min(short, axis=1)  # (U,): the worst constraint
         ok = slack >= 0

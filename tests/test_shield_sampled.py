@@ -25,6 +25,8 @@ def test_refuses_a_bad_decay_and_the_paper_game(base, tiny_value_functions):
     for decay in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match="decay"):
             SampledDataFilter(base, decay=decay)
+        with pytest.raises(ValueError, match="post_decay"):
+            SampledDataFilter(base, post_decay=decay)
     with pytest.raises(ValueError, match="lane game only"):
         SampledDataFilter(SafetyFilter.from_value_functions(tiny_value_functions))
 
@@ -35,6 +37,11 @@ def test_requirement(base):
     assert recovery > -0.2  # below the margin every requirement is a recovery, at the base α
     np.testing.assert_allclose(SampledDataFilter(base, decay=1.0).required(h), [recovery, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(SampledDataFilter(base, decay=0.25).required(h), [recovery, 0.0, 0.0375, 0.3])
+    # posts have their own decay; without one they take the HVs'
+    split = SampledDataFilter(base, decay=0.25, post_decay=1.0)
+    np.testing.assert_allclose(split.required(h, post=True), [recovery, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(split.required(h), [recovery, 0.0, 0.0375, 0.3])
+    np.testing.assert_allclose(SampledDataFilter(base, decay=0.25).required(h, post=True), [recovery, 0.0, 0.0375, 0.3])
     by_alpha = SampledDataFilter(base).required(h)
     expected = h - DT * base.alpha(h)
     np.testing.assert_allclose(by_alpha, np.where(h >= 0, np.maximum(expected, 0.0), expected))
@@ -101,3 +108,16 @@ def _vfs(base):
     from types import SimpleNamespace
 
     return SimpleNamespace(hv=base.hv_vf, post=base.post_vf)
+
+
+def test_post_decay_only_touches_the_post_constraints(base):
+    """With posts only, the filter follows ``post_decay``: at a post 1.5 m ahead at 2.5 m/s a
+    rate limit (0.2 of h per hold) changes full throttle where ``post_decay = 1`` asks only for
+    the next value to stay above the margin; the requirement reported is the post one."""
+    post = POSTS_XY[np.argmin(POSTS_XY[:, 0])]
+    ego = np.array([post[0] - 3.0, post[1] + 0.8, 0.0, 1.0])
+    nominal = np.array([0.0, 1.0])
+    slow = SampledDataFilter(base, decay=1.0, post_decay=0.2)(ego, NO_HVS, POSTS_XY, nominal)
+    free = SampledDataFilter(base, decay=0.2, post_decay=1.0)(ego, NO_HVS, POSTS_XY, nominal)
+    assert free.need == pytest.approx(0.0) and slow.need == pytest.approx(0.8 * slow.h, rel=1e-5)
+    assert free.h_plus >= 0.0
