@@ -58,7 +58,7 @@ import math
 import time as _time
 from dataclasses import dataclass
 from functools import partial
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -257,26 +257,33 @@ def _q_values(values: jax.Array, mid_failure: jax.Array, plan_arrays: dict, plan
 class DiscreteLaneGame:
     """The one-hold operator of the lane game on ``grid`` (see the module docstring).
 
-    ``failure`` ``(grid.shape)`` is ``l`` at the nodes, ``mid_failure`` ``(U,) + grid.shape``
+    ``failure`` (the argument) maps lattice states ``(..., 5)`` to ``l``: the lane game's
+    :func:`shield.lane.lane_failure` by default; any failure set of the EV's pose works the same
+    way, e.g. a static obstacle with the "HV" at rest (disturbances ``[[0, 0]]``).
+    ``failure`` (the attribute) ``(grid.shape)`` is ``l`` at the nodes, ``mid_failure`` ``(U,) + grid.shape``
     ``min_d l(x_mid(u, d))``; :meth:`step` is ``V ↦ V_{k+1}`` and :meth:`q_values` the per-control
     worst case, both jitted.
     """
 
     def __init__(self, grid: GameGrid, controls: np.ndarray = CONTROLS, disturbances: np.ndarray = DISTURBANCES,
-                 band: LaneBand = DEFAULT_BAND, dt: float = DT) -> None:
+                 band: LaneBand = DEFAULT_BAND, dt: float = DT, failure: Callable[[jax.Array], jax.Array] | None = None
+                 ) -> None:
         if tuple(grid.periodic) != (False, False, True, False, False):
             raise ValueError(f"the lane game's lattice has a periodic heading (axis 2) only, got {grid.periodic}")
         if not (math.isclose(grid.lo[3], SPEED_MIN) and math.isclose(grid.hi[3], SPEED_MAX)
                 and math.isclose(grid.lo[4], SPEED_MIN) and math.isclose(grid.hi[4], SPEED_MAX)):
             raise ValueError("the discrete lane game needs both speed axes on the speed bounds (no clamping there)")
         self.grid, self.dt, self.band = grid, float(dt), band
+        # l on lattice states (..., 5); the lane game's by default. Any failure set of the EV's
+        # world pose works the same way (e.g. a static obstacle with the "HV" held at rest).
+        self.failure_fn = partial(lane_failure, band=band) if failure is None else failure
         self.controls = np.asarray(controls, dtype=float)
         self.disturbances = np.asarray(disturbances, dtype=float)
         self.plan = _plan(grid, self.controls, self.disturbances, self.dt)
         self._arrays = {"y": jnp.asarray(self.plan.y_weights, jnp.float32),
                         "s": jnp.asarray(self.plan.s_weights, jnp.float32)}
         nodes = _nodes(grid)
-        self.failure = lane_failure(nodes, band)
+        self.failure = self.failure_fn(nodes)
         self.mid_failure = self._mid_failure(nodes)
         plan = self.plan
         self._q = jax.jit(partial(_q_values, plan=plan, reduce=False))
@@ -291,7 +298,7 @@ class DiscreteLaneGame:
                 s = nodes[..., 0] + m[None, None, ..., 0]
                 y = nodes[..., 1] + m[None, None, ..., 1]
                 psi = jnp.broadcast_to(m[None, None, ..., 2], s.shape)
-                return lane_failure(jnp.stack([s, y, psi, nodes[..., 3], nodes[..., 4]], axis=-1), self.band)
+                return self.failure_fn(jnp.stack([s, y, psi, nodes[..., 3], nodes[..., 4]], axis=-1))
 
             return jnp.min(jax.lax.map(per_d, mid_u), axis=0)
 
@@ -327,7 +334,8 @@ class DiscreteSolveResult:
 
 def solve(grid: GameGrid, controls: np.ndarray = CONTROLS, disturbances: np.ndarray = DISTURBANCES,
           tolerance: float = TOLERANCE, max_iterations: int | None = None, progress: bool = True,
-          band: LaneBand = DEFAULT_BAND) -> DiscreteSolveResult:
+          band: LaneBand = DEFAULT_BAND, failure: Callable[[jax.Array], jax.Array] | None = None
+          ) -> DiscreteSolveResult:
     """Iterate the one-hold operator from ``V_0 = l`` until ``max |V_{k+1} − V_k| ≤ tolerance``
     (at most ``max_iterations``, default :data:`MAX_ITERATIONS`).
 
@@ -340,7 +348,7 @@ def solve(grid: GameGrid, controls: np.ndarray = CONTROLS, disturbances: np.ndar
         raise ValueError(f"tolerance must be a finite number > 0 (m), got {tolerance!r}")
     max_iterations = MAX_ITERATIONS if max_iterations is None else int(max_iterations)
     start = _time.perf_counter()
-    game = DiscreteLaneGame(grid, controls, disturbances, band)
+    game = DiscreteLaneGame(grid, controls, disturbances, band, failure=failure)
     values = game.failure
     bar = None
     if progress:

@@ -115,3 +115,29 @@ def test_cache_keys_and_refusals(tiny_discrete, shield_cache_dir, tmp_path, monk
     with pytest.raises(precompute.NotConvergedError, match="nothing was cached"):
         load_or_compute("lane", "tiny", cache_dir=tmp_path, progress=False, solver="discrete")
     assert not any(tmp_path.iterdir())
+
+
+def test_a_static_obstacle_is_solved_with_its_own_failure_function():
+    """The operator takes any failure set of the EV's pose (``failure``): one post at the origin,
+    the "HV" at rest (``c = 0``). At rest beside the post the value is the clearance itself; at
+    4 m/s 1.25 m short of it and heading at it no held control avoids it (stopping takes 8 m, the
+    tightest turn a radius of 3.8 m), though the clearance there is still positive."""
+    import jax.numpy as jnp
+
+    from highway_uturn.geometry import post_clearance_footprint
+    from shield.grids import GameGrid
+
+    def failure(x):
+        return post_clearance_footprint(x[..., :3], jnp.zeros(2), jnp)
+
+    grid = GameGrid(shape=(25, 17, 16, 5, 2), lo=(-4.0, -2.0, 0.0, 0.0, 0.0), hi=(4.0, 2.0, 2 * math.pi, 4.0, 4.0),
+                    periodic=(False, False, True, False, False), accuracy="low")
+    result = discrete.solve(grid, disturbances=np.array([[0.0, 0.0]]), failure=failure, progress=False)
+    game = discrete.DiscreteLaneGame(grid, disturbances=np.array([[0.0, 0.0]]), failure=failure)
+    assert np.all(result.values <= np.asarray(game.failure) + 1e-6)
+    assert not np.allclose(np.asarray(game.failure), np.asarray(lane_failure(discrete._nodes(grid))))
+    vf = ValueFunction.from_lattice(result.values, grid, packed_axes=0)
+    at_rest = np.array([-2.0, 0.0, 0.0, 0.0, 0.0], np.float32)  # a node: 2 m west, stopped
+    rushing = np.array([-1.25, 0.0, 0.0, 4.0, 0.0], np.float32)  # 0.6 m of clearance, 4 m/s
+    assert float(vf.value(jnp.asarray(at_rest))) == pytest.approx(float(failure(jnp.asarray(at_rest))), abs=1e-5)
+    assert float(failure(jnp.asarray(rushing))) > 0 > float(vf.value(jnp.asarray(rushing)))
