@@ -2,7 +2,8 @@
 
 ``dualshield precompute --grid {tiny,default,paper} [--game paper|lane]`` solves (or validates,
 when already cached) both value functions of the game — EV–HV (relative or lane-aware) and
-EV–post — and prints where the files are.
+EV–post; for the lane game also the post row (:mod:`shield.post_row`) — and prints where the
+files are.
 """
 
 from __future__ import annotations
@@ -46,4 +47,10 @@ def run(args: argparse.Namespace) -> int:
                    if meta["t_hj"] is None else f"T_hj {meta['t_hj']:g} s")
         print(f"{game}: {meta['path']}  (grid {tuple(vf.shape)}, {meta['accuracy']}, {horizon}, "
               f"computed in {meta['compute_seconds']} s)")
+    if converged:  # the lane DualShield's shield checks the posts by the row's value
+        from shield.post_row import load_post_row
+
+        meta = load_post_row(args.grid, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force).vf.metadata
+        print(f"post row: {meta['path']}  (grid {tuple(meta['grid']['shape'])}, converged after "
+              f"{meta['converged_after_s']:g} s (max |dV| {meta['residual']:.2g}), computed in {meta['compute_seconds']} s)")
     return 0

@@ -281,6 +281,7 @@ def make_dualshield(
     sampled_shield: bool = False,
     decay: float | None = None,
     post_decay: float | None = None,
+    post_row: Any = None,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -291,7 +292,8 @@ def make_dualshield(
     ``"lane"``, ``t_hj=None`` the paper's 1 s horizon, ``solver=None`` the game's default);
     ``shield`` defaults to ``SafetyFilter.from_value_functions(value_functions,
     n_posts=options.shield_posts)`` with ``k_alpha``, ``value_margin`` and ``post_value_margin``
-    where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay`` and ``post_decay``) if
+    where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay``, ``post_decay`` and
+    ``post_row``, a :class:`shield.post_row.PostRow` for the posts' certificate) if
     ``sampled_shield`` (the lane game only). ``config_overrides`` (e.g. ``n_samples=200``)
     replace fields of ``config``; an unknown name raises ``ValueError``. On the lane game
     :func:`make_dualshield_lane` holds the settings that work behind its certificate.
@@ -309,7 +311,7 @@ def make_dualshield(
         if sampled_shield:
             from shield.sampled import SampledDataFilter
 
-            shield = SampledDataFilter(shield, decay=decay, post_decay=post_decay)
+            shield = SampledDataFilter(shield, decay=decay, post_decay=post_decay, post_row=post_row)
     return DiffusionPlanner(
         "dualshield",
         _config_with(config, config_overrides),
@@ -356,7 +358,6 @@ LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
 # one hold) the EV rides the margin, where the interpolant's off-node error shows most often
 # (docs/value_functions.md, "The certificate DualShield uses").
 LANE_DECAY = 0.2
-LANE_POST_DECAY = None
 
 
 def make_dualshield_lane(
@@ -371,7 +372,8 @@ def make_dualshield_lane(
     value_margin: float | None = None,
     post_value_margin: float = LANE_POST_VALUE_MARGIN,
     decay: float = LANE_DECAY,
-    post_decay: float | None = LANE_POST_DECAY,
+    post_decay: float | None = None,
+    post_row: bool = True,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -379,9 +381,16 @@ def make_dualshield_lane(
     the lane certificate's value functions (``solver=None``: the game's default, the one-hold
     programme), the sampled-data shield (:class:`shield.sampled.SampledDataFilter`) with
     ``decay`` (the share of ``V − δ`` one hold may lose), and the cost and proposals
-    of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`."""
+    of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`. ``post_row``: the shield checks the
+    posts by the row's value function (:func:`shield.post_row.load_post_row` on ``grid``'s
+    lattice, built and cached on first use) instead of post by post."""
+    row = None
+    if post_row and shield is None:
+        from shield.post_row import load_post_row
+
+        row = load_post_row(grid)
     return make_dualshield(
         value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
         solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,
-        decay=decay, post_decay=post_decay, values_fn=values_fn, **config_overrides,
+        decay=decay, post_decay=post_decay, post_row=row, values_fn=values_fn, **config_overrides,
     )
