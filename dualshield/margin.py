@@ -22,7 +22,8 @@ Zero unsafe rollouts in ``n`` independent ones bound the violation rate ``p`` by
 ``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
 
 :func:`check_post_margin` is the same check for the posts: the EV drawn near the post line
-(posts on both sides of the opening), kept where every post's value is ``≥ δ_post``, no HV,
+(posts on both sides of the opening), kept where the certificate's post value (every post's
+value, or the post row's) is ``≥ δ_post``, no HV,
 the shield (any ``(ego, hvs, posts, u_nom) -> result``) behind the same random nominal, and a
 rollout *unsafe* when the dual-circle clearance to a post went below 0 (the post game's
 failure set).
@@ -197,13 +198,26 @@ class PostMarginCheck:
         return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
 
 
-def sample_post_states(post_vf: Any, posts: np.ndarray, n: int, delta: float, rng: np.random.Generator,
-                       batch: int = 4096) -> tuple[np.ndarray, int]:
-    """``n`` EV states ``(n, 4)`` near ``posts (P, 2)`` with every post value ``≥ δ``, and how many
-    were drawn: ``x`` within :data:`POST_X_MARGIN` of the posts, ``y`` on the road, any heading
-    and speed."""
+def per_post_value(post_vf: Any, posts: np.ndarray) -> Any:
+    """``value(egos (n, 4)) -> (n,)``: the smallest of the single-post values over ``posts (P, 2)``
+    (the post game read post by post)."""
     from shield.relative import post_relative_state
 
+    posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
+
+    def value(egos: np.ndarray) -> np.ndarray:
+        values = post_vf.value(post_relative_state(np.asarray(egos, np.float32)[:, None, :], posts[None]))
+        return np.asarray(values).min(axis=1)
+
+    return value
+
+
+def sample_post_states(value: Any, posts: np.ndarray, n: int, delta: float, rng: np.random.Generator,
+                       batch: int = 4096) -> tuple[np.ndarray, int]:
+    """``n`` EV states ``(n, 4)`` near ``posts (P, 2)`` with ``value(egos) ≥ δ`` (the
+    certificate's own post value: :func:`per_post_value`, or a post row's ``value``), and how
+    many were drawn: ``x`` within :data:`POST_X_MARGIN` of the posts, ``y`` on the road, any
+    heading and speed."""
     posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
     x_lo, x_hi = posts[:, 0].min() - POST_X_MARGIN, posts[:, 0].max() + POST_X_MARGIN
     egos, drawn = [], 0
@@ -212,8 +226,7 @@ def sample_post_states(post_vf: Any, posts: np.ndarray, n: int, delta: float, rn
             rng.uniform(x_lo, x_hi, batch), rng.uniform(Y_MIN, Y_MAX, batch),
             rng.uniform(-math.pi, math.pi, batch), rng.uniform(SPEED_MIN, SPEED_MAX, batch),
         ])
-        values = np.asarray(post_vf.value(post_relative_state(ego[:, None, :].astype(np.float32), posts[None])))
-        egos.append(ego[values.min(axis=1) >= delta])
+        egos.append(ego[np.asarray(value(ego)) >= delta])
         drawn += batch
     return np.concatenate(egos)[:n], drawn
 
@@ -236,11 +249,11 @@ def post_rollout(shield: Any, ego: np.ndarray, posts: np.ndarray, steps: int, rn
     return clearance
 
 
-def check_post_margin(shield: Any, post_vf: Any, posts: np.ndarray, delta: float, n: int, seed: int = 0,
+def check_post_margin(shield: Any, value: Any, posts: np.ndarray, delta: float, n: int, seed: int = 0,
                       horizon_s: float = 5.0) -> PostMarginCheck:
-    """Run ``n`` rollouts of ``horizon_s`` of ``shield`` among ``posts`` from sampled states whose
-    post values are all ``≥ δ`` (module docstring); ``post_vf`` is the shield's post value
-    function."""
+    """Run ``n`` rollouts of ``horizon_s`` of ``shield`` among ``posts`` from sampled states with
+    ``value(egos) ≥ δ`` (module docstring); ``value`` is the shield's post certificate
+    (:func:`per_post_value`, or :meth:`shield.post_row.PostRow.value`)."""
     if not (math.isfinite(delta) and delta >= 0):
         raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
     if n < 1:
@@ -249,7 +262,7 @@ def check_post_margin(shield: Any, post_vf: Any, posts: np.ndarray, delta: float
     if len(posts) == 0:
         raise ValueError("the post check needs at least one post")
     rng = np.random.default_rng(seed)
-    egos, drawn = sample_post_states(post_vf, posts, n, delta, rng)
+    egos, drawn = sample_post_states(value, posts, n, delta, rng)
     steps = int(round(horizon_s / DT))
     unsafe, best, worst = 0, math.inf, egos[0]
     for ego in egos:

@@ -12,6 +12,7 @@ from dualshield.margin import (
     PostMarginCheck,
     check_margin,
     check_post_margin,
+    per_post_value,
     post_rollout,
     rollout,
     sample_post_states,
@@ -71,7 +72,7 @@ def test_post_samples_respect_the_margin(tiny_lane_value_functions):
     from shield.relative import post_relative_state
 
     post_vf = tiny_lane_value_functions.post
-    egos, drawn = sample_post_states(post_vf, POSTS_XY, 200, 0.2, np.random.default_rng(0))
+    egos, drawn = sample_post_states(per_post_value(post_vf, POSTS_XY), POSTS_XY, 200, 0.2, np.random.default_rng(0))
     assert egos.shape == (200, 4) and drawn >= 200
     values = np.asarray(post_vf.value(post_relative_state(egos[:, None, :].astype(np.float32),
                                                           POSTS_XY[None].astype(np.float32))))
@@ -93,8 +94,9 @@ def test_post_rollouts_detect_a_hit_and_the_shield_avoids_it(tiny_lane_value_fun
 
     assert post_rollout(_Throttle(), ego, POSTS_XY, 20, np.random.default_rng(0)) < 0
     shield = SafetyFilter.from_value_functions(tiny_lane_value_functions, post_value_margin=0.2)
-    result = check_post_margin(shield, tiny_lane_value_functions.post, POSTS_XY, 0.2, 10, seed=1, horizon_s=2.0)
+    value = per_post_value(tiny_lane_value_functions.post, POSTS_XY)
+    result = check_post_margin(shield, value, POSTS_XY, 0.2, 10, seed=1, horizon_s=2.0)
     assert result.rollouts == 10 and result.drawn >= 10 and result.unsafe <= 10
     assert (result.unsafe > 0) == (result.min_clearance < 0)
     with pytest.raises(ValueError, match="post"):
-        check_post_margin(shield, tiny_lane_value_functions.post, np.zeros((0, 2)), 0.2, 10)
+        check_post_margin(shield, value, np.zeros((0, 2)), 0.2, 10)

@@ -333,3 +333,21 @@ def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_valu
     assert make_dualshield(tiny_lane_value_functions, config=SMALL).anchors(ego) is None
     with pytest.raises(ValueError, match="proposal_speeds"):
         PlannerOptions(proposal_speeds=(5.0,))
+
+
+def test_the_lane_dualshield_checks_the_posts_by_the_row(tiny_lane_value_functions, shield_cache_dir, monkeypatch):
+    """``make_dualshield_lane`` hands the post row of its grid to the sampled filter (and does not
+    build one for a shield of the caller's, or with ``post_row=False``)."""
+    from planners import diffusion_planner
+    from shield import post_row
+
+    row = post_row.load_post_row("tiny", cache_dir=shield_cache_dir, progress=False)
+    asked = []
+    monkeypatch.setattr(post_row, "load_post_row", lambda grid: asked.append(grid) or row)
+    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL)
+    assert planner.shield.post_row is row and asked == ["tiny"]
+    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL,
+                                                  post_row=False).shield.post_row is None
+    own = planner.shield
+    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, own, grid="tiny", config=SMALL).shield is own
+    assert asked == ["tiny"]
