@@ -1,8 +1,8 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
 Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta D] [--post-delta D]
-[--filter qp|sampled] [--decay 0.2] [--post-decay 1] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
-[--grid default]``.
+[--filter qp|sampled] [--decay 0.2] [--post-decay 1] [--post-row] [--configs 5] [--trials 5]
+[--suites paper,worst_case_lane] [--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
 throttle along the target lane: left alone it runs into HVs and posts. A safety layer that only
@@ -33,6 +33,8 @@ def main() -> None:
                         help="the CBVF-QP shield, or the sampled-data shield DualShield uses on the lane game")
     parser.add_argument("--decay", type=float, default=None, help="the sampled shield's decay (default: the QP's alpha)")
     parser.add_argument("--post-decay", type=float, default=None, help="the sampled shield's decay for posts (default: --decay)")
+    parser.add_argument("--post-row", action="store_true",
+                        help="the sampled shield checks the posts by the post row's value (shield.post_row)")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=5)
     parser.add_argument("--suites", default="paper,worst_case_lane")
@@ -49,7 +51,12 @@ def main() -> None:
     if args.filter == "sampled":
         from shield.sampled import SampledDataFilter
 
-        shield = SampledDataFilter(shield, decay=args.decay, post_decay=args.post_decay)
+        from shield.post_row import load_post_row
+
+        row = load_post_row(args.grid) if args.post_row else None
+        shield = SampledDataFilter(shield, decay=args.decay, post_decay=args.post_decay, post_row=row)
+    elif args.post_row:
+        parser.error("--post-row needs --filter sampled")
     env = gymnasium.make("uturn-v0").unwrapped
     started = time.perf_counter()
     total = crashes = 0
