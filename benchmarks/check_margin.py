@@ -38,6 +38,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
     args = parser.parse_args()
 
+    from dualshield.margin import violation_bound
     from shield import load_value_functions
 
     load_value_functions(args.grid, game=args.game)  # build once, before the workers
@@ -52,7 +53,7 @@ def main() -> None:
     n = sum(r[0] for r in results)
     collisions = sum(r[1] for r in results)
     unsafe = sum(r[2] for r in results)
-    bound = 1 - 1e-6 ** (1 / n) if unsafe == 0 else float("inf")
+    bound = violation_bound(unsafe, n)
     print(f"game {args.game}, grid {args.grid}, delta {args.delta}: {collisions} collisions and {unsafe} unsafe rollouts "
           f"in {n} of {args.horizon:g} s ({time.perf_counter() - started:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6")
 

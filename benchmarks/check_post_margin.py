@@ -57,6 +57,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
     args = parser.parse_args()
 
+    from dualshield.margin import violation_bound
     from shield import load_value_functions
     from shield.post_row import load_post_row
 
@@ -75,7 +76,7 @@ def main() -> None:
         print(f"worker {i} (seed {args.seed + i}): {n} rollouts, {unsafe} unsafe (dual-circle clearance to a post "
               f"< 0), {drawn} states drawn, min clearance {clearance:.3f} m from {worst}")
     n, unsafe = sum(r[0] for r in results), sum(r[1] for r in results)
-    bound = 1 - 1e-6 ** (1 / n) if unsafe == 0 else float("inf")
+    bound = violation_bound(unsafe, n)
     print(f"posts by {args.certificate}, {args.filter} filter (post decay {args.decay}), delta {args.delta}: {unsafe} unsafe rollouts in {n} "
           f"of {args.horizon:g} s ({time.perf_counter() - started:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6")
 

@@ -86,9 +86,15 @@ class MarginCheck:
 
     def violation_bound(self, confidence: float = 1 - 1e-6) -> float:
         """Upper bound on the violation rate at ``confidence`` (zero unsafe rollouts; else +inf)."""
-        if self.unsafe:
-            return math.inf
-        return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
+        return violation_bound(self.unsafe, self.rollouts, confidence)
+
+
+def violation_bound(unsafe: int, rollouts: int, confidence: float = 1 - 1e-6) -> float:
+    """Upper bound on the violation rate at ``confidence`` from ``rollouts`` independent rollouts
+    of which ``unsafe`` were unsafe: ``1 − (1 − confidence)^(1/n)`` if none was, else +inf."""
+    if unsafe:
+        return math.inf
+    return 1.0 - (1.0 - confidence) ** (1.0 / rollouts)
 
 
 def reckless_nominal(observation: dict) -> np.ndarray:
@@ -193,9 +199,7 @@ class PostMarginCheck:
 
     def violation_bound(self, confidence: float = 1 - 1e-6) -> float:
         """As :meth:`MarginCheck.violation_bound`."""
-        if self.unsafe:
-            return math.inf
-        return 1.0 - (1.0 - confidence) ** (1.0 / self.rollouts)
+        return violation_bound(self.unsafe, self.rollouts, confidence)
 
 
 def per_post_value(post_vf: Any, posts: np.ndarray) -> Any:
