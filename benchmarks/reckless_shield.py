@@ -49,9 +49,8 @@ def main() -> None:
     shield = SafetyFilter.from_value_functions(load_value_functions(args.grid, game=args.game), value_margin=args.delta,
                                                post_value_margin=args.post_delta)
     if args.filter == "sampled":
-        from shield.sampled import SampledDataFilter
-
         from shield.post_row import load_post_row
+        from shield.sampled import SampledDataFilter
 
         row = load_post_row(args.grid) if args.post_row else None
         shield = SampledDataFilter(shield, decay=args.decay, post_decay=args.post_decay, post_row=row)

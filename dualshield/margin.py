@@ -157,6 +157,13 @@ def rollout(shield: Any, policy: Any, ego: np.ndarray, hv: np.ndarray, steps: in
     return False, clearance
 
 
+def _check_request(delta: float, n: int) -> None:
+    if not (math.isfinite(delta) and delta >= 0):
+        raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+
+
 def check_margin(vfs: Any, delta: float, n: int, seed: int = 0, horizon_s: float = 5.0,
                  **shield_options: Any) -> MarginCheck:
     """Run ``n`` rollouts of ``horizon_s`` from sampled states with ``V ≥ δ`` (module docstring)
@@ -164,10 +171,7 @@ def check_margin(vfs: Any, delta: float, n: int, seed: int = 0, horizon_s: float
     from shield.adversary import WorstCaseHVPolicy
     from shield.filter import SafetyFilter
 
-    if not (math.isfinite(delta) and delta >= 0):
-        raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
-    if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+    _check_request(delta, n)
     shield = SafetyFilter.from_value_functions(vfs, value_margin=delta, **shield_options)
     policy = WorstCaseHVPolicy(vfs.hv)
     rng = np.random.default_rng(seed)
@@ -258,10 +262,7 @@ def check_post_margin(shield: Any, value: Any, posts: np.ndarray, delta: float, 
     """Run ``n`` rollouts of ``horizon_s`` of ``shield`` among ``posts`` from sampled states with
     ``value(egos) ≥ δ`` (module docstring); ``value`` is the shield's post certificate
     (:func:`per_post_value`, or :meth:`shield.post_row.PostRow.value`)."""
-    if not (math.isfinite(delta) and delta >= 0):
-        raise ValueError(f"delta must be a finite number >= 0, got {delta!r}")
-    if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
+    _check_request(delta, n)
     posts = np.asarray(posts, dtype=float).reshape(-1, 2)
     if len(posts) == 0:
         raise ValueError("the post check needs at least one post")

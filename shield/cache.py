@@ -25,7 +25,7 @@ import tempfile
 import warnings
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -229,7 +229,33 @@ def load_or_compute(
     if solver == "discrete" and (tuple(ev_box) != tuple(EV_CONTROL_BOX) or tuple(hv_box) != tuple(HV_CONTROL_BOX)):
         raise ValueError("the discrete lane game is built for the scenario's control boxes only")
     key = cache_key(game, grid, failure, t_hj, ev_box, hv_box, solver)
-    path = cache_path(key, preset.name, cache_dir)
+    if solver == "discrete" and failure != "footprint":
+        raise ValueError(f"the lane game has the footprint failure set only, got {failure!r}")
+
+    def compute() -> tuple[np.ndarray, dict[str, Any]]:
+        if solver == "discrete":
+            from shield import discrete
+
+            result = discrete.solve(grid, progress=progress)  # raises NotConvergedError: nothing cached
+            return result.values, discrete_info(result, preset.name)
+        result = solve(game, grid, failure, ev_box, hv_box, t_hj, progress=progress)
+        info = _info(result.seconds, preset.name)
+        if converged:
+            info.update(converged_after_s=result.game_seconds, residual=result.residual)
+        return result.values, info
+
+    values, metadata = load_or_solve(cache_path(key, preset.name, cache_dir), key, compute, force, on_corrupt)
+    k = default_packed_axes(grid) if packed_axes is None else packed_axes
+    return ValueFunction.from_lattice(values, grid, metadata, packed_axes=k)
+
+
+def load_or_solve(path: Path, key: dict[str, Any], compute: Callable[[], tuple[np.ndarray, dict[str, Any]]],
+                  force: bool = False, on_corrupt: str = "recompute") -> tuple[np.ndarray, dict[str, Any]]:
+    """``(values, metadata)`` of the cache file ``path`` if it holds a valid lattice for ``key``
+    (unless ``force``); else ``compute() -> (values, info)``, written to ``path`` first (nothing
+    is written if it raises). A corrupt or mismatched file is reported with a warning and
+    computed again (``on_corrupt="raise"``: :class:`CacheError`). ``metadata`` is the key and
+    the info in one flat dict, with the file's ``path``."""
     values = metadata = None
     if path.exists() and not force:
         try:
@@ -237,28 +263,19 @@ def load_or_compute(
         except CacheError as error:
             if on_corrupt == "raise":
                 raise
-            warnings.warn(f"{error}; recomputing it", RuntimeWarning, stacklevel=2)
-    if values is None and solver == "discrete":
-        if failure != "footprint":
-            raise ValueError(f"the lane game has the footprint failure set only, got {failure!r}")
-        from shield import discrete
-
-        result = discrete.solve(grid, progress=progress)  # raises NotConvergedError: nothing cached
-        info = _info(result.seconds, preset.name)
-        info.update(converged_after_s=round(result.game_seconds, 3), iterations=result.iterations,
-                    residual=result.residual)
-        save(path, result.values, key, info)
-        values, metadata = result.values, {"key": key, "info": info}
+            warnings.warn(f"{error}; recomputing it", RuntimeWarning, stacklevel=3)
     if values is None:
-        result = solve(game, grid, failure, ev_box, hv_box, t_hj, progress=progress)
-        info = _info(result.seconds, preset.name)
-        if converged:
-            info.update(converged_after_s=result.game_seconds, residual=result.residual)
-        save(path, result.values, key, info)
-        values, metadata = result.values, {"key": key, "info": info}
-    k = default_packed_axes(grid) if packed_axes is None else packed_axes
-    flat = dict(metadata["key"], **metadata["info"], path=str(path))
-    return ValueFunction.from_lattice(values, grid, flat, packed_axes=k)
+        values, info = compute()
+        save(path, values, key, info)
+        metadata = {"key": key, "info": info}
+    return values, dict(metadata["key"], **metadata["info"], path=str(path))
+
+
+def discrete_info(result: Any, preset_name: str) -> dict[str, Any]:
+    """The cache file's info of a :func:`shield.discrete.solve` result on ``preset_name``."""
+    info = _info(result.seconds, preset_name)
+    info.update(converged_after_s=round(result.game_seconds, 3), iterations=result.iterations, residual=result.residual)
+    return info
 
 
 SETTINGS = ("paper", "lane")  # which pair of games load_value_functions solves

@@ -16,8 +16,8 @@ EV's world ``x`` and ``y`` its world ``y``; ``x⁺ − x`` and ``y⁺ − y`` do
 position, so the solver's slab shifts apply as they are.
 
 The lattice covers the row's x range and :data:`X_MARGIN` beyond, ``y ∈`` :data:`Y_RANGE`
-(the road and a margin; at least :data:`Y_MARGIN` across the row); a query beyond it reads the edge (clamped), a state nearer the row
-with the same heading and speed. Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``;
+(the road and a margin; at least :data:`Y_MARGIN` across the row); a query beyond it reads the
+edge (clamped), a state nearer the row with the same heading and speed. Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``;
 units m, rad, m/s. The value is only valid for the posts it was solved for
 (:meth:`PostRow.matches`).
 """
@@ -25,7 +25,6 @@ units m, rad, m/s. The value is only valid for the posts it was solved for
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any, Callable
 
 import jax
@@ -139,7 +138,7 @@ def load_post_row(preset: str = "default", posts: Any = POSTS_XY, cache_dir: Any
     cache or solved and cached first (a corrupt or mismatched file is reported with a warning and
     solved again, never used; nothing is written unless the solve converged)."""
     from shield import discrete
-    from shield.cache import CacheError, cache_path, load, save
+    from shield.cache import cache_path, discrete_info, load_or_solve
     from shield.value_function import ValueFunction
 
     if preset not in LATTICES:
@@ -147,18 +146,10 @@ def load_post_row(preset: str = "default", posts: Any = POSTS_XY, cache_dir: Any
     posts = np.asarray(posts, dtype=float).reshape(-1, 2)
     grid = row_grid(posts, *LATTICES[preset])
     key = cache_key(grid, posts)
-    path = cache_path(key, preset, cache_dir)
-    values = metadata = None
-    if path.exists() and not force:
-        try:
-            values, metadata = load(path, key)
-        except CacheError as error:
-            warnings.warn(f"{error}; recomputing it", RuntimeWarning, stacklevel=2)
-    if values is None:
+
+    def compute() -> tuple[np.ndarray, dict[str, Any]]:
         result = discrete.solve(grid, disturbances=REST, failure=row_failure(posts), progress=progress)
-        info = {"preset": preset, "compute_seconds": round(result.seconds, 2), "iterations": result.iterations,
-                "converged_after_s": round(result.game_seconds, 3), "residual": result.residual}
-        save(path, result.values, key, info)
-        values, metadata = result.values, {"key": key, "info": info}
-    flat = dict(metadata["key"], **metadata["info"], path=str(path))
-    return PostRow(ValueFunction.from_lattice(values, grid, flat, packed_axes=0), posts)
+        return result.values, discrete_info(result, preset)
+
+    values, metadata = load_or_solve(cache_path(key, preset, cache_dir), key, compute, force)
+    return PostRow(ValueFunction.from_lattice(values, grid, metadata, packed_axes=0), posts)

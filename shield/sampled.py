@@ -173,7 +173,6 @@ class SampledDataFilter:
         return SampledResult(candidates[i].astype(float), res, bool(ok.any()), float(h.min()),
                              float(h_next[worst][i]), float(need[worst]))
 
-
     def _row_matches(self, posts: np.ndarray) -> bool:
         if self.post_row.matches(posts):
             return True
