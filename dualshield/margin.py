@@ -59,6 +59,7 @@ from highway_uturn.kinematics import held_control_flow, wrap_angle
 
 NOMINAL_HOLD_STEPS = 10  # the random nominal control is redrawn once a second
 GAP_RANGE = (-8.0, 12.0)  # x_ev − x_hv of the sampled states (m)
+SCENE_X_RANGE = (-10.0, 6.0)  # the backup check's HV x (m): the scene slides along the posts
 POST_X_MARGIN = 3.0  # m: the post check draws the EV this far beyond the sampled posts' x range
 
 
@@ -137,20 +138,28 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def rollout(shield: Any, policy: Any, ego: np.ndarray, hv: np.ndarray, steps: int,
-            rng: np.random.Generator, substeps: int = 4) -> tuple[bool, float]:
-    """One closed-loop rollout; ``(collided, min dual-circle clearance)``."""
-    no_posts = np.zeros((0, 2))
-    clearance = float(hv_clearance_footprint(ego, hv))
+            rng: np.random.Generator, substeps: int = 4, posts: Any = None) -> tuple[bool, float]:
+    """One closed-loop rollout; ``(collided, min dual-circle clearance)`` to the HV and to
+    ``posts (P, 2)`` (none by default). A shield with a ``reset()`` is reset first."""
+    posts = np.zeros((0, 2)) if posts is None else np.asarray(posts, dtype=float).reshape(-1, 2)
+    if hasattr(shield, "reset"):
+        shield.reset()
+
+    def clearance_at(ego_t: np.ndarray, hv_t: np.ndarray) -> float:
+        to_posts = float(post_clearance_footprint(ego_t[None], posts).min()) if len(posts) else math.inf
+        return min(float(hv_clearance_footprint(ego_t, hv_t)), to_posts)
+
+    clearance = clearance_at(ego, hv)
     nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
     for k in range(steps):
         if k % NOMINAL_HOLD_STEPS == 0:
             nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
-        u = shield(ego, hv[None], no_posts, nominal).control
+        u = shield(ego, hv[None], posts, nominal).control
         u_h = np.asarray(policy(hv, ego), dtype=float)
         for j in range(1, substeps + 1):
             t = DT * j / substeps
             ego_t, hv_t = held_control_flow(ego, u, t, box=EV_CONTROL_BOX), held_control_flow(hv, u_h, t, box=HV_CONTROL_BOX)
-            clearance = min(clearance, float(hv_clearance_footprint(ego_t, hv_t)))
+            clearance = min(clearance, clearance_at(ego_t, hv_t))
             if _overlap(ego_t, hv_t):
                 return True, clearance
         ego, hv = ego_t, hv_t
@@ -276,3 +285,46 @@ def check_post_margin(shield: Any, value: Any, posts: np.ndarray, delta: float, 
         if clearance < best:
             best, worst = clearance, ego
     return PostMarginCheck(float(delta), n, unsafe, drawn, best, worst)
+
+
+def sample_certified_states(certified: Any, posts: np.ndarray, n: int, rng: np.random.Generator,
+                            batch: int = 32) -> tuple[np.ndarray, np.ndarray, int]:
+    """``n`` pairs ``(ego (n, 4), hv (n, 4))`` where ``certified(egos (B, 4), hvs (B, 1, 4),
+    posts) -> (B,) bool`` holds, and how many were drawn: the HV on its lane's centre at an x of
+    :data:`SCENE_X_RANGE`, any speed; the EV ``GAP_RANGE`` from it, on the road, any heading and
+    speed."""
+    egos, hvs, drawn = [], [], 0
+    while sum(len(e) for e in egos) < n:
+        hv = np.column_stack([rng.uniform(*SCENE_X_RANGE, batch), np.full(batch, LOWER_LANE_Y), np.zeros(batch),
+                              rng.uniform(SPEED_MIN, SPEED_MAX, batch)])
+        ego = np.column_stack([
+            hv[:, 0] + rng.uniform(*GAP_RANGE, batch), rng.uniform(Y_MIN, Y_MAX, batch),
+            rng.uniform(-math.pi, math.pi, batch), rng.uniform(SPEED_MIN, SPEED_MAX, batch),
+        ])
+        keep = np.asarray(certified(ego, hv[:, None, :], posts), dtype=bool)
+        egos.append(ego[keep])
+        hvs.append(hv[keep])
+        drawn += batch
+    return np.concatenate(egos)[:n], np.concatenate(hvs)[:n], drawn
+
+
+def check_backup(shield: Any, policy: Any, posts: np.ndarray, n: int, seed: int = 0,
+                 horizon_s: float = 5.0) -> MarginCheck:
+    """The backup shield's check (:class:`shield.backup.BackupShield`): ``n`` rollouts of
+    ``horizon_s`` among one in-lane HV driven by ``policy`` and ``posts (P, 2)`` from sampled
+    states its certificate holds in (:func:`sample_certified_states`), behind the random nominal;
+    *unsafe* when the dual-circle clearance to the HV or a post went below 0. ``delta`` of the
+    result is the shield's ``margin``."""
+    _check_request(shield.margin, n)
+    posts = np.asarray(posts, dtype=float).reshape(-1, 2)
+    rng = np.random.default_rng(seed)
+    egos, hvs, drawn = sample_certified_states(shield.certified, posts, n, rng)
+    steps = int(round(horizon_s / DT))
+    collisions, unsafe, worst, best = 0, 0, (egos[0], hvs[0]), math.inf
+    for ego, hv in zip(egos, hvs):
+        collided, clearance = rollout(shield, policy, ego, hv, steps, rng, posts=posts)
+        collisions += collided
+        unsafe += collided or clearance < 0.0
+        if clearance < best:
+            best, worst = clearance, (ego, hv)
+    return MarginCheck(float(shield.margin), n, collisions, unsafe, drawn, best, worst)

@@ -153,6 +153,8 @@ class DiffusionPlanner:
         read_observation(observation)
         self._key = jax.random.PRNGKey(int(seed))
         self._z_prev = None
+        if hasattr(self.shield, "reset"):  # a shield that keeps a manoeuvre between steps
+            self.shield.reset()
 
     def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
         """The cost's view of the world: constant-velocity HVs, the posts (nearest ones, or all
@@ -282,6 +284,7 @@ def make_dualshield(
     decay: float | None = None,
     post_decay: float | None = None,
     post_row: Any = None,
+    backup: bool = False,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -294,7 +297,9 @@ def make_dualshield(
     n_posts=options.shield_posts)`` with ``k_alpha``, ``value_margin`` and ``post_value_margin``
     where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay``, ``post_decay`` and
     ``post_row``, a :class:`shield.post_row.PostRow` for the posts' certificate) if
-    ``sampled_shield`` (the lane game only). ``config_overrides`` (e.g. ``n_samples=200``)
+    ``sampled_shield`` (the lane game only), and that in :class:`shield.backup.BackupShield` if
+    ``backup`` (the control executed only with a verified braking manoeuvre after it).
+    ``config_overrides`` (e.g. ``n_samples=200``)
     replace fields of ``config``; an unknown name raises ``ValueError``. On the lane game
     :func:`make_dualshield_lane` holds the settings that work behind its certificate.
     """
@@ -312,6 +317,10 @@ def make_dualshield(
             from shield.sampled import SampledDataFilter
 
             shield = SampledDataFilter(shield, decay=decay, post_decay=post_decay, post_row=post_row)
+        if backup:
+            from shield.backup import BackupShield
+
+            shield = BackupShield(shield)
     return DiffusionPlanner(
         "dualshield",
         _config_with(config, config_overrides),
@@ -374,6 +383,7 @@ def make_dualshield_lane(
     decay: float = LANE_DECAY,
     post_decay: float | None = None,
     post_row: bool = True,
+    backup: bool = False,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -383,7 +393,8 @@ def make_dualshield_lane(
     ``decay`` (the share of ``V − δ`` one hold may lose), and the cost and proposals
     of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`. ``post_row``: the shield checks the
     posts by the row's value function (:func:`shield.post_row.load_post_row` on ``grid``'s
-    lattice, built and cached on first use) instead of post by post."""
+    lattice, built and cached on first use) instead of post by post; ``backup``: the shield's
+    control goes through :class:`shield.backup.BackupShield`."""
     row = None
     if post_row and shield is None:
         from shield.post_row import load_post_row
@@ -392,5 +403,5 @@ def make_dualshield_lane(
     return make_dualshield(
         value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
         solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,
-        decay=decay, post_decay=post_decay, post_row=row, values_fn=values_fn, **config_overrides,
+        decay=decay, post_decay=post_decay, post_row=row, backup=backup, values_fn=values_fn, **config_overrides,
     )

@@ -1,0 +1,279 @@
+"""A backup-verified shield: a control is executed only when a braking manoeuvre after it is
+proven to keep the EV clear of every in-lane HV and every post until the EV stands still
+outside every lane band, where no in-lane HV can reach it.
+
+Why: the lattice value functions (:mod:`shield.discrete`, :mod:`shield.post_row`) are
+optimistic by up to a few decimetres near their boundary, at the nodes as well as between
+them (the semi-Lagrangian programme interpolates at every hold, and the error adds up along an
+escape: docs/value_functions.md), so no margin makes ``V ≥ δ`` a proof. The check here reads no
+lattice. The EV's motion is the simulator's exact held-control flow; an in-lane HV
+(:mod:`shield.lane`: centre and heading inside its band, ``|a_h| ≤ 1``, speed in ``[0, 4]``) can
+only be, at time ``t``, somewhere along its lane between ``x_h + cos(band) · braking travel``
+and ``x_h + full-throttle travel``, so its reachable footprints over a time interval lie inside
+one rectangle (the band across, that interval's progress along). A manoeuvre (a sequence of
+held controls, :class:`BackupLibrary`) is *verified* when
+
+- over every sub-interval of ``dt / substeps`` the EV's footprint circles, grown by how far they
+  can move inside it, keep ``margin`` from every HV's rectangle and every post, and
+- it ends at rest with both circles ``margin`` clear of every HV's whole band (beyond the end the
+  EV holds still, which no in-lane HV can disturb).
+
+The shield (:class:`BackupShield`) executes the control its inner shield proposes when some
+library manoeuvre after it is verified, and stores that manoeuvre; else it follows the stored
+one, whose remainder stays verified (an HV's reachable interval from where it is now lies inside
+the one from where it was); else the best library manoeuvre from now. A state with a verified
+manoeuvre therefore keeps one forever (up to float32 rounding, which ``margin`` covers with the
+dual-circle model's 2 cm at the rectangles' corners): the pattern of backup control barrier
+functions (Gurriet et al., 2020) and gatekeeper (Agrawal & Panagou, 2024). The HVs are taken
+jointly, so an EV squeezed between a braking leader and an accelerating follower is seen, which
+the minimum of single-HV values is not.
+
+Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``, posts ``(P, 2)``; m, rad, m/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from highway_uturn.constants import (
+    CIRCLE_OFFSET,
+    CIRCLE_RADIUS,
+    DT,
+    EV_CONTROL_BOX,
+    FOOTPRINT_HV_RADIUS,
+    HV_CONTROL_BOX,
+    LOWER_LANE_Y,
+    POST_RADIUS,
+    SPEED_MAX,
+)
+from highway_uturn.geometry import circle_centres
+from highway_uturn.kinematics import held_control_flow
+from shield.lane import DEFAULT_BAND, LaneBand, lane_sign
+
+MARGIN = 0.05  # m: the dual circles miss the rectangles' corners by up to 2 cm per vehicle
+SUBSTEPS = 8  # sub-intervals per hold: the circles stray at most 2.7 cm from a sub-interval's middle
+STOPPED = 1e-6  # m/s: the speed at the end of a verified manoeuvre
+
+
+def braking_travel(v0: Any, t: Any, a: float = -HV_CONTROL_BOX.a_min) -> Any:
+    """Distance (m) covered in ``t`` (s) from speed ``v0`` braking at ``a`` to a stop."""
+    t_stop = v0 / a
+    return jnp.where(t < t_stop, v0 * t - a * t * t / 2, v0 * v0 / (2 * a))
+
+
+def throttle_travel(v0: Any, t: Any, a: float = HV_CONTROL_BOX.a_max, v_max: float = SPEED_MAX) -> Any:
+    """Distance (m) covered in ``t`` (s) from speed ``v0`` accelerating at ``a`` up to ``v_max``."""
+    t_top = (v_max - v0) / a
+    return jnp.where(t < t_top, v0 * t + a * t * t / 2, v0 * t_top + a * t_top * t_top / 2 + v_max * (t - t_top))
+
+
+@dataclass(frozen=True)
+class BackupLibrary:
+    """Manoeuvres ``controls (M, K, 2)``: ``M`` sequences of ``K`` held controls ``[w, a]``."""
+
+    controls: np.ndarray
+
+    def __post_init__(self) -> None:
+        controls = np.asarray(self.controls, dtype=np.float32)
+        if controls.ndim != 3 or controls.shape[2] != 2 or controls.shape[0] < 1 or controls.shape[1] < 1:
+            raise ValueError(f"controls must have shape (M, K, 2) with M, K >= 1, got {controls.shape}")
+        controls.setflags(write=False)
+        object.__setattr__(self, "controls", controls)
+
+    @classmethod
+    def braking(cls, holds: int = 60, lead_holds: tuple[int, ...] = (0, 2, 5, 10, 15), n_yaw_rates: int = 5,
+                lead_accelerations: tuple[float, ...] = (-1.0, 0.0, 1.0)) -> "BackupLibrary":
+        """Lead-in, then brake: hold a lead control ``[w, a]`` (``n_yaw_rates`` yaw rates of the
+        EV box × ``lead_accelerations``) for each of ``lead_holds`` holds (0: no lead), then
+        brake at the box's limit at each of the yaw rates; ``holds`` in all (6 s by default,
+        time to stop from 4 m/s after the longest lead)."""
+        if holds <= max(lead_holds) or min(lead_holds) < 0 or n_yaw_rates < 1:
+            raise ValueError(f"need 0 <= lead_holds < holds and n_yaw_rates >= 1, got {lead_holds}, {holds}, {n_yaw_rates}")
+        box = EV_CONTROL_BOX
+        yaw_rates = np.linspace(box.w_min, box.w_max, n_yaw_rates) if n_yaw_rates > 1 else np.zeros(1)
+        sequences = []
+        for lead in sorted(set(lead_holds)):
+            leads = [None] if lead == 0 else [(w, a) for w in yaw_rates for a in lead_accelerations]
+            for control in leads:
+                for w_brake in yaw_rates:
+                    sequence = np.tile([w_brake, box.a_min], (holds, 1))
+                    if control is not None:
+                        sequence[:lead] = control
+                    sequences.append(sequence)
+        return cls(np.asarray(sequences))
+
+    @property
+    def holds(self) -> int:
+        return self.controls.shape[1]
+
+
+def _ev_segments(ego: jax.Array, sequences: jax.Array, substeps: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """The EV's circle centres at the middle of each sub-interval ``(C, S)`` per coordinate
+    (front x, front y, rear x, rear y), how far a circle may stray from them ``(C, S)``, the
+    sub-intervals' start and end times ``(S,)`` and the final states ``(C, 4)``."""
+    tau = DT / substeps
+    offsets = tau * jnp.arange(1, substeps + 1, dtype=jnp.float32)
+
+    def hold(state, control):
+        inside = held_control_flow(state[:, None, :], control[:, None, :], offsets[None, :], DT, EV_CONTROL_BOX, jnp)
+        points = jnp.concatenate([state[:, None, :], inside], axis=1)  # (C, n + 1, 4)
+        return inside[:, -1], points
+
+    start = jnp.broadcast_to(ego, (sequences.shape[0], 4))
+    end, points = jax.lax.scan(hold, start, jnp.swapaxes(sequences, 0, 1))  # (K, C, n + 1, 4)
+    (fx, fy), (rx, ry) = circle_centres(points[..., 0], points[..., 1], points[..., 2], jnp)
+    mids = [(c[..., :-1] + c[..., 1:]) / 2 for c in (fx, fy, rx, ry)]  # (K, C, n)
+    speed = jnp.maximum(points[..., :-1, 3], points[..., 1:, 3])  # monotone inside a hold
+    turn = jnp.abs(jnp.clip(jnp.swapaxes(sequences, 0, 1)[..., 0], EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max))
+    # A path of length ℓ between two points stays within ℓ/2 of their middle.
+    stray = (speed + CIRCLE_OFFSET * turn[..., None]) * tau / 2
+    k, c, n = stray.shape
+
+    def flat(a):  # (K, C, n) -> (C, K·n), in time order
+        return jnp.swapaxes(a, 0, 1).reshape(c, k * n)
+
+    t0 = (DT * jnp.arange(k)[:, None] + tau * jnp.arange(n)[None, :]).reshape(-1).astype(jnp.float32)
+    return tuple(flat(m) for m in mids), flat(stray), (t0, t0 + tau), end
+
+
+def _box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
+    dx = jnp.maximum(jnp.maximum(x_lo - px, px - x_hi), 0.0)
+    dy = jnp.maximum(jnp.maximum(y_lo - py, py - y_hi), 0.0)
+    return jnp.sqrt(dx * dx + dy * dy)
+
+
+@partial(jax.jit, static_argnames=("substeps", "band"))
+def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
+           substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND) -> jax.Array:
+    """``(C,)``: each manoeuvre's slack (m), ``≥ 0`` where it is verified (module docstring),
+    for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, in-lane HVs ``hvs (H, 4)``
+    and ``posts (P, 2)``; ``-inf`` where it does not end at rest."""
+    (fx, fy, rx, ry), stray, (t0, t1), end = _ev_segments(ego, sequences, substeps)
+    rest = circle_centres(end[:, 0], end[:, 1], end[:, 2], jnp)  # where the EV stands at the end
+    slack = jnp.full(stray.shape, jnp.inf, jnp.float32)
+    terminal = jnp.full(end.shape[:1], jnp.inf, jnp.float32)
+    reach, far = band.circle_reach, CIRCLE_OFFSET
+    y_lo, y_hi = LOWER_LANE_Y - reach, LOWER_LANE_Y + reach
+    for i in range(hvs.shape[0]):  # a handful of HVs: unrolled
+        hv = hvs[i]
+        sign = lane_sign(hv)
+        x0 = sign * hv[0]
+        x_lo = x0 + math.cos(band.heading) * braking_travel(hv[3], t0) - far
+        x_hi = x0 + throttle_travel(hv[3], t1) + far
+        for cx, cy in ((fx, fy), (rx, ry)):
+            gap = _box_distance(sign * cx, sign * cy, x_lo, x_hi, y_lo, y_hi)
+            slack = jnp.minimum(slack, gap - FOOTPRINT_HV_RADIUS - stray - margin)
+        for _, cy in rest:
+            across = jnp.maximum(jnp.maximum(y_lo - sign * cy, sign * cy - y_hi), 0.0)
+            terminal = jnp.minimum(terminal, across - FOOTPRINT_HV_RADIUS - margin)
+    if posts.shape[0]:
+        for cx, cy in ((fx, fy), (rx, ry)):
+            d2 = (cx[..., None] - posts[:, 0]) ** 2 + (cy[..., None] - posts[:, 1]) ** 2  # (C, S, P)
+            gap = jnp.sqrt(jnp.min(d2, axis=-1))
+            slack = jnp.minimum(slack, gap - (CIRCLE_RADIUS + POST_RADIUS) - stray - margin)
+    result = jnp.minimum(jnp.min(slack, axis=1), terminal)
+    return jnp.where(end[:, 3] <= STOPPED, result, -jnp.inf)
+
+
+@partial(jax.jit, static_argnames=("substeps",))
+def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
+                    substeps: int = SUBSTEPS) -> jax.Array:
+    """``(B,)``: the best slack over ``sequences (C, K, 2)`` from each of ``egos (B, 4)`` among
+    ``hvs (B, H, 4)`` and ``posts (P, 2)``."""
+    per_state = jax.vmap(lambda e, h: jnp.max(verify(e, sequences, h, posts, margin, substeps)))
+    return per_state(egos, hvs)
+
+
+@dataclass(frozen=True)
+class BackupResult:
+    """The executed ``control (2,)``, the inner shield's result ``inner`` (or ``None``), where the
+    control came from (``source``: ``"proposed"``, the inner's control with a verified manoeuvre
+    after it; ``"plan"``, the stored manoeuvre; ``"backup"``, a library manoeuvre from now;
+    ``"unverified"``, the proposal with none), whether it is ``verified`` and its ``slack`` (m)."""
+
+    control: np.ndarray
+    inner: Any
+    source: str
+    verified: bool
+    slack: float
+
+
+@dataclass
+class BackupShield:
+    """Wraps a shield ``inner`` (``(ego, hvs, posts, u_nom) -> result`` with ``.control``; ``None``:
+    the nominal itself is proposed); called the same way, it returns a :class:`BackupResult`.
+    Holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start."""
+
+    inner: Any = None
+    library: BackupLibrary = field(default_factory=BackupLibrary.braking)
+    margin: float = MARGIN
+    substeps: int = SUBSTEPS
+    _plan: np.ndarray | None = field(default=None, init=False, repr=False)
+    _last: int | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {self.margin!r}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
+
+    def reset(self) -> None:
+        """Forget the stored manoeuvre (a new episode)."""
+        self._plan, self._last = None, None
+
+    def slack(self, ego: Any, hvs: Any, posts: Any, sequences: Any) -> np.ndarray:
+        """``(C,)``: :func:`verify` of ``sequences (C, K, 2)`` from ``ego``."""
+        return np.asarray(verify(jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32),
+                                 jnp.asarray(np.asarray(hvs, np.float32).reshape(-1, 4)),
+                                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)),
+                                 self.margin, self.substeps))
+
+    def certified(self, egos: Any, hvs: Any, posts: Any) -> np.ndarray:
+        """``(B,)``: whether some library manoeuvre is verified from each of ``egos (B, 4)``
+        among ``hvs (B, H, 4)`` and ``posts (P, 2)`` (the certificate's set)."""
+        slack = certified_slack(jnp.asarray(np.asarray(egos, np.float32).reshape(-1, 4)),
+                                jnp.asarray(self.library.controls),
+                                jnp.asarray(np.asarray(hvs, np.float32).reshape(len(egos), -1, 4)),
+                                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps)
+        return np.asarray(slack) >= 0
+
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> BackupResult:
+        inner = self.inner(ego, hvs, posts, u_nom) if self.inner is not None else None
+        proposed = np.clip(np.asarray(inner.control if inner is not None else u_nom, dtype=np.float32),
+                           EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
+        library = self.library.controls
+        if self._last is not None:  # most steps: the manoeuvre that worked last time still does
+            after = np.concatenate([proposed[None, None], library[self._last, None, :-1]], axis=1)
+            slack = float(self.slack(ego, hvs, posts, after)[0])
+            if slack >= 0:
+                return self._follow(after[0], inner, "proposed", slack, self._last)
+        after = np.concatenate([np.broadcast_to(proposed, (len(library), 1, 2)), library[:, :-1]], axis=1)
+        slack = self.slack(ego, hvs, posts, after)
+        if slack.max() >= 0:
+            best = int(np.argmax(slack))
+            return self._follow(after[best], inner, "proposed", float(slack[best]), best)
+        if self._plan is not None:
+            plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
+            if plan_slack >= 0:
+                return self._follow(self._plan, inner, "plan", plan_slack, None)
+        slack = self.slack(ego, hvs, posts, library)
+        if slack.max() >= 0:
+            best = int(np.argmax(slack))
+            return self._follow(library[best], inner, "backup", float(slack[best]), None)
+        self._plan, self._last = None, None
+        return BackupResult(proposed.astype(float), inner, "unverified", False, float(slack.max()))
+
+    def _follow(self, sequence: np.ndarray, inner: Any, source: str, slack: float, manoeuvre: int | None) -> BackupResult:
+        """Execute the first control of ``sequence`` and store the rest, held at rest after it;
+        ``manoeuvre``: the library index behind it, tried first at the next step."""
+        rest = np.array([0.0, EV_CONTROL_BOX.a_min], dtype=np.float32)
+        self._plan = np.concatenate([sequence[1:], rest[None]], axis=0)
+        self._last = manoeuvre
+        return BackupResult(np.asarray(sequence[0], dtype=float), inner, source, True, slack)

@@ -1,0 +1,190 @@
+"""The backup-verified shield (shield.backup): the HV's reachable interval, the verification,
+and the shield keeping a verified manoeuvre from step to step."""
+
+import math
+
+import numpy as np
+import pytest
+
+from highway_uturn.constants import (DT, EV_CONTROL_BOX, HV_CONTROL_BOX, LANE_WIDTH, LOWER_LANE_Y, POSTS_XY,
+                                     VEHICLE_LENGTH, VEHICLE_WIDTH)
+from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
+from highway_uturn.kinematics import held_control_flow, unicycle_step
+from shield.backup import BackupLibrary, BackupShield, braking_travel, throttle_travel
+from shield.lane import DEFAULT_BAND
+
+SMALL_LIBRARY = BackupLibrary.braking(holds=50, lead_holds=(0, 3, 8), n_yaw_rates=5)
+NO_POSTS = np.zeros((0, 2))
+
+
+def _in_lane_hv_run(hv: np.ndarray, steps: int, rng: np.random.Generator, substeps: int = 4,
+                    target: np.ndarray | None = None) -> np.ndarray:
+    """States ``(steps · substeps + 1, 4)`` of an HV that keeps its lane (the simulator's lane
+    keeping) under random bang-bang accelerations, or, given EV states ``target (steps, 4)``,
+    full throttle while the EV is ahead of it and full braking while it is behind."""
+    states = [hv]
+    for k in range(steps):
+        lateral, heading = hv[1] - LOWER_LANE_Y, math.atan2(math.sin(hv[2]), math.cos(hv[2]))
+        w = np.clip(2.0 * (-math.atan(lateral) - heading), HV_CONTROL_BOX.w_min, HV_CONTROL_BOX.w_max)
+        if target is None:
+            a = rng.choice([HV_CONTROL_BOX.a_min, 0.0, HV_CONTROL_BOX.a_max])
+        else:
+            a = HV_CONTROL_BOX.a_max if target[k, 0] > hv[0] else HV_CONTROL_BOX.a_min
+        control = np.array([w, a])
+        states += [held_control_flow(hv, control, DT * j / substeps, box=HV_CONTROL_BOX) for j in range(1, substeps + 1)]
+        hv = states[-1]
+    return np.array(states)
+
+
+def test_the_library_and_bad_input():
+    library = BackupLibrary.braking()
+    assert library.controls.shape == (5 + 4 * 15 * 5, 60, 2) and library.holds == 60
+    assert np.all(library.controls[:, -1, 1] == EV_CONTROL_BOX.a_min)  # every manoeuvre ends braking
+    assert not library.controls.flags.writeable
+    with pytest.raises(ValueError, match="shape"):
+        BackupLibrary(np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="lead_holds"):
+        BackupLibrary.braking(holds=10, lead_holds=(0, 10))
+    with pytest.raises(ValueError, match="margin"):
+        BackupShield(margin=-0.1)
+    with pytest.raises(ValueError, match="substeps"):
+        BackupShield(substeps=0)
+
+
+def test_an_in_lane_hv_stays_inside_its_reachable_interval():
+    """The simulator's HV, wherever its accelerations take it, progresses between the braking
+    bound (times the band's heading) and the full-throttle bound."""
+    rng = np.random.default_rng(0)
+    for v0 in (0.0, 0.7, 2.0, 3.9):
+        run = _in_lane_hv_run(np.array([0.0, LOWER_LANE_Y + 0.1, 0.05, v0]), 40, rng)
+        t = np.arange(len(run)) * DT / 4
+        low = math.cos(DEFAULT_BAND.heading) * np.asarray(braking_travel(v0, t))
+        high = np.asarray(throttle_travel(v0, t))
+        assert np.all(run[:, 0] >= low - 1e-6) and np.all(run[:, 0] <= high + 1e-6)
+        assert np.all(np.abs(run[:, 1] - LOWER_LANE_Y) <= DEFAULT_BAND.offset)
+    np.testing.assert_allclose(braking_travel(2.0, np.array([1.0, 5.0])), [1.5, 2.0])
+    np.testing.assert_allclose(throttle_travel(3.0, np.array([0.5, 3.0])), [1.625, 3.5 + 4.0 * 2.0])
+
+
+def test_verified_where_the_ev_can_stop_out_of_the_lanes_and_not_in_front_of_a_fast_hv():
+    shield = BackupShield(library=SMALL_LIBRARY)
+    hv = np.array([[-3.0, LOWER_LANE_Y, 0.0, 2.0]])
+    waiting = np.array([[5.0, 0.75, math.pi, 0.0]])  # stopped in its own lane, clear of the posts
+    blocking = np.array([[0.5, LOWER_LANE_Y, 0.0, 0.0]])  # stopped in the HV's lane, 3.5 m ahead
+    in_a_post = np.array([[4.0, 0.05, math.pi, 0.0]])
+    assert shield.certified(waiting, hv[None], POSTS_XY).tolist() == [True]
+    assert shield.certified(blocking, hv[None], POSTS_XY).tolist() == [False]
+    assert shield.certified(in_a_post, np.zeros((1, 0, 4)), POSTS_XY).tolist() == [False]
+    # Facing out of the lane at 1 m/s, it can drive out of it before an HV 20 m back arrives ...
+    leaving = np.array([[-5.0, LOWER_LANE_Y, math.pi / 2, 1.0]])
+    assert shield.certified(leaving, np.array([[[-25.0, LOWER_LANE_Y, 0.0, 1.0]]]), NO_POSTS).tolist() == [True]
+    # ... but not before one 2 m back at 3 m/s; stopped in the lane, it never leaves it.
+    assert shield.certified(leaving, np.array([[[-7.0, LOWER_LANE_Y, 0.0, 3.0]]]), NO_POSTS).tolist() == [False]
+    far = np.array([[[-25.0, LOWER_LANE_Y, 0.0, 1.0]]])
+    assert shield.certified(blocking, far, NO_POSTS).tolist() == [False]
+
+
+def test_a_verified_manoeuvre_is_safe_against_in_lane_hvs():
+    """From sampled states where a manoeuvre is verified with little slack to spare, that
+    manoeuvre, executed by the simulator's step, keeps every dual-circle clearance above 0
+    against in-lane HVs that chase the EV or drive at random."""
+    rng = np.random.default_rng(1)
+    shield = BackupShield(library=SMALL_LIBRARY)
+    checked, tightest = 0, math.inf
+    while checked < 16:
+        hv = np.array([rng.uniform(-6, 2), LOWER_LANE_Y, 0.0, rng.uniform(0, 4)])
+        ego = np.array([hv[0] + rng.uniform(-4, 10), rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi),
+                        rng.uniform(0, 4)])
+        slack = shield.slack(ego, hv[None], POSTS_XY, SMALL_LIBRARY.controls)
+        verified = np.flatnonzero((slack >= 0) & (slack < 0.1))  # near the certificate's edge
+        if len(verified) == 0:
+            continue
+        checked += 1
+        controls = SMALL_LIBRARY.controls[int(verified[0])]
+        path = [ego]
+        for control in controls:
+            path.append(unicycle_step(path[-1], control))
+        for chase in (True, False, False):
+            run = _in_lane_hv_run(hv, SMALL_LIBRARY.holds, rng, target=np.array(path) if chase else None)
+            state, worst = ego, math.inf
+            for k, control in enumerate(controls):
+                for j in range(1, 5):
+                    inside = held_control_flow(state, control, DT * j / 4, box=EV_CONTROL_BOX)
+                    worst = min(worst, float(hv_clearance_footprint(inside, run[4 * k + j])),
+                                float(post_clearance_footprint(inside[None], POSTS_XY).min()))
+                state = unicycle_step(state, control)
+            assert worst >= 0.0, (ego, hv, worst)
+            assert state[3] == 0.0
+            tightest = min(tightest, worst)
+    assert tightest < 0.3  # the check met states near its edge
+
+
+def test_the_slack_is_a_lower_bound_on_the_clearance_to_every_reachable_hv():
+    """Against a brute-force minimum over HV poses that fill the reachable interval and the band
+    (positions along and across the lane, headings, the body inside the lane) at every quarter
+    hold, the verified slack plus the margin is never larger: the rectangle bound is conservative."""
+    rng = np.random.default_rng(2)
+    shield = BackupShield(library=SMALL_LIBRARY)
+    compared = 0
+    while compared < 6:
+        hv = np.array([0.0, LOWER_LANE_Y, 0.0, rng.uniform(0, 4)])
+        ego = np.array([rng.uniform(-3, 8), rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi), rng.uniform(0, 3)])
+        slack = shield.slack(ego, hv[None], NO_POSTS, SMALL_LIBRARY.controls)
+        if slack.max() < 0:
+            continue
+        compared += 1
+        controls = SMALL_LIBRARY.controls[int(np.argmax(slack))]
+        along = np.linspace(0.0, 1.0, 41)
+        across = LOWER_LANE_Y + np.linspace(-DEFAULT_BAND.offset, DEFAULT_BAND.offset, 9)
+        headings = np.array([-DEFAULT_BAND.heading, 0.0, DEFAULT_BAND.heading])
+        state, brute = ego, math.inf
+        for k, control in enumerate(controls):
+            for j in range(4):
+                t = DT * (k + j / 4)
+                inside = held_control_flow(state, control, DT * j / 4, box=EV_CONTROL_BOX)
+                low = math.cos(DEFAULT_BAND.heading) * float(braking_travel(hv[3], t))
+                x = low + along * (float(throttle_travel(hv[3], t)) - low)
+                poses = np.stack(np.broadcast_arrays(x[:, None, None], across[None, :, None], headings[None, None, :],
+                                                     0.0), axis=-1).reshape(-1, 4)
+                half = VEHICLE_LENGTH / 2 * np.abs(np.sin(poses[:, 2])) + VEHICLE_WIDTH / 2 * np.cos(poses[:, 2])
+                poses = poses[np.abs(poses[:, 1] - LOWER_LANE_Y) + half <= LANE_WIDTH / 2]
+                brute = min(brute, float(np.min(hv_clearance_footprint(inside[None], poses))))
+            state = unicycle_step(state, control)
+        assert slack.max() + shield.margin <= brute + 1e-4, (ego, hv, slack.max(), brute)
+
+
+def test_the_shield_lets_safe_proposals_through_and_keeps_its_manoeuvre():
+    """A proposal with a verified manoeuvre after it is executed; a reckless one is replaced by the
+    stored manoeuvre, step after step, and the EV never collides; reset forgets it."""
+    shield = BackupShield(library=SMALL_LIBRARY)
+    ego = np.array([2.0, 0.7, math.pi, 0.5])
+    hvs = np.array([[-2.0, LOWER_LANE_Y, 0.0, 2.0]])
+    result = shield(ego, hvs, POSTS_XY, np.array([0.0, 0.0]))
+    assert result.source == "proposed" and result.verified and result.slack >= 0
+    np.testing.assert_allclose(result.control, [0.0, 0.0])
+    reckless = np.array([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max])  # turn into the HV's lane, full throttle
+    sources = []
+    for _ in range(30):
+        result = shield(ego, hvs, POSTS_XY, reckless)
+        assert result.verified
+        sources.append(result.source)
+        ego = unicycle_step(ego, result.control)
+        hvs = np.array([unicycle_step(hvs[0], np.array([0.0, 1.0]), box=HV_CONTROL_BOX)])
+        assert hv_clearance_footprint(ego, hvs[0]) > 0 and post_clearance_footprint(ego[None], POSTS_XY).min() > 0
+    assert "plan" in sources and "proposed" in sources
+    shield.reset()
+    assert shield._plan is None and shield._last is None
+
+
+def test_the_shield_wraps_an_inner_shield():
+    calls = []
+
+    class Inner:
+        def __call__(self, ego, hvs, posts, u_nom):
+            calls.append(u_nom)
+            return type("R", (), {"control": np.array([0.0, -1.0])})()
+
+    shield = BackupShield(Inner(), library=SMALL_LIBRARY)
+    result = shield(np.array([5.0, 0.75, math.pi, 0.5]), np.zeros((0, 4)), POSTS_XY, np.array([1.0, 1.0]))
+    assert len(calls) == 1 and result.source == "proposed"
+    np.testing.assert_allclose(result.control, [0.0, -1.0])
