@@ -1,7 +1,7 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
 Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta D] [--post-delta D]
-[--filter qp|sampled] [--decay 0.2] [--post-decay 1] [--post-row] [--configs 5] [--trials 5]
+[--filter qp|sampled] [--decay 0.2] [--post-decay 1] [--post-row] [--backup] [--configs 5] [--trials 5]
 [--suites paper,worst_case_lane] [--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
@@ -35,6 +35,8 @@ def main() -> None:
     parser.add_argument("--post-decay", type=float, default=None, help="the sampled shield's decay for posts (default: --decay)")
     parser.add_argument("--post-row", action="store_true",
                         help="the sampled shield checks the posts by the post row's value (shield.post_row)")
+    parser.add_argument("--backup", action="store_true",
+                        help="the shield's control goes through the backup-verified shield (shield.backup)")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=5)
     parser.add_argument("--suites", default="paper,worst_case_lane")
@@ -56,6 +58,10 @@ def main() -> None:
         shield = SampledDataFilter(shield, decay=args.decay, post_decay=args.post_decay, post_row=row)
     elif args.post_row:
         parser.error("--post-row needs --filter sampled")
+    if args.backup:
+        from shield.backup import BackupShield
+
+        shield = BackupShield(shield)
     env = gymnasium.make("uturn-v0").unwrapped
     started = time.perf_counter()
     total = crashes = 0
@@ -67,6 +73,8 @@ def main() -> None:
                 options = trial.reset_options(args.grid)
                 for shielded in (False, True):
                     obs, info = env.reset(seed=trial.seed, options=options)
+                    if hasattr(shield, "reset"):
+                        shield.reset()
                     for _ in range(100):
                         control = reckless_nominal(obs)
                         if shielded:
@@ -91,13 +99,15 @@ def main() -> None:
                   f"behind the shield in {counts['collisions']}; min footprint clearance {worst:.3f} m")
     finally:
         env.close()
-    print(f"game {args.game}, filter {args.filter}, decay {args.decay}, delta {shield_margins(shield)}: {crashes} collisions "
+    print(f"game {args.game}, filter {args.filter}, decay {args.decay}, backup {args.backup}, "
+          f"delta {shield_margins(shield)}: {crashes} collisions "
           f"in {total} shielded episodes "
           f"({time.perf_counter() - started:.0f} s)")
 
 
 def shield_margins(shield) -> str:
-    base = getattr(shield, "base", shield)
+    base = getattr(shield, "inner", shield)
+    base = getattr(base, "base", base)
     return f"{base.value_margin:g} (posts {base.post_value_margin:g})"
 
 

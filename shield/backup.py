@@ -109,6 +109,30 @@ class BackupLibrary:
                     sequences.append(sequence)
         return cls(np.asarray(sequences))
 
+    @classmethod
+    def running(cls, holds: int = 60, lead_holds: tuple[int, ...] = (0, 1, 2, 3, 5, 8, 12), n_yaw_rates: int = 9
+                ) -> "BackupLibrary":
+        """Turn, then run straight: hold ``[w, a_max]`` (``n_yaw_rates`` yaw rates of the EV
+        box) for each of ``lead_holds`` holds, then ``[0, a_max]``; ``holds`` in all (6 s: time
+        to reach the top speed from rest). Verified only where the EV ends at top speed and
+        its straight run from there is clear for ever (:func:`verify`)."""
+        if holds <= max(lead_holds) or min(lead_holds) < 0 or n_yaw_rates < 1:
+            raise ValueError(f"need 0 <= lead_holds < holds and n_yaw_rates >= 1, got {lead_holds}, {holds}, {n_yaw_rates}")
+        box = EV_CONTROL_BOX
+        yaw_rates = np.linspace(box.w_min, box.w_max, n_yaw_rates) if n_yaw_rates > 1 else np.zeros(1)
+        sequences = []
+        for lead in sorted(set(lead_holds)):
+            for w in [0.0] if lead == 0 else yaw_rates:
+                sequence = np.tile([0.0, box.a_max], (holds, 1))
+                sequence[:lead] = [w, box.a_max]
+                sequences.append(sequence)
+        return cls(np.asarray(sequences))
+
+    @classmethod
+    def default(cls, holds: int = 60) -> "BackupLibrary":
+        """:meth:`braking` then :meth:`running` (the shield prefers the first verified)."""
+        return cls(np.concatenate([cls.braking(holds).controls, cls.running(holds).controls]))
+
     @property
     def holds(self) -> int:
         return self.controls.shape[1]
@@ -149,37 +173,101 @@ def _box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
     return jnp.sqrt(dx * dx + dy * dy)
 
 
+RUN_HORIZON = 1e4  # s: how long a straight run at top speed is followed (for ever, in effect)
+
+
+def _hv_interval(hv: jax.Array, t: jax.Array, band: LaneBand) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The HV's lane sign and the bounds of its centre's reachable progress, in its lane's frame,
+    at times ``t``."""
+    sign = lane_sign(hv)
+    x0 = sign * hv[0]
+    return sign, x0 + math.cos(band.heading) * braking_travel(hv[3], t), x0 + throttle_travel(hv[3], t)
+
+
+def _stop_slack(rest: tuple, end_time: float, hvs: jax.Array, margin: float, band: LaneBand) -> jax.Array:
+    """``(C,)``: at rest at ``end_time`` with the circles ``rest`` for ever: clear of every HV
+    across its band, or behind the least it can have progressed (an HV never reverses)."""
+    reach, far, gap = band.circle_reach, CIRCLE_OFFSET, FOOTPRINT_HV_RADIUS + margin
+    slack = jnp.full(rest[0][0].shape, jnp.inf, jnp.float32)
+    for i in range(hvs.shape[0]):
+        sign, low, _ = _hv_interval(hvs[i], jnp.float32(end_time), band)
+        for cx, cy in rest:
+            across = jnp.maximum(LOWER_LANE_Y - reach - sign * cy, sign * cy - LOWER_LANE_Y - reach) - gap
+            behind = low - far - gap - sign * cx
+            slack = jnp.minimum(slack, jnp.maximum(across, behind))
+    return slack
+
+
+def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, posts: jax.Array, margin: float,
+               band: LaneBand) -> jax.Array:
+    """``(C,)``: at top speed at ``end_time``, then straight on at it for ever: against each HV,
+    while the circles are within its band's lateral reach, either ahead of the farthest it can
+    have got (which gains at most top speed) or behind the least it can have got (which never
+    decreases); clear of every post along the ray."""
+    reach, far, gap = band.circle_reach, CIRCLE_OFFSET, FOOTPRINT_HV_RADIUS + margin
+    cos, sin = jnp.cos(end[:, 2]), jnp.sin(end[:, 2])
+    slack = jnp.full(end.shape[:1], jnp.inf, jnp.float32)
+    for i in range(hvs.shape[0]):
+        sign, low, high = _hv_interval(hvs[i], jnp.float32(end_time), band)
+        along, across = sign * cos * SPEED_MAX, sign * sin * SPEED_MAX  # the circles' lane-frame velocity
+        for cx, cy in rest:
+            x, y = sign * cx, sign * cy
+            edge_a, edge_b = LOWER_LANE_Y - reach - gap, LOWER_LANE_Y + reach + gap
+            moving = jnp.abs(across) > 1e-9
+            rate = jnp.where(moving, across, 1.0)
+            t_a, t_b = (edge_a - y) / rate, (edge_b - y) / rate
+            inside_now = (y > edge_a) & (y < edge_b)
+            t_in = jnp.where(moving, jnp.maximum(jnp.minimum(t_a, t_b), 0.0), 0.0)
+            t_out = jnp.where(moving, jnp.minimum(jnp.maximum(t_a, t_b), RUN_HORIZON),
+                              jnp.where(inside_now, RUN_HORIZON, -1.0))
+            meets = t_out > t_in
+
+            def ahead(t):
+                return x + along * t - (high + SPEED_MAX * t) - far - gap
+
+            def behind(t):
+                return low - far - gap - (x + along * t)
+
+            clear = jnp.maximum(jnp.minimum(ahead(t_in), ahead(t_out)), jnp.minimum(behind(t_in), behind(t_out)))
+            slack = jnp.minimum(slack, jnp.where(meets, clear, jnp.inf))
+    if posts.shape[0]:
+        for cx, cy in rest:
+            dx, dy = posts[None, :, 0] - cx[:, None], posts[None, :, 1] - cy[:, None]  # (C, P)
+            s = jnp.maximum(dx * cos[:, None] + dy * sin[:, None], 0.0)
+            off = jnp.sqrt((dx - s * cos[:, None]) ** 2 + (dy - s * sin[:, None]) ** 2)
+            slack = jnp.minimum(slack, jnp.min(off, axis=1) - (CIRCLE_RADIUS + POST_RADIUS) - margin)
+    return slack
+
+
 @partial(jax.jit, static_argnames=("substeps", "band"))
 def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
            substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND) -> jax.Array:
     """``(C,)``: each manoeuvre's slack (m), ``≥ 0`` where it is verified (module docstring),
     for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, in-lane HVs ``hvs (H, 4)``
-    and ``posts (P, 2)``; ``-inf`` where it does not end at rest."""
+    and ``posts (P, 2)``. Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
+    must then be clear of every HV's band, or behind the HV: :func:`_stop_slack`), one that
+    ends at top speed runs straight on (:func:`_run_slack`); any other is ``-inf``."""
     (fx, fy, rx, ry), stray, (t0, t1), end = _ev_segments(ego, sequences, substeps)
-    rest = circle_centres(end[:, 0], end[:, 1], end[:, 2], jnp)  # where the EV stands at the end
+    rest = circle_centres(end[:, 0], end[:, 1], end[:, 2], jnp)  # the circles at the end
+    end_time = DT * sequences.shape[1]
     slack = jnp.full(stray.shape, jnp.inf, jnp.float32)
-    terminal = jnp.full(end.shape[:1], jnp.inf, jnp.float32)
-    reach, far = band.circle_reach, CIRCLE_OFFSET
-    y_lo, y_hi = LOWER_LANE_Y - reach, LOWER_LANE_Y + reach
+    far = CIRCLE_OFFSET
+    y_lo, y_hi = LOWER_LANE_Y - band.circle_reach, LOWER_LANE_Y + band.circle_reach
     for i in range(hvs.shape[0]):  # a handful of HVs: unrolled
-        hv = hvs[i]
-        sign = lane_sign(hv)
-        x0 = sign * hv[0]
-        x_lo = x0 + math.cos(band.heading) * braking_travel(hv[3], t0) - far
-        x_hi = x0 + throttle_travel(hv[3], t1) + far
+        sign, low, _ = _hv_interval(hvs[i], t0, band)
+        _, _, high = _hv_interval(hvs[i], t1, band)
         for cx, cy in ((fx, fy), (rx, ry)):
-            gap = _box_distance(sign * cx, sign * cy, x_lo, x_hi, y_lo, y_hi)
+            gap = _box_distance(sign * cx, sign * cy, low - far, high + far, y_lo, y_hi)
             slack = jnp.minimum(slack, gap - FOOTPRINT_HV_RADIUS - stray - margin)
-        for _, cy in rest:
-            across = jnp.maximum(jnp.maximum(y_lo - sign * cy, sign * cy - y_hi), 0.0)
-            terminal = jnp.minimum(terminal, across - FOOTPRINT_HV_RADIUS - margin)
     if posts.shape[0]:
         for cx, cy in ((fx, fy), (rx, ry)):
             d2 = (cx[..., None] - posts[:, 0]) ** 2 + (cy[..., None] - posts[:, 1]) ** 2  # (C, S, P)
             gap = jnp.sqrt(jnp.min(d2, axis=-1))
             slack = jnp.minimum(slack, gap - (CIRCLE_RADIUS + POST_RADIUS) - stray - margin)
-    result = jnp.minimum(jnp.min(slack, axis=1), terminal)
-    return jnp.where(end[:, 3] <= STOPPED, result, -jnp.inf)
+    stopped = jnp.where(end[:, 3] <= STOPPED, _stop_slack(rest, end_time, hvs, margin, band), -jnp.inf)
+    running = jnp.where(end[:, 3] >= SPEED_MAX - STOPPED, _run_slack(end, rest, end_time, hvs, posts, margin, band),
+                        -jnp.inf)
+    return jnp.minimum(jnp.min(slack, axis=1), jnp.maximum(stopped, running))
 
 
 @partial(jax.jit, static_argnames=("substeps",))
@@ -212,7 +300,7 @@ class BackupShield:
     Holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start."""
 
     inner: Any = None
-    library: BackupLibrary = field(default_factory=BackupLibrary.braking)
+    library: BackupLibrary = field(default_factory=BackupLibrary.default)
     margin: float = MARGIN
     substeps: int = SUBSTEPS
     _plan: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -257,23 +345,25 @@ class BackupShield:
         after = np.concatenate([np.broadcast_to(proposed, (len(library), 1, 2)), library[:, :-1]], axis=1)
         slack = self.slack(ego, hvs, posts, after)
         if slack.max() >= 0:
-            best = int(np.argmax(slack))
-            return self._follow(after[best], inner, "proposed", float(slack[best]), best)
+            first = int(np.argmax(slack >= 0))
+            return self._follow(after[first], inner, "proposed", float(slack[first]), first)
         if self._plan is not None:
             plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
             if plan_slack >= 0:
                 return self._follow(self._plan, inner, "plan", plan_slack, None)
         slack = self.slack(ego, hvs, posts, library)
         if slack.max() >= 0:
-            best = int(np.argmax(slack))
-            return self._follow(library[best], inner, "backup", float(slack[best]), None)
+            first = int(np.argmax(slack >= 0))
+            return self._follow(library[first], inner, "backup", float(slack[first]), None)
         self._plan, self._last = None, None
         return BackupResult(proposed.astype(float), inner, "unverified", False, float(slack.max()))
 
     def _follow(self, sequence: np.ndarray, inner: Any, source: str, slack: float, manoeuvre: int | None) -> BackupResult:
-        """Execute the first control of ``sequence`` and store the rest, held at rest after it;
+        """Execute the first control of ``sequence`` and store the rest, continued as
+        :func:`verify` continues it (straight on, braking or at full throttle as it ended);
         ``manoeuvre``: the library index behind it, tried first at the next step."""
-        rest = np.array([0.0, EV_CONTROL_BOX.a_min], dtype=np.float32)
-        self._plan = np.concatenate([sequence[1:], rest[None]], axis=0)
+        box = EV_CONTROL_BOX
+        tail = np.array([0.0, box.a_max if sequence[-1, 1] > 0 else box.a_min], dtype=np.float32)
+        self._plan = np.concatenate([sequence[1:], tail[None]], axis=0)
         self._last = manoeuvre
         return BackupResult(np.asarray(sequence[0], dtype=float), inner, source, True, slack)

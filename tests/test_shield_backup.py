@@ -153,6 +153,92 @@ def test_the_slack_is_a_lower_bound_on_the_clearance_to_every_reachable_hv():
         assert slack.max() + shield.margin <= brute + 1e-4, (ego, hv, slack.max(), brute)
 
 
+def _brute_clearance(ego: np.ndarray, controls: np.ndarray, hv: np.ndarray) -> float:
+    """The smallest dual-circle clearance (m) of the EV driven by ``controls`` to any HV pose of
+    the band and the HV's reachable interval, at every quarter hold."""
+    along = np.linspace(0.0, 1.0, 41)
+    across = LOWER_LANE_Y + np.linspace(-DEFAULT_BAND.offset, DEFAULT_BAND.offset, 9)
+    headings = np.array([-DEFAULT_BAND.heading, 0.0, DEFAULT_BAND.heading])
+    state, brute = ego, math.inf
+    for k, control in enumerate(controls):
+        for j in range(4):
+            t = DT * (k + j / 4)
+            inside = held_control_flow(state, control, DT * j / 4, box=EV_CONTROL_BOX)
+            low = math.cos(DEFAULT_BAND.heading) * float(braking_travel(hv[3], t))
+            x = hv[0] + low + along * (float(throttle_travel(hv[3], t)) - low)
+            poses = np.stack(np.broadcast_arrays(x[:, None, None], across[None, :, None], headings[None, None, :],
+                                                 0.0), axis=-1).reshape(-1, 4)
+            half = VEHICLE_LENGTH / 2 * np.abs(np.sin(poses[:, 2])) + VEHICLE_WIDTH / 2 * np.cos(poses[:, 2])
+            poses = poses[np.abs(poses[:, 1] - LOWER_LANE_Y) + half <= LANE_WIDTH / 2]
+            brute = min(brute, float(np.min(hv_clearance_footprint(inside[None], poses))))
+        state = unicycle_step(state, control)
+    return brute
+
+
+def test_a_verified_manoeuvre_and_what_follows_it_stay_clear():
+    """Beyond its holds a verified manoeuvre is continued as the shield continues it (at rest,
+    or straight on at top speed): 15 s more of that keep the margin from every reachable HV pose,
+    for the tightest verified braking and running manoeuvres from states in the HV's lane ahead
+    of it and behind it; and a run ahead of a slower HV is verified where one from behind a
+    faster one is not."""
+    library = BackupLibrary.default(holds=50)
+    shield = BackupShield(library=library)
+    rng = np.random.default_rng(3)
+    running = library.controls[:, -1, 1] > 0
+    checked = {("run", "ahead"): 0, ("brake", "ahead"): 0, ("brake", "behind"): 0, ("run", "anywhere"): 0}
+    while min(checked.values()) < 3:
+        for (kind, where), count in checked.items():
+            if count >= 3:
+                continue
+            hv = np.array([0.0, LOWER_LANE_Y, 0.0, rng.uniform(0.5, 4)])
+            if where == "anywhere":
+                ego = np.array([rng.uniform(-4, 10), rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi),
+                                rng.uniform(0, 4)])
+            else:
+                gap = rng.uniform(1.5, 9) if where == "ahead" else -rng.uniform(1.5, 6)
+                ego = np.array([gap, LOWER_LANE_Y + rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(0.5, 4)])
+            slack = shield.slack(ego, hv[None], NO_POSTS, library.controls)
+            mask = (running if kind == "run" else ~running) & (slack >= 0)
+            if not mask.any():
+                continue
+            checked[(kind, where)] += 1
+            controls = library.controls[int(np.argmin(np.where(mask, slack, np.inf)))]  # the tightest
+            tail = np.tile([0.0, controls[-1, 1]], (150, 1))
+            brute = _brute_clearance(ego, np.concatenate([controls, tail]), hv)
+            assert brute >= shield.margin - 1e-4, (kind, where, ego, hv, brute)
+    ahead = np.array([[4.0, LOWER_LANE_Y, 0.0, 4.0]])
+    assert shield.certified(ahead, np.array([[[-2.0, LOWER_LANE_Y, 0.0, 2.0]]]), NO_POSTS).tolist() == [True]
+    assert shield.certified(ahead, np.array([[[-2.0, LOWER_LANE_Y, 0.0, 4.0]]]), NO_POSTS).tolist() == [True]
+    slow = np.array([[1.0, LOWER_LANE_Y, 0.0, 1.0]])
+    assert shield.certified(slow, np.array([[[-2.0, LOWER_LANE_Y, 0.0, 3.0]]]), NO_POSTS).tolist() == [False]
+
+
+@pytest.mark.parametrize("case", ["run ahead, drifting out of the lane", "stopped behind"])
+def test_the_ends_of_the_manoeuvres_are_verified_only_where_they_stay_clear(case):
+    """Over a sweep of the EV's distance to the HV: wherever the verification passes, the
+    brute-force clearance (manoeuvre and 15 s of its continuation) keeps the margin, and the
+    verification passes wherever that clearance keeps it with 0.3 m to spare."""
+    shield = BackupShield(library=SMALL_LIBRARY)
+    if case.startswith("run"):  # two holds, then the straight run out of the band decides
+        controls = np.tile([0.0, EV_CONTROL_BOX.a_max], (2, 1))
+        hv, ego_at = np.array([0.0, LOWER_LANE_Y, 0.0, 4.0]), lambda d: np.array([d, -1.0, 0.35, 4.0])
+    else:  # braking to a stop behind a braking HV
+        controls = np.tile([0.0, EV_CONTROL_BOX.a_min], (25, 1))
+        hv, ego_at = np.array([0.0, LOWER_LANE_Y, 0.0, 2.0]), lambda d: np.array([-d, LOWER_LANE_Y, 0.0, 2.0])
+    passed = failed = 0
+    for d in np.linspace(0.5, 6.0, 23):
+        ego = ego_at(d)
+        slack = float(shield.slack(ego, hv[None], NO_POSTS, controls[None])[0])
+        brute = _brute_clearance(ego, np.concatenate([controls, np.tile([0.0, controls[-1, 1]], (150, 1))]), hv)
+        if slack >= 0:
+            passed += 1
+            assert brute >= shield.margin - 1e-4, (case, d, slack, brute)
+        else:
+            failed += 1
+            assert brute < shield.margin + 0.3, (case, d, slack, brute)
+    assert passed and failed
+
+
 def test_the_shield_lets_safe_proposals_through_and_keeps_its_manoeuvre():
     """A proposal with a verified manoeuvre after it is executed; a reckless one is replaced by the
     stored manoeuvre, step after step, and the EV never collides; reset forgets it."""
