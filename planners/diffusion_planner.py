@@ -383,20 +383,33 @@ def make_dualshield_lane(
     decay: float = LANE_DECAY,
     post_decay: float | None = None,
     post_row: bool = True,
-    backup: bool = False,
+    backup: bool = True,
+    value_filter: bool = False,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
     """DualShield on the lane game (``dualshield ... --game lane``): :func:`make_dualshield` with
     the lane certificate's value functions (``solver=None``: the game's default, the one-hold
-    programme), the sampled-data shield (:class:`shield.sampled.SampledDataFilter`) with
-    ``decay`` (the share of ``V − δ`` one hold may lose), and the cost and proposals
-    of :data:`LANE_WEIGHTS` and :data:`LANE_OPTIONS`. ``post_row``: the shield checks the
-    posts by the row's value function (:func:`shield.post_row.load_post_row` on ``grid``'s
-    lattice, built and cached on first use) instead of post by post; ``backup``: the shield's
-    control goes through :class:`shield.backup.BackupShield`."""
+    programme) in the guidance, the cost and proposals of :data:`LANE_WEIGHTS` and
+    :data:`LANE_OPTIONS`, and the backup-verified shield (:class:`shield.backup.BackupShield`)
+    on the executed control: the lattice values guide, a verified manoeuvre certifies
+    (docs/shield_filter.md, "The backup-verified shield").
+
+    ``value_filter=True`` puts the sampled-data filter on the value functions
+    (:class:`shield.sampled.SampledDataFilter`, with ``decay``, the share of ``V − δ`` one hold
+    may lose, and ``post_decay``) before the backup shield (or alone, ``backup=False``);
+    ``post_row``: that filter checks the posts by the row's value function
+    (:func:`shield.post_row.load_post_row` on ``grid``'s lattice, built and cached on first
+    use) instead of post by post."""
+    if not value_filter:
+        if not backup:
+            raise ValueError("value_filter=False leaves no shield: it needs backup=True")
+        if shield is None:
+            from shield.backup import BackupShield
+
+            shield = BackupShield()
     row = None
-    if post_row and shield is None:
+    if post_row and shield is None and value_filter:
         from shield.post_row import load_post_row
 
         row = load_post_row(grid)

@@ -344,10 +344,37 @@ def test_the_lane_dualshield_checks_the_posts_by_the_row(tiny_lane_value_functio
     row = post_row.load_post_row("tiny", cache_dir=shield_cache_dir, progress=False)
     asked = []
     monkeypatch.setattr(post_row, "load_post_row", lambda grid: asked.append(grid) or row)
-    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL)
+    filtered = dict(grid="tiny", config=SMALL, value_filter=True, backup=False)
+    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, **filtered)
     assert planner.shield.post_row is row and asked == ["tiny"]
-    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL,
+    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, **filtered,
                                                   post_row=False).shield.post_row is None
     own = planner.shield
-    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, own, grid="tiny", config=SMALL).shield is own
+    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, own, **filtered).shield is own
     assert asked == ["tiny"]
+
+
+def test_the_lane_dualshield_certifies_its_control_by_a_backup_manoeuvre(tiny_lane_value_functions, monkeypatch):
+    """By default the lane DualShield's nominal goes straight to the backup-verified shield (no
+    post row is built); with ``value_filter`` the sampled filter proposes to it; the planner
+    resets the shield's stored manoeuvre with every episode; no shield at all is refused."""
+    from planners import diffusion_planner
+    from shield import post_row
+    from shield.backup import BackupResult, BackupShield
+    from shield.sampled import SampledDataFilter
+
+    monkeypatch.setattr(post_row, "load_post_row", lambda grid: pytest.fail("no post row is needed"))
+    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL)
+    assert isinstance(planner.shield, BackupShield) and planner.shield.inner is None
+    planner.reset(observation(), 0)
+    action, record = planner.act(observation())
+    assert isinstance(record.shield, BackupResult) and record.shield.verified
+    np.testing.assert_allclose(action, record.shield.control)
+    assert planner.shield._plan is not None
+    planner.reset(observation(), 1)
+    assert planner.shield._plan is None
+    both = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL,
+                                                  value_filter=True, post_row=False)
+    assert isinstance(both.shield, BackupShield) and isinstance(both.shield.inner, SampledDataFilter)
+    with pytest.raises(ValueError, match="backup=True"):
+        diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL, backup=False)
