@@ -24,16 +24,19 @@ def episode(trial, shield=None):
     env = gymnasium.make("uturn-v0").unwrapped
     try:
         obs, info = env.reset(seed=trial.seed, options=trial.reset_options("default"))
-        clearance = np.inf
+        if hasattr(shield, "reset"):
+            shield.reset()
+        clearance, to_posts = np.inf, np.inf
         for _ in range(100):
             control = reckless_nominal(obs)
             if shield is not None:
                 control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
             obs, _, terminated, truncated, info = env.step(control)
             clearance = min(clearance, float(np.min(info["clearance_hv_footprint"])))
+            to_posts = min(to_posts, float(np.min(info["clearance_post_footprint"])))
             if terminated or truncated:
                 break
-        return info["collision"], clearance
+        return info["collision"], clearance, to_posts
     finally:
         env.close()
 
@@ -44,5 +47,22 @@ def test_lane_shield_saves_a_reckless_nominal(default_lane_value_functions, suit
     assert shield.value_margin > 0  # the lane game's measured margin
     for trial in trial_plan(["reckless"], 3, 2, 0, suite):
         assert episode(trial)[0], trial  # dangerous on its own
-        collided, clearance = episode(trial, shield)
+        collided, clearance, _ = episode(trial, shield)
         assert not collided and clearance > 0, (trial, clearance)
+
+
+@pytest.mark.parametrize("suite", ["paper", "worst_case_lane"])
+def test_the_backup_shield_saves_a_reckless_nominal(default_lane_value_functions, suite):
+    """The backup-verified shield on its own (no value function): the reckless nominal never
+    touches an HV or a post, and every control it executes is verified."""
+    from shield.backup import BackupShield
+
+    class Recorded(BackupShield):
+        def __call__(self, *args):
+            result = super().__call__(*args)
+            assert result.verified, result
+            return result
+
+    for trial in trial_plan(["reckless"], 3, 2, 0, suite):
+        collided, clearance, to_posts = episode(trial, Recorded())
+        assert not collided and min(clearance, to_posts) >= 0.05 - 1e-3, (trial, clearance, to_posts)
