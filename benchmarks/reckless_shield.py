@@ -1,7 +1,7 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
 Usage: ``python benchmarks/reckless_shield.py [--game lane] [--delta D] [--post-delta D]
-[--filter qp|sampled] [--decay 0.2] [--post-decay 1] [--post-row] [--backup] [--configs 5] [--trials 5]
+[--filter qp|sampled|none] [--decay 0.2] [--post-decay 1] [--post-row] [--backup] [--configs 5] [--trials 5]
 [--suites paper,worst_case_lane] [--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
@@ -29,8 +29,9 @@ def main() -> None:
     parser.add_argument("--grid", default="default")
     parser.add_argument("--delta", type=float, default=None, help="the shield's value margin (m; default: the game's)")
     parser.add_argument("--post-delta", type=float, default=None, help="the posts' margin (m; default: --delta)")
-    parser.add_argument("--filter", default="qp", choices=("qp", "sampled"),
-                        help="the CBVF-QP shield, or the sampled-data shield DualShield uses on the lane game")
+    parser.add_argument("--filter", default="qp", choices=("qp", "sampled", "none"),
+                        help="the CBVF-QP shield, the sampled-data shield on the lane game, or none (with --backup: "
+                             "the backup shield alone, as the lane DualShield runs it)")
     parser.add_argument("--decay", type=float, default=None, help="the sampled shield's decay (default: the QP's alpha)")
     parser.add_argument("--post-decay", type=float, default=None, help="the sampled shield's decay for posts (default: --decay)")
     parser.add_argument("--post-row", action="store_true",
@@ -58,10 +59,12 @@ def main() -> None:
         shield = SampledDataFilter(shield, decay=args.decay, post_decay=args.post_decay, post_row=row)
     elif args.post_row:
         parser.error("--post-row needs --filter sampled")
+    if args.filter == "none" and not args.backup:
+        parser.error("--filter none needs --backup")
     if args.backup:
         from shield.backup import BackupShield
 
-        shield = BackupShield(shield)
+        shield = BackupShield(None if args.filter == "none" else shield)
     env = gymnasium.make("uturn-v0").unwrapped
     started = time.perf_counter()
     total = crashes = 0
@@ -108,6 +111,8 @@ def main() -> None:
 def shield_margins(shield) -> str:
     base = getattr(shield, "inner", shield)
     base = getattr(base, "base", base)
+    if base is None:
+        return f"none (the backup shield's margin {shield.margin:g} m)"
     return f"{base.value_margin:g} (posts {base.post_value_margin:g})"
 
 
