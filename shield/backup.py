@@ -74,6 +74,15 @@ def throttle_travel(v0: Any, t: Any, a: float = HV_CONTROL_BOX.a_max, v_max: flo
     return jnp.where(t < t_top, v0 * t + a * t * t / 2, v0 * t_top + a * t_top * t_top / 2 + v_max * (t - t_top))
 
 
+def _yaw_rates(holds: int, lead_holds: tuple[int, ...], n_yaw_rates: int) -> np.ndarray:
+    """``n_yaw_rates`` yaw rates spanning the EV box (0 alone for one), after checking the
+    library's sizes."""
+    if not lead_holds or holds <= max(lead_holds) or min(lead_holds) < 0 or n_yaw_rates < 1:
+        raise ValueError(f"need 0 <= lead_holds < holds and n_yaw_rates >= 1, got {lead_holds}, {holds}, {n_yaw_rates}")
+    box = EV_CONTROL_BOX
+    return np.linspace(box.w_min, box.w_max, n_yaw_rates) if n_yaw_rates > 1 else np.zeros(1)
+
+
 @dataclass(frozen=True)
 class BackupLibrary:
     """Manoeuvres ``controls (M, K, 2)``: ``M`` sequences of ``K`` held controls ``[w, a]``."""
@@ -94,10 +103,7 @@ class BackupLibrary:
         EV box × ``lead_accelerations``) for each of ``lead_holds`` holds (0: no lead), then
         brake at the box's limit at each of the yaw rates; ``holds`` in all (6 s by default,
         time to stop from 4 m/s after the longest lead)."""
-        if holds <= max(lead_holds) or min(lead_holds) < 0 or n_yaw_rates < 1:
-            raise ValueError(f"need 0 <= lead_holds < holds and n_yaw_rates >= 1, got {lead_holds}, {holds}, {n_yaw_rates}")
-        box = EV_CONTROL_BOX
-        yaw_rates = np.linspace(box.w_min, box.w_max, n_yaw_rates) if n_yaw_rates > 1 else np.zeros(1)
+        box, yaw_rates = EV_CONTROL_BOX, _yaw_rates(holds, lead_holds, n_yaw_rates)
         sequences = []
         for lead in sorted(set(lead_holds)):
             leads = [None] if lead == 0 else [(w, a) for w in yaw_rates for a in lead_accelerations]
@@ -116,10 +122,7 @@ class BackupLibrary:
         box) for each of ``lead_holds`` holds, then ``[0, a_max]``; ``holds`` in all (6 s: time
         to reach the top speed from rest). Verified only where the EV ends at top speed and
         its straight run from there is clear for ever (:func:`verify`)."""
-        if holds <= max(lead_holds) or min(lead_holds) < 0 or n_yaw_rates < 1:
-            raise ValueError(f"need 0 <= lead_holds < holds and n_yaw_rates >= 1, got {lead_holds}, {holds}, {n_yaw_rates}")
-        box = EV_CONTROL_BOX
-        yaw_rates = np.linspace(box.w_min, box.w_max, n_yaw_rates) if n_yaw_rates > 1 else np.zeros(1)
+        box, yaw_rates = EV_CONTROL_BOX, _yaw_rates(holds, lead_holds, n_yaw_rates)
         sequences = []
         for lead in sorted(set(lead_holds)):
             for w in [0.0] if lead == 0 else yaw_rates:
