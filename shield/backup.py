@@ -19,9 +19,10 @@ held controls, :class:`BackupLibrary`) is *verified* when
   EV holds still, which no in-lane HV can disturb).
 
 The shield (:class:`BackupShield`) executes the control its inner shield proposes when some
-library manoeuvre after it is verified, and stores that manoeuvre; else it follows the stored
+library manoeuvre after it is verified, and stores that manoeuvre; else the first verified
+library manoeuvre from now (braking first: the library's order); else it follows the stored
 one, whose remainder stays verified (an HV's reachable interval from where it is now lies inside
-the one from where it was); else the best library manoeuvre from now. A state with a verified
+the one from where it was). A state with a verified
 manoeuvre therefore keeps one forever (up to float32 rounding, which ``margin`` covers with the
 dual-circle model's 2 cm at the rectangles' corners): the pattern of backup control barrier
 functions (Gurriet et al., 2020) and gatekeeper (Agrawal & Panagou, 2024). The HVs are taken
@@ -286,8 +287,9 @@ def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
 class BackupResult:
     """The executed ``control (2,)``, the inner shield's result ``inner`` (or ``None``), where the
     control came from (``source``: ``"proposed"``, the inner's control with a verified manoeuvre
-    after it; ``"plan"``, the stored manoeuvre; ``"backup"``, a library manoeuvre from now;
-    ``"unverified"``, the proposal with none), whether it is ``verified`` and its ``slack`` (m)."""
+    after it; ``"backup"``, the first verified library manoeuvre from now; ``"plan"``, the stored
+    manoeuvre; ``"unverified"``, the proposal with none), whether it is ``verified`` and its
+    ``slack`` (m)."""
 
     control: np.ndarray
     inner: Any
@@ -350,14 +352,14 @@ class BackupShield:
         if slack.max() >= 0:
             first = int(np.argmax(slack >= 0))
             return self._follow(after[first], inner, "proposed", float(slack[first]), first)
+        slack = self.slack(ego, hvs, posts, library)
+        if slack.max() >= 0:
+            first = int(np.argmax(slack >= 0))
+            return self._follow(library[first], inner, "backup", float(slack[first]), first)
         if self._plan is not None:
             plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
             if plan_slack >= 0:
                 return self._follow(self._plan, inner, "plan", plan_slack, None)
-        slack = self.slack(ego, hvs, posts, library)
-        if slack.max() >= 0:
-            first = int(np.argmax(slack >= 0))
-            return self._follow(library[first], inner, "backup", float(slack[first]), None)
         self._plan, self._last = None, None
         return BackupResult(proposed.astype(float), inner, "unverified", False, float(slack.max()))
 

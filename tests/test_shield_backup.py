@@ -240,8 +240,9 @@ def test_the_ends_of_the_manoeuvres_are_verified_only_where_they_stay_clear(case
 
 
 def test_the_shield_lets_safe_proposals_through_and_keeps_its_manoeuvre():
-    """A proposal with a verified manoeuvre after it is executed; a reckless one is replaced by the
-    stored manoeuvre, step after step, and the EV never collides; reset forgets it."""
+    """A proposal with a verified manoeuvre after it is executed; a reckless one is replaced by a
+    verified manoeuvre, step after step, and the EV never collides; where no library manoeuvre
+    from now is verified, the stored one is followed; reset forgets it."""
     shield = BackupShield(library=SMALL_LIBRARY)
     ego = np.array([2.0, 0.7, math.pi, 0.5])
     hvs = np.array([[-2.0, LOWER_LANE_Y, 0.0, 2.0]])
@@ -257,7 +258,18 @@ def test_the_shield_lets_safe_proposals_through_and_keeps_its_manoeuvre():
         ego = unicycle_step(ego, result.control)
         hvs = np.array([unicycle_step(hvs[0], np.array([0.0, 1.0]), box=HV_CONTROL_BOX)])
         assert hv_clearance_footprint(ego, hvs[0]) > 0 and post_clearance_footprint(ego[None], POSTS_XY).min() > 0
-    assert "plan" in sources and "proposed" in sources
+    assert "backup" in sources and "proposed" in sources
+    # With a library that never verifies (it ends neither at rest nor at top speed), only the
+    # stored manoeuvre is left; without one, the proposal goes through unverified.
+    coasting = BackupShield(library=BackupLibrary(np.zeros((1, SMALL_LIBRARY.holds, 2))))
+    coasting._plan = shield._plan.copy()
+    result = coasting(ego, hvs, POSTS_XY, reckless)
+    assert result.source == "plan" and result.verified
+    np.testing.assert_allclose(result.control, shield._plan[0])
+    coasting.reset()
+    result = coasting(ego, hvs, POSTS_XY, reckless)
+    assert result.source == "unverified" and not result.verified
+    np.testing.assert_allclose(result.control, reckless)
     shield.reset()
     assert shield._plan is None and shield._last is None
 
