@@ -288,8 +288,8 @@ class BackupResult:
     """The executed ``control (2,)``, the inner shield's result ``inner`` (or ``None``), where the
     control came from (``source``: ``"proposed"``, the inner's control with a verified manoeuvre
     after it; ``"backup"``, the first verified library manoeuvre from now; ``"plan"``, the stored
-    manoeuvre; ``"unverified"``, the proposal with none), whether it is ``verified`` and its
-    ``slack`` (m)."""
+    manoeuvre; ``"unverified"``, none verified: the stored manoeuvre still, else the proposal),
+    whether it is ``verified`` and its ``slack`` (m)."""
 
     control: np.ndarray
     inner: Any
@@ -360,7 +360,11 @@ class BackupShield:
             plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
             if plan_slack >= 0:
                 return self._follow(self._plan, inner, "plan", plan_slack, None)
-        self._plan, self._last = None, None
+            # Only an HV that left its band (the model) can have broken the stored manoeuvre:
+            # it still clears the posts, and the proposal may not.
+            result = self._follow(self._plan, inner, "unverified", plan_slack, None)
+            return BackupResult(result.control, inner, "unverified", False, plan_slack)
+        self._last = None
         return BackupResult(proposed.astype(float), inner, "unverified", False, float(slack.max()))
 
     def _follow(self, sequence: np.ndarray, inner: Any, source: str, slack: float, manoeuvre: int | None) -> BackupResult:
