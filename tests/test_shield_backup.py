@@ -119,40 +119,6 @@ def test_a_verified_manoeuvre_is_safe_against_in_lane_hvs():
     assert tightest < 0.3  # the check met states near its edge
 
 
-def test_the_slack_is_a_lower_bound_on_the_clearance_to_every_reachable_hv():
-    """Against a brute-force minimum over HV poses that fill the reachable interval and the band
-    (positions along and across the lane, headings, the body inside the lane) at every quarter
-    hold, the verified slack plus the margin is never larger: the rectangle bound is conservative."""
-    rng = np.random.default_rng(2)
-    shield = BackupShield(library=SMALL_LIBRARY)
-    compared = 0
-    while compared < 6:
-        hv = np.array([0.0, LOWER_LANE_Y, 0.0, rng.uniform(0, 4)])
-        ego = np.array([rng.uniform(-3, 8), rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi), rng.uniform(0, 3)])
-        slack = shield.slack(ego, hv[None], NO_POSTS, SMALL_LIBRARY.controls)
-        if slack.max() < 0:
-            continue
-        compared += 1
-        controls = SMALL_LIBRARY.controls[int(np.argmax(slack))]
-        along = np.linspace(0.0, 1.0, 41)
-        across = LOWER_LANE_Y + np.linspace(-DEFAULT_BAND.offset, DEFAULT_BAND.offset, 9)
-        headings = np.array([-DEFAULT_BAND.heading, 0.0, DEFAULT_BAND.heading])
-        state, brute = ego, math.inf
-        for k, control in enumerate(controls):
-            for j in range(4):
-                t = DT * (k + j / 4)
-                inside = held_control_flow(state, control, DT * j / 4, box=EV_CONTROL_BOX)
-                low = math.cos(DEFAULT_BAND.heading) * float(braking_travel(hv[3], t))
-                x = low + along * (float(throttle_travel(hv[3], t)) - low)
-                poses = np.stack(np.broadcast_arrays(x[:, None, None], across[None, :, None], headings[None, None, :],
-                                                     0.0), axis=-1).reshape(-1, 4)
-                half = VEHICLE_LENGTH / 2 * np.abs(np.sin(poses[:, 2])) + VEHICLE_WIDTH / 2 * np.cos(poses[:, 2])
-                poses = poses[np.abs(poses[:, 1] - LOWER_LANE_Y) + half <= LANE_WIDTH / 2]
-                brute = min(brute, float(np.min(hv_clearance_footprint(inside[None], poses))))
-            state = unicycle_step(state, control)
-        assert slack.max() + shield.margin <= brute + 1e-4, (ego, hv, slack.max(), brute)
-
-
 def _brute_clearance(ego: np.ndarray, controls: np.ndarray, hv: np.ndarray) -> float:
     """The smallest dual-circle clearance (m) of the EV driven by ``controls`` to any HV pose of
     the band and the HV's reachable interval, at every quarter hold."""
@@ -173,6 +139,24 @@ def _brute_clearance(ego: np.ndarray, controls: np.ndarray, hv: np.ndarray) -> f
             brute = min(brute, float(np.min(hv_clearance_footprint(inside[None], poses))))
         state = unicycle_step(state, control)
     return brute
+
+
+def test_the_slack_is_a_lower_bound_on_the_clearance_to_every_reachable_hv():
+    """Against a brute-force minimum over HV poses that fill the reachable interval and the band
+    (positions along and across the lane, headings, the body inside the lane) at every quarter
+    hold, the verified slack plus the margin is never larger: the rectangle bound is conservative."""
+    rng = np.random.default_rng(2)
+    shield = BackupShield(library=SMALL_LIBRARY)
+    compared = 0
+    while compared < 6:
+        hv = np.array([0.0, LOWER_LANE_Y, 0.0, rng.uniform(0, 4)])
+        ego = np.array([rng.uniform(-3, 8), rng.uniform(-1.4, 1.4), rng.uniform(-math.pi, math.pi), rng.uniform(0, 3)])
+        slack = shield.slack(ego, hv[None], NO_POSTS, SMALL_LIBRARY.controls)
+        if slack.max() < 0:
+            continue
+        compared += 1
+        brute = _brute_clearance(ego, SMALL_LIBRARY.controls[int(np.argmax(slack))], hv)
+        assert slack.max() + shield.margin <= brute + 1e-4, (ego, hv, slack.max(), brute)
 
 
 def test_a_verified_manoeuvre_and_what_follows_it_stay_clear():
