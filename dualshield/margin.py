@@ -173,7 +173,7 @@ def _check_request(delta: float, n: int) -> None:
         raise ValueError(f"n must be >= 1, got {n}")
 
 
-def check_margin(vfs: Any, delta: float, n: int, seed: int = 0, horizon_s: float = 5.0,
+def check_margin(vfs: Any, delta: float, n: int, seed: int | tuple[int, ...] = 0, horizon_s: float = 5.0,
                  **shield_options: Any) -> MarginCheck:
     """Run ``n`` rollouts of ``horizon_s`` from sampled states with ``V ≥ δ`` (module docstring)
     for the value functions ``vfs`` (``.hv``, ``.post``) and a shield with ``value_margin=δ``."""
@@ -266,7 +266,7 @@ def post_rollout(shield: Any, ego: np.ndarray, posts: np.ndarray, steps: int, rn
     return clearance
 
 
-def check_post_margin(shield: Any, value: Any, posts: np.ndarray, delta: float, n: int, seed: int = 0,
+def check_post_margin(shield: Any, value: Any, posts: np.ndarray, delta: float, n: int, seed: int | tuple[int, ...] = 0,
                       horizon_s: float = 5.0) -> PostMarginCheck:
     """Run ``n`` rollouts of ``horizon_s`` of ``shield`` among ``posts`` from sampled states with
     ``value(egos) ≥ δ`` (module docstring); ``value`` is the shield's post certificate
@@ -308,7 +308,7 @@ def sample_certified_states(certified: Any, posts: np.ndarray, n: int, rng: np.r
     return np.concatenate(egos)[:n], np.concatenate(hvs)[:n], drawn
 
 
-def check_backup(shield: Any, policy: Any, posts: np.ndarray, n: int, seed: int = 0,
+def check_backup(shield: Any, policy: Any, posts: np.ndarray, n: int, seed: int | tuple[int, ...] = 0,
                  horizon_s: float = 5.0) -> MarginCheck:
     """The backup shield's check (:class:`shield.backup.BackupShield`): ``n`` rollouts of
     ``horizon_s`` among one in-lane HV driven by ``policy`` and ``posts (P, 2)`` from sampled
