@@ -1,7 +1,7 @@
 """How often does a certificate let the EV make its U-turn at all? An upper bound on success.
 
-Usage: ``python benchmarks/certified_turns.py [--game lane] [--grid default] [--seed 1]
-[--configs 5] [--trials 4] [--deltas 0,0.1,0.2,0.3]``.
+Usage: ``python benchmarks/certified_turns.py [--certificate value|backup] [--game lane]
+[--grid default] [--seed 1] [--configs 5] [--trials 4] [--deltas 0,0.1,0.2,0.3]``.
 
 For each trial of the benchmark's plan (``dualshield.trials.trial_plan``; master seed 1 by
 default, held out from Table I's 0), the EV brakes to a stop and waits while the HVs drive as
@@ -10,7 +10,9 @@ they do (an HV in its own lane does not react to a waiting EV). Then, for every 
 out from the waiting pose against the HVs as recorded. A trial counts as *certified* for a
 margin ``δ`` when some ``(t0, cruise speed)`` reaches the target state and holds it before the
 episode ends while the HV values stay ``≥ δ`` all along, waiting included, and the post values
-``≥ 0``.
+``≥ 0``. With ``--certificate backup`` (the lane DualShield's shield, :mod:`shield.backup`) it
+counts when the backup-verified shield, run step by step along the wait and the turn with the
+HVs as recorded, accepts every control (some library manoeuvre after it verified).
 
 A planner behind the shield cannot succeed more often than this on the same HVs unless it
 turns differently; one that succeeds less often leaves certified gaps unused. The check uses
@@ -83,8 +85,36 @@ def earliest_certified_start(vfs, evs: np.ndarray, hvs: np.ndarray, deltas: list
     return found
 
 
+def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray) -> int | None:
+    """The first start step of a U-turn that the backup-verified shield accepts at every step of
+    the wait before it and of the turn (module docstring), or ``None``."""
+    from highway_uturn.constants import POSTS_XY, SUCCESS_HOLD_STEPS
+    from highway_uturn.task import in_target_state
+    from planners.scripted import UTurnFeedbackController
+    from shield.backup import BackupShield
+
+    waiting, turning = BackupShield(), BackupShield()
+    last = len(evs) - 1
+    for t0 in range(last):
+        for cruise in CRUISE_SPEEDS:
+            controls, states = UTurnFeedbackController(cruise_speed=cruise).track_rollout(evs[t0], last - t0)
+            held = np.convolve(in_target_state(states).astype(int), np.ones(SUCCESS_HOLD_STEPS, int), "valid")
+            if not (held == SUCCESS_HOLD_STEPS).any():
+                continue
+            end = t0 + int(np.argmax(held == SUCCESS_HOLD_STEPS)) + SUCCESS_HOLD_STEPS  # success reached
+            turning.reset()
+            if all(turning(states[k], hvs[t0 + k], POSTS_XY, controls[k]).source == "proposed"
+                   for k in range(end - t0)):
+                return t0
+        if waiting(evs[t0], hvs[t0], POSTS_XY, UTurnFeedbackController.brake(evs[t0])).source != "proposed":
+            return None  # the wait itself is refused from here on
+    return None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--certificate", default="value", choices=("value", "backup"),
+                        help="the HV and post values at margins --deltas, or the backup-verified shield")
     parser.add_argument("--game", default="lane", choices=("paper", "lane"))
     parser.add_argument("--grid", default="default")
     parser.add_argument("--seed", type=int, default=1, help="master seed of the trial plan (Table I's is 0)")
@@ -93,6 +123,10 @@ def main() -> None:
     parser.add_argument("--deltas", default="0,0.1,0.2,0.3", help="comma list of HV margins δ")
     args = parser.parse_args()
     deltas = [float(d) for d in args.deltas.split(",")]
+    if args.certificate == "backup":
+        if args.game != "lane":
+            parser.error("--certificate backup is the lane DualShield's shield: use it with --game lane")
+        deltas = [0.0]  # the shield's own margin; --deltas does not apply
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.trials import trial_plan
@@ -105,13 +139,17 @@ def main() -> None:
     plan = trial_plan(["analysis"], args.configs, args.trials, args.seed)
     for trial in plan:
         evs, hvs = waiting_run(trial.seed, trial.reset_options(args.grid))
-        found = earliest_certified_start(vfs, evs, hvs, deltas)
+        if args.certificate == "backup":
+            found = {0.0: earliest_backup_start(evs, hvs)}
+        else:
+            found = earliest_certified_start(vfs, evs, hvs, deltas)
         for delta, step in found.items():
             counts[delta] += step is not None
-        starts = ", ".join(f"δ {d:g}: {'-' if s is None else f'{s * DT:.1f} s'}" for d, s in found.items())
+        label = (lambda d: "backup shield") if args.certificate == "backup" else (lambda d: f"δ {d:g}")
+        starts = ", ".join(f"{label(d)}: {'-' if s is None else f'{s * DT:.1f} s'}" for d, s in found.items())
         print(f"trial {trial.config},{trial.trial}: earliest certified start {starts}", flush=True)
-    summary = ", ".join(f"δ {d:g}: {counts[d]}/{len(plan)}" for d in deltas)
-    print(f"game {args.game}, grid {args.grid}, seed {args.seed}: trials with a certified U-turn {summary} "
+    summary = ", ".join(f"{label(d)}: {counts[d]}/{len(plan)}" for d in deltas)
+    print(f"certificate {args.certificate}, game {args.game}, grid {args.grid}, seed {args.seed}: trials with a certified U-turn {summary} "
           f"({time.perf_counter() - started:.0f} s)")
 
 
