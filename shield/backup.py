@@ -337,21 +337,40 @@ class BackupShield:
                                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps)
         return np.asarray(slack) >= 0
 
+    def accepts(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None = None) -> tuple[int | None, float]:
+        """Whether ``control (2,)``, held for one hold from ``ego``, has a verified library
+        manoeuvre after it: ``(index, slack)`` of manoeuvre ``hint`` if it is verified (the
+        usual case, one check), else of the first verified in library order; ``(None, best
+        slack)`` if none is."""
+        control = np.asarray(control, np.float32)
+        library = self.library.controls
+        if hint is not None:  # most steps: the manoeuvre that worked last time still does
+            after = np.concatenate([control[None, None], library[hint, None, :-1]], axis=1)
+            slack = float(self.slack(ego, hvs, posts, after)[0])
+            if slack >= 0:
+                return hint, slack
+        after = np.concatenate([np.broadcast_to(control, (len(library), 1, 2)), library[:, :-1]], axis=1)
+        slack = self.slack(ego, hvs, posts, after)
+        if slack.max() >= 0:
+            first = int(np.argmax(slack >= 0))
+            return first, float(slack[first])
+        return None, float(slack.max())
+
+    @property
+    def last_manoeuvre(self) -> int | None:
+        """The library index of the manoeuvre behind the last executed control (``None`` after
+        :meth:`reset` or a step without one)."""
+        return self._last
+
     def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> BackupResult:
         inner = self.inner(ego, hvs, posts, u_nom) if self.inner is not None else None
         proposed = np.clip(np.asarray(inner.control if inner is not None else u_nom, dtype=np.float32),
                            EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
         library = self.library.controls
-        if self._last is not None:  # most steps: the manoeuvre that worked last time still does
-            after = np.concatenate([proposed[None, None], library[self._last, None, :-1]], axis=1)
-            slack = float(self.slack(ego, hvs, posts, after)[0])
-            if slack >= 0:
-                return self._follow(after[0], inner, "proposed", slack, self._last)
-        after = np.concatenate([np.broadcast_to(proposed, (len(library), 1, 2)), library[:, :-1]], axis=1)
-        slack = self.slack(ego, hvs, posts, after)
-        if slack.max() >= 0:
-            first = int(np.argmax(slack >= 0))
-            return self._follow(after[first], inner, "proposed", float(slack[first]), first)
+        found, slack = self.accepts(ego, hvs, posts, proposed, self._last)
+        if found is not None:
+            after = np.concatenate([proposed[None], library[found, :-1]], axis=0)
+            return self._follow(after, inner, "proposed", slack, found)
         slack = self.slack(ego, hvs, posts, library)
         if slack.max() >= 0:
             first = int(np.argmax(slack >= 0))

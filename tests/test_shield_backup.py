@@ -270,3 +270,28 @@ def test_the_shield_wraps_an_inner_shield():
     result = shield(np.array([5.0, 0.75, math.pi, 0.5]), np.zeros((0, 4)), POSTS_XY, np.array([1.0, 1.0]))
     assert len(calls) == 1 and result.source == "proposed"
     np.testing.assert_allclose(result.control, [0.0, -1.0])
+
+
+def test_accepts_tries_the_hint_first_and_says_when_nothing_is_verified():
+    """``accepts`` names the hinted manoeuvre when it is verified after the control, else the
+    first verified one in library order, and ``None`` with a negative slack when none is."""
+    shield = BackupShield(library=SMALL_LIBRARY)
+    ego = np.array([2.0, 0.7, math.pi, 0.5])
+    hvs = np.array([[-2.0, LOWER_LANE_Y, 0.0, 2.0]])
+    coast = np.array([0.0, 0.0])
+    first, slack = shield.accepts(ego, hvs, POSTS_XY, coast)
+    assert first is not None and slack >= 0
+    controls = SMALL_LIBRARY.controls
+    slacks = shield.slack(ego, hvs, POSTS_XY, np.concatenate(
+        [np.broadcast_to(coast, (len(controls), 1, 2)), controls[:, :-1]], axis=1))
+    assert first == int(np.argmax(slacks >= 0))
+    later = int(np.flatnonzero(slacks >= 0)[-1])
+    assert later != first and shield.accepts(ego, hvs, POSTS_XY, coast, hint=later)[0] == later
+    refused = int(np.flatnonzero(slacks < 0)[0])
+    assert shield.accepts(ego, hvs, POSTS_XY, coast, hint=refused)[0] == first
+    coasting = BackupShield(library=BackupLibrary(np.zeros((1, SMALL_LIBRARY.holds, 2))))
+    found, slack = coasting.accepts(ego, hvs, POSTS_XY, coast)
+    assert found is None and slack < 0
+    assert shield.last_manoeuvre is None
+    shield(ego, hvs, POSTS_XY, coast)
+    assert shield.last_manoeuvre == first
