@@ -75,6 +75,11 @@ class PlannerOptions:
             (:func:`planners.scripted.uturn_proposals`); ``()`` none (the paper's). Ours: behind
             a sound certificate the EV must wait and then take a gap within a step or two, and
             a sampler around a turn-now or wait-now guess finds neither reliably.
+        lookahead_steps: with a backup-verified shield, propose the nominal's first control
+            only if the shield would accept its first ``lookahead_steps`` controls along its
+            rollout (HVs at constant velocity), else the first such U-turn of the proposals,
+            else the wait (:mod:`planners.lookahead`); ``0`` off. Ours, behind the backup
+            shield: a turn it refuses half-way makes the EV roll on while it waits.
     """
 
     guidance_posts: int = 4
@@ -82,10 +87,13 @@ class PlannerOptions:
     post_field_spacing: float = 0.2
     post_field_headings: int = 32
     proposal_speeds: tuple[float, ...] = ()
+    lookahead_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.guidance_posts < 0 or self.shield_posts < 0:
             raise ValueError("post counts must be >= 0")
+        if self.lookahead_steps < 0:
+            raise ValueError(f"lookahead_steps must be >= 0, got {self.lookahead_steps}")
         speeds = tuple(float(c) for c in self.proposal_speeds)
         if not all(SPEED_MIN < c <= SPEED_MAX for c in speeds):
             raise ValueError(f"proposal_speeds must lie in ({SPEED_MIN}, {SPEED_MAX}] m/s, got {self.proposal_speeds}")
@@ -137,6 +145,9 @@ class DiffusionPlanner:
         self.value_functions = value_functions
         self.shield = shield
         self.options = options
+        if options.lookahead_steps and not hasattr(shield, "accepts"):
+            raise ValueError("options.lookahead_steps needs a backup-verified shield (shield.backup.BackupShield), "
+                             f"got {type(shield).__name__}")
         self._fix_speeds = safety == "hj" and values_fn is None
         if self._fix_speeds:
             from shield.value_function import fixed_speed_world_values
@@ -205,15 +216,24 @@ class DiffusionPlanner:
             self._post_field = (posts.tobytes(), field)
         return self._post_field[1]
 
-    def anchors(self, ego: np.ndarray) -> jax.Array | None:
-        """The fixed candidates ``(P, N, 2)`` (normalised controls) of
-        :attr:`PlannerOptions.proposal_speeds` from ``ego (4,)``, or ``None``."""
+    def proposals(self, ego: np.ndarray) -> np.ndarray | None:
+        """The fixed candidates ``(1 + S, N, 2)`` (physical controls) of
+        :attr:`PlannerOptions.proposal_speeds` from ``ego (4,)``: braking to a stop, then the
+        U-turns (:func:`planners.scripted.uturn_proposals`); ``None`` without proposals."""
         if not self.options.proposal_speeds:
             return None
         from planners.scripted import uturn_proposals
 
-        controls = uturn_proposals(ego, self.config.horizon, self.options.proposal_speeds)
-        return to_normalised(jnp.asarray(controls, jnp.float32), self.config.control_box)
+        return uturn_proposals(ego, self.config.horizon, self.options.proposal_speeds)
+
+    def anchors(self, ego: np.ndarray) -> jax.Array | None:
+        """:meth:`proposals` as the denoiser's anchors ``(P, N, 2)`` (normalised), or ``None``."""
+        return self._anchors(self.proposals(ego))
+
+    def _anchors(self, proposals: np.ndarray | None) -> jax.Array | None:
+        if proposals is None:
+            return None
+        return to_normalised(jnp.asarray(proposals, jnp.float32), self.config.control_box)
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         """Plan from ``observation``; return the action ``(2,)`` and the step's record."""
@@ -226,15 +246,22 @@ class DiffusionPlanner:
             z_start, n_steps = cold_start(self.config, k_init), self.config.n_denoise
         else:
             z_start, n_steps = warm_start(self.config, self._z_prev, k_init), self.config.warm_steps
-        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps, self.anchors(ego))
+        proposals = self.proposals(ego)
+        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps,
+                               self._anchors(proposals))
         result = jax.block_until_ready(result)
         self._z_prev = result.z
         t_plan = time.perf_counter()
 
         nominal = np.asarray(result.controls, dtype=float)
         diagnostics = None
-        action = nominal[0].copy()
+        action, proposed_by = nominal[0].copy(), "nominal"
         if self.shield is not None:
+            if self.options.lookahead_steps:
+                from planners.lookahead import choose_proposal
+
+                action, proposed_by = choose_proposal(self.shield, ego, hvs, posts, nominal, proposals,
+                                                      self.options.lookahead_steps)
             # All posts: the filter picks its nearest ones itself and labels them by row.
             diagnostics = self.shield(ego, hvs, posts, action)
             action = np.asarray(diagnostics.control, dtype=float).copy()
@@ -248,6 +275,7 @@ class DiffusionPlanner:
             timings={"diffusion": t_plan - t_start, "shield": t_end - t_plan, "total": t_end - t_start},
             info={
                 "denoising_steps": n_steps,
+                "proposed_by": proposed_by,
                 "nominal_cost": float(result.cost),
                 "nominal_safety_margin": float(result.safety),
                 "step_cost": np.asarray(result.step_cost)[:n_steps],
