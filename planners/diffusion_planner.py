@@ -361,10 +361,10 @@ def make_dualshield(
     )
 
 
-# MBD's clearance penalty charges γ max(d_safe − l, 0) with d_safe = 0.1 m (ours; the paper's
+# MBD's clearance penalty charges γ max(d_safe − l, 0) with d_safe = 0.3 m (ours; the paper's
 # form is d_safe = 0, which charges only penetration, so a plan grazing an HV at 1 cm costs
-# nothing): chosen by `dualshield tune` on held-out master seed 1 (docs/results.md, "Tuning").
-MBD_WEIGHTS = CostWeights(safety_threshold=0.1)
+# nothing): chosen by `dualshield tune` on held-out master seeds 1 and 2 (docs/results.md, "Tuning").
+MBD_WEIGHTS = CostWeights(safety_threshold=0.3)
 
 
 def make_mbd(

@@ -59,9 +59,9 @@ def test_mbd_penalty_keeps_a_safety_distance():
     from planners.costs import CostWeights, safety_penalty
 
     mbd = make_mbd(config=SMALL)
-    assert mbd.weights.safety_threshold == pytest.approx(0.1) and mbd.weights == replace(CostWeights(), safety_threshold=0.1)
+    assert mbd.weights.safety_threshold == pytest.approx(0.3) and mbd.weights == replace(CostWeights(), safety_threshold=0.3)
     grazing = jnp.asarray([[0.5, 0.05, 0.5]])  # 5 cm of clearance at one step
-    assert float(safety_penalty(grazing, mbd.weights)[0]) == pytest.approx(10.0 * 0.05, rel=1e-5)
+    assert float(safety_penalty(grazing, mbd.weights)[0]) == pytest.approx(10.0 * (0.3 - 0.05), rel=1e-5)
     assert float(safety_penalty(grazing, CostWeights())[0]) == 0.0
 
 
