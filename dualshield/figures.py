@@ -1,4 +1,5 @@
-"""Figures from a benchmark's results file: outcome bars, clearance and planning-time spreads.
+"""Figures from a benchmark's results file (outcome bars, clearance and planning-time spreads)
+and from a tuning sweep's (P_s and P_c per setting).
 
 Each figure is written as PNG and PDF next to the results. The figures are plain
 ``matplotlib.figure.Figure`` objects, outside pyplot: they need no display and leave
@@ -34,11 +35,40 @@ def draw_figures(out: Path) -> list[Path]:
         ("clearance", _distribution(rows, planners, "min_clearance_footprint", "minimum clearance, footprint (m)")),
         ("planning_time", _distribution(rows, planners, "planning_time_mean", "mean planning time per step (s)")),
     ):
-        for suffix in ("png", "pdf"):
-            path = out / f"{name}.{suffix}"
-            figure.savefig(path, dpi=150, bbox_inches="tight")
-            written.append(path)
+        written += _save(figure, out, name)
     return written
+
+
+def draw_sweep(out: Path) -> list[Path]:
+    """Draw a tuning sweep's success and collision rates per setting (``sweep.png``/``.pdf`` in
+    ``out``, :func:`dualshield.tune.sweep_groups`); returns the written paths."""
+    from dualshield.tune import sweep_groups
+
+    settings, groups = sweep_groups(out)
+    title = f"{settings['planner']}, suite {settings['suite']}, master seed {settings['master_seed']}"
+    return _save(_sweep_rates(groups, title), Path(out), "sweep")
+
+
+def _save(figure: Figure, out: Path, name: str) -> list[Path]:
+    paths = [out / f"{name}.{suffix}" for suffix in ("png", "pdf")]
+    for path in paths:
+        figure.savefig(path, dpi=150, bbox_inches="tight")
+    return paths
+
+
+def _sweep_rates(groups: list[tuple[str, list[dict[str, Any]]]], title: str) -> Figure:
+    figure = Figure(figsize=(max(5.0, 1.1 * len(groups) + 2.0), 3.8))
+    axis = figure.subplots()
+    positions = np.arange(len(groups))
+    for column, style, label in (("success", "o-", "P_s"), ("collision", "s--", "P_c")):
+        rates = [100.0 * np.mean([row[column] for row in rows]) for _, rows in groups]
+        axis.plot(positions, rates, style, label=label)
+    axis.set_xticks(positions, [f"{label}\n({len(rows)} trial{'s' * (len(rows) != 1)})" for label, rows in groups], rotation=30, ha="right")
+    axis.set_ylim(-2, 105)
+    axis.set_ylabel("%")
+    axis.set_title(title)
+    axis.legend()
+    return figure
 
 
 def _outcome_bars(rows: list[dict[str, Any]], planners: list[str]) -> Figure:

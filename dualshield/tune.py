@@ -138,6 +138,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--t-hj", type=positive_number, default=None, help="horizon in s of the paper game (default 1 s)")
     parser.add_argument("--list", action="store_true", help="list the planner's tunable parameters and exit")
     parser.add_argument("--table-only", action="store_true", help="redraw the table from --out and exit")
+    parser.add_argument("--figures", action="store_true", help="also draw P_s and P_c per setting into --out")
     parser.set_defaults(func=main)
 
 
@@ -148,7 +149,7 @@ def main(args: argparse.Namespace) -> int:
         return 0
     if args.table_only:
         print(tuning_table(out))
-        return 0
+        return _draw(out) if args.figures else 0
     names, settings = sweep_settings(args.planner, args.param, args.game)
     check_tuning_seed(args.seed, args.configs, args.trials, args.force)
     check_writable_directory(out, "--out")
@@ -166,6 +167,14 @@ def main(args: argparse.Namespace) -> int:
         fast_noise=True,  # the command line opts in (dualshield.cli)
     )
     print((out / TABLE_FILE).read_text(), end="")
+    return _draw(out) if args.figures else 0
+
+
+def _draw(out: Path) -> int:
+    from dualshield.figures import draw_sweep
+
+    for path in draw_sweep(out):
+        print(f"wrote {path}")
     return 0
 
 
@@ -204,9 +213,9 @@ def run_sweep(
                     fast_noise=fast_noise, table=tuning_table)
 
 
-def tuning_table(out: Path, clearance: str = "paper") -> str:
-    """The sweep's table (one row per setting: P_s, P_c, T_m, ... and the trials finished) from
-    the results file and sidecar in ``out`` alone."""
+def sweep_groups(out: Path) -> tuple[dict[str, Any], list[tuple[str, list[dict[str, Any]]]]]:
+    """A sweep's recorded settings and its finished rows per setting, in the sweep's order:
+    ``(settings, [(setting label, rows), ...])``, from the results file and sidecar in ``out``."""
     out = Path(out)
     try:
         settings = read_sidecar(out)["settings"]
@@ -222,10 +231,14 @@ def tuning_table(out: Path, clearance: str = "paper") -> str:
     for row in rows:
         grouped.setdefault(tuple(row[parameter_column(name)] for name in parameters), []).append(row)
     order = itertools.product(*parameters.values())
-    table = format_table(
-        [table_row(setting_label(tuple(zip(parameters, key))), grouped[key], clearance) for key in order if key in grouped],
-        label="setting",
-    )
+    return settings, [(setting_label(tuple(zip(parameters, key))), grouped[key]) for key in order if key in grouped]
+
+
+def tuning_table(out: Path, clearance: str = "paper") -> str:
+    """The sweep's table (one row per setting: P_s, P_c, T_m, ... and the trials finished) from
+    the results file and sidecar in ``out`` alone."""
+    settings, groups = sweep_groups(out)
+    table = format_table([table_row(label, rows, clearance) for label, rows in groups], label="setting")
     header = (
         f"Tuning {settings['planner']} — suite {settings['suite']!r}, master seed {settings['master_seed']}, "
         f"{settings['configs']} configuration(s) × {settings['trials']} trial(s) per setting, "

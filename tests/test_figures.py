@@ -103,3 +103,36 @@ def test_no_rows_is_an_error(tmp_path):
     write_sidecar(tmp_path, {"planners": ["mbd"]}, {})
     with pytest.raises(ValueError, match="no finished trials"):
         draw_figures(tmp_path)
+
+
+def _sweep(tmp_path):
+    """A gamma sweep of MBD: 10.0 succeeds in 1 of 2 (the other collides), 30.0 in 1 of 1,
+    100.0 has no finished trial yet."""
+    parameters = {"gamma": ["10.0", "30.0", "100.0"]}
+    write_sidecar(tmp_path, {"command": "tune", "planner": "mbd", "parameters": parameters, "configs": 1,
+                             "trials": 2, "suite": "oblivious", "master_seed": 1}, {})
+    results = ResultsFile(tmp_path, list(parameters))
+    for index, (gamma, success) in enumerate((("10.0", True), ("30.0", True), ("10.0", False))):
+        results.append({**_row("mbd", index, ("oblivious", "oblivious"), success, 0.2, 0.05), "param.gamma": gamma})
+    return tmp_path
+
+
+def test_sweep_figure_plots_each_settings_rates_in_sweep_order(tmp_path):
+    from dualshield.figures import _sweep_rates
+    from dualshield.tune import sweep_groups
+
+    settings, groups = sweep_groups(_sweep(tmp_path))
+    assert [label for label, _ in groups] == ["gamma=10.0", "gamma=30.0"]
+    figure = _sweep_rates(groups, "title")
+    success, collision = figure.axes[0].get_lines()
+    assert list(success.get_ydata()) == [50.0, 100.0] and list(collision.get_ydata()) == [50.0, 0.0]
+    assert [t.get_text() for t in figure.axes[0].get_xticklabels()] == ["gamma=10.0\n(2 trials)", "gamma=30.0\n(1 trial)"]
+
+
+def test_draw_sweep_writes_the_figure_and_refuses_a_benchmark(tmp_path):
+    from dualshield.figures import draw_sweep
+
+    written = draw_sweep(_sweep(tmp_path / "sweep"))
+    assert sorted(p.name for p in written) == ["sweep.pdf", "sweep.png"] and all(p.stat().st_size > 0 for p in written)
+    with pytest.raises(ValueError, match="not a tuning sweep"):
+        draw_sweep(_results(tmp_path))
