@@ -136,3 +136,13 @@ def test_draw_sweep_writes_the_figure_and_refuses_a_benchmark(tmp_path):
     assert sorted(p.name for p in written) == ["sweep.pdf", "sweep.png"] and all(p.stat().st_size > 0 for p in written)
     with pytest.raises(ValueError, match="not a tuning sweep"):
         draw_sweep(_results(tmp_path))
+
+
+def test_tune_command_draws_the_sweep_figure_with_the_table(tmp_path, capsys):
+    from dualshield.cli import main
+
+    out = _sweep(tmp_path)
+    assert main(["tune", "--planner", "mbd", "--table-only", "--figures", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "gamma=10.0" in printed and f"wrote {out / 'sweep.png'}" in printed
+    assert (out / "sweep.png").stat().st_size > 0
