@@ -17,9 +17,10 @@ violation-rate bound that zero unsafe rollouts give at confidence ``1 − 1e-6``
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+
+from dualshield.montecarlo import add_check_arguments, run_check
 
 
 def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
@@ -50,34 +51,19 @@ def main() -> None:
     parser.add_argument("--inner", default="none", choices=("none", "sampled"),
                         help="what proposes the control: the random nominal itself, or the sampled HJ filter")
     parser.add_argument("--decay", type=float, default=1.0, help="the inner sampled filter's decay")
-    parser.add_argument("--rollouts", type=int, default=14_000)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--chunk", type=int, default=250, help="rollouts per journaled chunk")
-    parser.add_argument("--journal", default=None,
-                        help="JSON-lines file the finished chunks go to; a rerun resumes from it "
-                             "(default: check_results/backup_<inner>_seed<seed>.jsonl)")
-    parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
+    add_check_arguments(parser, "check_results/backup_<inner>_seed<seed>.jsonl")
     args = parser.parse_args()
 
-    from dualshield.margin import violation_bound
-    from dualshield.montecarlo import run_chunked, summarise
     from shield import load_value_functions
 
     load_value_functions(args.grid, game="lane")  # build once, before the workers
     spec = dict(check="backup", grid=args.grid, inner=args.inner, decay=args.decay, horizon=args.horizon)
     journal = args.journal or f"check_results/backup_{args.inner}_seed{args.seed}.jsonl"
-    started = time.perf_counter()
-    try:
-        results = run_chunked(_share, spec, args.rollouts, seed=args.seed, workers=args.workers, chunk=args.chunk,
-                              journal=journal)
-    except ValueError as error:
-        parser.exit(2, f"check_backup.py: error: {error}\n")
-    total = summarise(results)
+    total, bound, seconds = run_check(parser, _share, spec, args, journal)
     print(f"backup shield, inner {args.inner}: {total['collisions']} collisions and {total['unsafe']} unsafe rollouts "
           f"(dual-circle clearance < 0) in {total['rollouts']}, {total['drawn']} states drawn, min clearance "
           f"{total['min_clearance']:.3f} m from {total['worst']}, violation rate <= "
-          f"{violation_bound(total['unsafe'], total['rollouts']):.2e} at 1 - 1e-6 ({time.perf_counter() - started:.0f} s; "
+          f"{bound:.2e} at 1 - 1e-6 ({seconds:.0f} s; "
           f"journal {journal})")
 
 

@@ -12,9 +12,10 @@ unsafe rollouts give at confidence ``1 − 1e-6``.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+
+from dualshield.montecarlo import add_check_arguments, run_check
 
 
 def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
@@ -32,33 +33,18 @@ def main() -> None:
     parser.add_argument("--game", default="lane", choices=("paper", "lane"))
     parser.add_argument("--grid", default="default")
     parser.add_argument("--delta", type=float, default=0.3, help="value margin δ (m)")
-    parser.add_argument("--rollouts", type=int, default=14_000)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--chunk", type=int, default=250, help="rollouts per journaled chunk")
-    parser.add_argument("--journal", default=None, help="JSON-lines file the finished chunks go to; a rerun "
-                        "resumes from it (default: check_results/margin_<game>_delta<delta>_seed<seed>.jsonl)")
-    parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
+    add_check_arguments(parser, "check_results/margin_<game>_delta<delta>_seed<seed>.jsonl")
     args = parser.parse_args()
 
-    from dualshield.margin import violation_bound
-    from dualshield.montecarlo import run_chunked, summarise
     from shield import load_value_functions
 
     load_value_functions(args.grid, game=args.game)  # build once, before the workers
     spec = dict(check="margin", game=args.game, grid=args.grid, delta=args.delta, horizon=args.horizon)
     journal = args.journal or f"check_results/margin_{args.game}_delta{args.delta:g}_seed{args.seed}.jsonl"
-    started = time.perf_counter()
-    try:
-        results = run_chunked(_share, spec, args.rollouts, seed=args.seed, workers=args.workers, chunk=args.chunk,
-                              journal=journal)
-    except ValueError as error:
-        parser.exit(2, f"check_margin.py: error: {error}\n")
-    total = summarise(results)
-    bound = violation_bound(total["unsafe"], total["rollouts"])
+    total, bound, seconds = run_check(parser, _share, spec, args, journal)
     print(f"game {args.game}, grid {args.grid}, delta {args.delta}: {total['collisions']} collisions and "
           f"{total['unsafe']} unsafe rollouts in {total['rollouts']} of {args.horizon:g} s, min clearance "
-          f"{total['min_clearance']:.3f} m from {total['worst']} ({time.perf_counter() - started:.0f} s); "
+          f"{total['min_clearance']:.3f} m from {total['worst']} ({seconds:.0f} s); "
           f"violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal})")
 
 

@@ -18,9 +18,10 @@ give at confidence ``1 − 1e-6``.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+
+from dualshield.montecarlo import add_check_arguments, run_check
 
 
 def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
@@ -51,17 +52,9 @@ def main() -> None:
     parser.add_argument("--filter", default="sampled", choices=("sampled", "qp"))
     parser.add_argument("--delta", type=float, default=0.1, help="the posts' value margin (m)")
     parser.add_argument("--decay", type=float, default=0.2, help="the sampled filter's post decay")
-    parser.add_argument("--rollouts", type=int, default=14_000)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--chunk", type=int, default=250, help="rollouts per journaled chunk")
-    parser.add_argument("--journal", default=None, help="JSON-lines file the finished chunks go to; a rerun "
-                        "resumes from it (default: under check_results/)")
-    parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
+    add_check_arguments(parser, "under check_results/")
     args = parser.parse_args()
 
-    from dualshield.margin import violation_bound
-    from dualshield.montecarlo import run_chunked, summarise
     from shield import load_value_functions
     from shield.post_row import load_post_row
 
@@ -74,18 +67,11 @@ def main() -> None:
                 delta=args.delta, decay=args.decay, horizon=args.horizon)
     journal = args.journal or (f"check_results/post_{args.certificate}_{args.filter}_delta{args.delta:g}_"
                                f"decay{args.decay:g}_seed{args.seed}.jsonl")
-    started = time.perf_counter()
-    try:
-        results = run_chunked(_share, spec, args.rollouts, seed=args.seed, workers=args.workers, chunk=args.chunk,
-                              journal=journal)
-    except ValueError as error:
-        parser.exit(2, f"check_post_margin.py: error: {error}\n")
-    total = summarise(results)
-    bound = violation_bound(total["unsafe"], total["rollouts"])
+    total, bound, seconds = run_check(parser, _share, spec, args, journal)
     print(f"posts by {args.certificate}, {args.filter} filter (post decay {args.decay}), delta {args.delta}: "
           f"{total['unsafe']} unsafe rollouts (dual-circle clearance to a post < 0) in {total['rollouts']} of "
           f"{args.horizon:g} s, min clearance {total['min_clearance']:.3f} m from {total['worst']} "
-          f"({time.perf_counter() - started:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal})")
+          f"({seconds:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal})")
 
 if __name__ == "__main__":
     main()

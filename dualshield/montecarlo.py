@@ -18,6 +18,7 @@ keys (``collisions``) are summed when they are numbers.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import multiprocessing
@@ -136,3 +137,34 @@ def summarise(results: Iterable[dict]) -> dict[str, Any]:
     total.setdefault("rollouts", 0)
     total.setdefault("unsafe", 0)
     return total
+
+
+def add_check_arguments(parser: argparse.ArgumentParser, journal_default: str) -> None:
+    """Add the flags every chunked check script shares (``--rollouts``, ``--workers``,
+    ``--seed``, ``--chunk``, ``--journal``, ``--horizon``); ``journal_default`` describes the
+    journal path used without ``--journal``."""
+    parser.add_argument("--rollouts", type=int, default=14_000)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--chunk", type=int, default=250, help="rollouts per journaled chunk")
+    parser.add_argument("--journal", default=None, help="JSON-lines file the finished chunks go to; a rerun "
+                        f"resumes from it (default: {journal_default})")
+    parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
+
+
+def run_check(parser: argparse.ArgumentParser, share: Share, spec: dict, args: argparse.Namespace,
+              journal: Path | str) -> tuple[dict[str, Any], float, float]:
+    """:func:`run_chunked` with the flags of :func:`add_check_arguments`; a journal of another
+    check or a bad count is the parser's one-line error. Returns the totals
+    (:func:`summarise`), the bound on the violation rate at ``1 − 1e-6`` confidence
+    (:func:`dualshield.margin.violation_bound`) and the wall time in s."""
+    from dualshield.margin import violation_bound
+
+    started = time.perf_counter()
+    try:
+        results = run_chunked(share, spec, args.rollouts, seed=args.seed, workers=args.workers, chunk=args.chunk,
+                              journal=journal)
+    except ValueError as error:
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
+    total = summarise(results)
+    return total, violation_bound(total["unsafe"], total["rollouts"]), time.perf_counter() - started

@@ -95,3 +95,24 @@ def test_a_torn_header_starts_afresh(tmp_path):
     journal.write_text('{"spec": {')
     results = run_chunked(fake_share, {}, 4, chunk=2, journal=journal, report=None)
     assert len(results) == 2 and len(journal.read_text().splitlines()) == 3
+
+
+def test_run_check_reads_the_shared_flags_and_refuses_another_checks_journal(tmp_path, capsys):
+    import argparse
+
+    from dualshield.margin import violation_bound
+    from dualshield.montecarlo import add_check_arguments, run_check
+
+    parser = argparse.ArgumentParser(prog="check_fake.py")
+    add_check_arguments(parser, "somewhere")
+    journal = tmp_path / "journal.jsonl"
+    args = parser.parse_args(["--rollouts", "10", "--chunk", "4", "--workers", "1", "--seed", "3"])
+    total, bound, seconds = run_check(parser, fake_share, {"bad": 1}, args, journal)
+    assert (total["rollouts"], total["chunks"], total["unsafe"]) == (10, 3, 1) and seconds >= 0
+    assert bound == violation_bound(1, 10)
+    assert CALLS == [(3, 0), (3, 1), (3, 2)]
+    with pytest.raises(SystemExit) as exit_info:
+        run_check(parser, fake_share, {"bad": 2}, args, journal)
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err
+    assert error.startswith("check_fake.py: error: ") and "is not the journal of this check" in error
