@@ -76,10 +76,11 @@ class PlannerOptions:
             a sound certificate the EV must wait and then take a gap within a step or two, and
             a sampler around a turn-now or wait-now guess finds neither reliably.
         lookahead_steps: with a backup-verified shield, propose the nominal's first control
-            only if the shield would accept its first ``lookahead_steps`` controls along its
-            rollout (HVs at constant velocity), else the first such U-turn of the proposals,
-            else the wait (:mod:`planners.lookahead`); ``0`` off. Ours, behind the backup
-            shield: a turn it refuses half-way makes the EV roll on while it waits.
+            only if the shield accepts its first ``lookahead_steps`` controls as one sequence
+            (a library manoeuvre after them verified against every in-lane HV motion from
+            now), else the first such U-turn of the proposals, else the wait
+            (:mod:`planners.lookahead`); ``0`` off. Ours, behind the backup shield: a turn it
+            refuses half-way makes the EV roll on while it waits.
     """
 
     guidance_posts: int = 4

@@ -338,18 +338,20 @@ class BackupShield:
         return np.asarray(slack) >= 0
 
     def accepts(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None = None) -> tuple[int | None, float]:
-        """Whether ``control (2,)``, held for one hold from ``ego``, has a verified library
-        manoeuvre after it: ``(index, slack)`` of manoeuvre ``hint`` if it is verified (the
-        usual case, one check), else of the first verified in library order; ``(None, best
-        slack)`` if none is."""
-        control = np.asarray(control, np.float32)
+        """Whether ``control`` (one ``(2,)``, or ``(m, 2)`` held one after another) from ``ego``
+        has a verified library manoeuvre after it, against every in-lane motion of the HVs from
+        now: ``(index, slack)`` of manoeuvre ``hint`` if it is verified (the usual case, one
+        check), else of the first verified in library order; ``(None, best slack)`` if none is.
+        The manoeuvre's last hold is dropped, so a single control is checked over the library's
+        own length (the shield's step)."""
+        controls = np.asarray(control, np.float32).reshape(-1, 2)
         library = self.library.controls
         if hint is not None:  # most steps: the manoeuvre that worked last time still does
-            after = np.concatenate([control[None, None], library[hint, None, :-1]], axis=1)
+            after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)
             slack = float(self.slack(ego, hvs, posts, after)[0])
             if slack >= 0:
                 return hint, slack
-        after = np.concatenate([np.broadcast_to(control, (len(library), 1, 2)), library[:, :-1]], axis=1)
+        after = np.concatenate([np.broadcast_to(controls, (len(library),) + controls.shape), library[:, :-1]], axis=1)
         slack = self.slack(ego, hvs, posts, after)
         if slack.max() >= 0:
             first = int(np.argmax(slack >= 0))

@@ -378,3 +378,27 @@ def test_the_lane_dualshield_certifies_its_control_by_a_backup_manoeuvre(tiny_la
     assert isinstance(both.shield, BackupShield) and isinstance(both.shield.inner, SampledDataFilter)
     with pytest.raises(ValueError, match="backup=True"):
         diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL, backup=False)
+
+
+@pytest.mark.parametrize("hv", [[-1.0, -0.75, 0.0, 3.0], [-9.0, -0.75, 0.0, 0.5]])  # fast and near; slow and far
+def test_the_lane_dualshield_proposes_its_nominal_only_when_committed(tiny_lane_value_functions, hv):
+    """With the look-ahead the planner proposes its nominal only when the shield accepts the
+    nominal's first ``k`` controls as one sequence, else a committed turn or the wait."""
+    from planners import diffusion_planner
+    from planners.lookahead import committed
+    from shield.backup import BackupShield
+
+    steps = 10
+    options = PlannerOptions(proposal_speeds=(1.0, 3.0), lookahead_steps=steps)
+    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL,
+                                                     options=options)
+    hvs = np.array([hv])
+    planner.reset(observation(hvs=hvs), 0)
+    proposer = BackupShield()  # a fresh shield: the planner's own has moved on after the step
+    for _ in range(3):
+        ego = observation(hvs=hvs)["ego"]
+        action, record = planner.act(observation(hvs=hvs))
+        source = record.info["proposed_by"]
+        assert source in ("nominal", "turn", "wait")
+        assert committed(proposer, ego, hvs, POSTS_XY, record.nominal_controls[:steps]) == (source == "nominal")
+

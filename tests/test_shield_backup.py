@@ -295,3 +295,22 @@ def test_accepts_tries_the_hint_first_and_says_when_nothing_is_verified():
     assert shield.last_manoeuvre is None
     shield(ego, hvs, POSTS_XY, coast)
     assert shield.last_manoeuvre == first
+
+
+def test_accepts_a_sequence_as_its_controls_then_a_library_manoeuvre():
+    """``accepts`` of ``(m, 2)`` controls checks them held one after another with each library
+    manoeuvre after them (its last hold dropped); one control as ``(1, 2)`` is the step's check."""
+    shield = BackupShield(library=SMALL_LIBRARY)
+    ego = np.array([2.0, 0.7, math.pi, 0.5])
+    hvs = np.array([[-2.0, LOWER_LANE_Y, 0.0, 2.0]])
+    coast = np.array([0.0, 0.0])
+    assert shield.accepts(ego, hvs, POSTS_XY, coast[None]) == shield.accepts(ego, hvs, POSTS_XY, coast)
+    controls = SMALL_LIBRARY.controls
+    for steps, verified in ((np.tile([0.0, EV_CONTROL_BOX.a_min], (4, 1)), True),
+                            (np.tile([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max], (15, 1)), False)):
+        slacks = shield.slack(ego, hvs, POSTS_XY, np.concatenate(
+            [np.broadcast_to(steps, (len(controls),) + steps.shape), controls[:, :-1]], axis=1))
+        found, slack = shield.accepts(ego, hvs, POSTS_XY, steps)
+        assert (found is not None) == verified == bool(slacks.max() >= 0)
+        assert found == (int(np.argmax(slacks >= 0)) if verified else None)
+        assert slack == pytest.approx(float(slacks[found] if verified else slacks.max()))
