@@ -344,7 +344,10 @@ class BackupShield:
         check), else of the first verified in library order; ``(None, best slack)`` if none is.
         The manoeuvre's last hold is dropped, so a single control is checked over the library's
         own length (the shield's step)."""
-        controls = np.asarray(control, np.float32).reshape(-1, 2)
+        controls = np.asarray(control, np.float32)
+        if controls.shape[-1:] != (2,) or controls.ndim > 2:
+            raise ValueError(f"control must have shape (2,) or (m, 2) of [w, a], got {controls.shape}")
+        controls = controls.reshape(-1, 2)
         library = self.library.controls
         if hint is not None:  # most steps: the manoeuvre that worked last time still does
             after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)

@@ -305,6 +305,8 @@ def test_accepts_a_sequence_as_its_controls_then_a_library_manoeuvre():
     hvs = np.array([[-2.0, LOWER_LANE_Y, 0.0, 2.0]])
     coast = np.array([0.0, 0.0])
     assert shield.accepts(ego, hvs, POSTS_XY, coast[None]) == shield.accepts(ego, hvs, POSTS_XY, coast)
+    with pytest.raises(ValueError, match=r"\(2,\) or \(m, 2\)"):
+        shield.accepts(ego, hvs, POSTS_XY, np.zeros(3))
     controls = SMALL_LIBRARY.controls
     for steps, verified in ((np.tile([0.0, EV_CONTROL_BOX.a_min], (4, 1)), True),
                             (np.tile([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max], (15, 1)), False)):
