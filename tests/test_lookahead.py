@@ -77,8 +77,12 @@ def test_the_nominal_then_the_first_committed_turn_then_the_wait():
 def test_only_the_first_steps_are_checked_in_one_call():
     stub = StubShield(0.5)
     late_turn = np.concatenate([_plan(0.2, 4), _plan(0.9, 16)])
-    control, source = choose_proposal(stub, EGO, FAST_HV, POSTS_XY, late_turn, None, 4)
+    proposals = np.stack([np.tile([0.0, -1.0], (20, 1)), _plan(0.9)])
+    control, source = choose_proposal(stub, EGO, FAST_HV, POSTS_XY, late_turn, proposals, 4)
     assert source == "nominal" and stub.calls == 1
+    stub.calls = 0
+    choose_proposal(stub, EGO, FAST_HV, POSTS_XY, late_turn, None, 4)
+    assert stub.calls == 0  # nothing to choose between: no check
     assert not committed(stub, EGO, FAST_HV, POSTS_XY, late_turn[:5])
     with pytest.raises(ValueError, match="steps"):
         choose_proposal(stub, EGO, FAST_HV, POSTS_XY, _plan(0.2), None, 0)
