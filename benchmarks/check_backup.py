@@ -20,7 +20,7 @@ import argparse
 
 import numpy as np
 
-from dualshield.montecarlo import add_check_arguments, run_check
+from dualshield.montecarlo import add_check_arguments, journal_path, run_check
 
 
 def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
@@ -51,20 +51,19 @@ def main() -> None:
     parser.add_argument("--inner", default="none", choices=("none", "sampled"),
                         help="what proposes the control: the random nominal itself, or the sampled HJ filter")
     parser.add_argument("--decay", type=float, default=1.0, help="the inner sampled filter's decay")
-    add_check_arguments(parser, "check_results/backup_<inner>_seed<seed>.jsonl")
+    add_check_arguments(parser, "check_results/backup_{inner}_seed{seed}.jsonl")
     args = parser.parse_args()
 
     from shield import load_value_functions
 
     load_value_functions(args.grid, game="lane")  # build once, before the workers
     spec = dict(check="backup", grid=args.grid, inner=args.inner, decay=args.decay, horizon=args.horizon)
-    journal = args.journal or f"check_results/backup_{args.inner}_seed{args.seed}.jsonl"
-    total, bound, seconds = run_check(parser, _share, spec, args, journal)
+    total, bound, seconds = run_check(parser, _share, spec, args)
     print(f"backup shield, inner {args.inner}: {total['collisions']} collisions and {total['unsafe']} unsafe rollouts "
           f"(dual-circle clearance < 0) in {total['rollouts']}, {total['drawn']} states drawn, min clearance "
           f"{total['min_clearance']:.3f} m from {total['worst']}, violation rate <= "
           f"{bound:.2e} at 1 - 1e-6 ({seconds:.0f} s; "
-          f"journal {journal})")
+          f"journal {journal_path(args)})")
 
 
 if __name__ == "__main__":

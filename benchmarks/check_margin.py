@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from dualshield.montecarlo import add_check_arguments, run_check
+from dualshield.montecarlo import add_check_arguments, journal_path, run_check
 
 
 def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
@@ -33,19 +33,18 @@ def main() -> None:
     parser.add_argument("--game", default="lane", choices=("paper", "lane"))
     parser.add_argument("--grid", default="default")
     parser.add_argument("--delta", type=float, default=0.3, help="value margin δ (m)")
-    add_check_arguments(parser, "check_results/margin_<game>_delta<delta>_seed<seed>.jsonl")
+    add_check_arguments(parser, "check_results/margin_{game}_delta{delta:g}_seed{seed}.jsonl")
     args = parser.parse_args()
 
     from shield import load_value_functions
 
     load_value_functions(args.grid, game=args.game)  # build once, before the workers
     spec = dict(check="margin", game=args.game, grid=args.grid, delta=args.delta, horizon=args.horizon)
-    journal = args.journal or f"check_results/margin_{args.game}_delta{args.delta:g}_seed{args.seed}.jsonl"
-    total, bound, seconds = run_check(parser, _share, spec, args, journal)
+    total, bound, seconds = run_check(parser, _share, spec, args)
     print(f"game {args.game}, grid {args.grid}, delta {args.delta}: {total['collisions']} collisions and "
           f"{total['unsafe']} unsafe rollouts in {total['rollouts']} of {args.horizon:g} s, min clearance "
           f"{total['min_clearance']:.3f} m from {total['worst']} ({seconds:.0f} s); "
-          f"violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal})")
+          f"violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal_path(args)})")
 
 
 if __name__ == "__main__":

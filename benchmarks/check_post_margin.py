@@ -21,7 +21,7 @@ import argparse
 
 import numpy as np
 
-from dualshield.montecarlo import add_check_arguments, run_check
+from dualshield.montecarlo import add_check_arguments, journal_path, run_check
 
 
 def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--filter", default="sampled", choices=("sampled", "qp"))
     parser.add_argument("--delta", type=float, default=0.1, help="the posts' value margin (m)")
     parser.add_argument("--decay", type=float, default=0.2, help="the sampled filter's post decay")
-    add_check_arguments(parser, "under check_results/")
+    add_check_arguments(parser, "check_results/post_{certificate}_{filter}_delta{delta:g}_decay{decay:g}_seed{seed}.jsonl")
     args = parser.parse_args()
 
     from shield import load_value_functions
@@ -65,13 +65,11 @@ def main() -> None:
         load_post_row(args.grid)
     spec = dict(check="post_margin", grid=args.grid, certificate=args.certificate, filter=args.filter,
                 delta=args.delta, decay=args.decay, horizon=args.horizon)
-    journal = args.journal or (f"check_results/post_{args.certificate}_{args.filter}_delta{args.delta:g}_"
-                               f"decay{args.decay:g}_seed{args.seed}.jsonl")
-    total, bound, seconds = run_check(parser, _share, spec, args, journal)
+    total, bound, seconds = run_check(parser, _share, spec, args)
     print(f"posts by {args.certificate}, {args.filter} filter (post decay {args.decay}), delta {args.delta}: "
           f"{total['unsafe']} unsafe rollouts (dual-circle clearance to a post < 0) in {total['rollouts']} of "
           f"{args.horizon:g} s, min clearance {total['min_clearance']:.3f} m from {total['worst']} "
-          f"({seconds:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal})")
+          f"({seconds:.0f} s); violation rate <= {bound:.2e} at 1 - 1e-6 (journal {journal_path(args)})")
 
 if __name__ == "__main__":
     main()

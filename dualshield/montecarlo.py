@@ -139,31 +139,39 @@ def summarise(results: Iterable[dict]) -> dict[str, Any]:
     return total
 
 
-def add_check_arguments(parser: argparse.ArgumentParser, journal_default: str) -> None:
+def add_check_arguments(parser: argparse.ArgumentParser, journal_template: str) -> None:
     """Add the flags every chunked check script shares (``--rollouts``, ``--workers``,
-    ``--seed``, ``--chunk``, ``--journal``, ``--horizon``); ``journal_default`` describes the
-    journal path used without ``--journal``."""
+    ``--seed``, ``--chunk``, ``--journal``, ``--horizon``). Without ``--journal`` the journal is
+    ``journal_template`` formatted with the parsed flags (:func:`journal_path`), e.g.
+    ``"check_results/margin_{game}_delta{delta:g}_seed{seed}.jsonl"``."""
     parser.add_argument("--rollouts", type=int, default=14_000)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--chunk", type=int, default=250, help="rollouts per journaled chunk")
     parser.add_argument("--journal", default=None, help="JSON-lines file the finished chunks go to; a rerun "
-                        f"resumes from it (default: {journal_default})")
+                        f"resumes from it (default: {journal_template})")
     parser.add_argument("--horizon", type=float, default=5.0, help="seconds per rollout")
+    parser.set_defaults(journal_template=journal_template)
 
 
-def run_check(parser: argparse.ArgumentParser, share: Share, spec: dict, args: argparse.Namespace,
-              journal: Path | str) -> tuple[dict[str, Any], float, float]:
-    """:func:`run_chunked` with the flags of :func:`add_check_arguments`; a journal of another
-    check or a bad count is the parser's one-line error. Returns the totals
-    (:func:`summarise`), the bound on the violation rate at ``1 − 1e-6`` confidence
-    (:func:`dualshield.margin.violation_bound`) and the wall time in s."""
+def journal_path(args: argparse.Namespace) -> str:
+    """The journal of a check parsed with :func:`add_check_arguments`: ``--journal`` if given,
+    else its template filled in with the flags."""
+    return args.journal or args.journal_template.format(**vars(args))
+
+
+def run_check(parser: argparse.ArgumentParser, share: Share, spec: dict,
+              args: argparse.Namespace) -> tuple[dict[str, Any], float, float]:
+    """:func:`run_chunked` with the flags of :func:`add_check_arguments`, journaled at
+    :func:`journal_path`; a journal of another check or a bad count is the parser's one-line
+    error. Returns the totals (:func:`summarise`), the bound on the violation rate at
+    ``1 − 1e-6`` confidence (:func:`dualshield.margin.violation_bound`) and the wall time in s."""
     from dualshield.margin import violation_bound
 
     started = time.perf_counter()
     try:
         results = run_chunked(share, spec, args.rollouts, seed=args.seed, workers=args.workers, chunk=args.chunk,
-                              journal=journal)
+                              journal=journal_path(args))
     except ValueError as error:
         parser.exit(2, f"{parser.prog}: error: {error}\n")
     total = summarise(results)

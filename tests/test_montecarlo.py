@@ -104,15 +104,29 @@ def test_run_check_reads_the_shared_flags_and_refuses_another_checks_journal(tmp
     from dualshield.montecarlo import add_check_arguments, run_check
 
     parser = argparse.ArgumentParser(prog="check_fake.py")
-    add_check_arguments(parser, "somewhere")
-    journal = tmp_path / "journal.jsonl"
+    add_check_arguments(parser, str(tmp_path / "journal_seed{seed}.jsonl"))
     args = parser.parse_args(["--rollouts", "10", "--chunk", "4", "--workers", "1", "--seed", "3"])
-    total, bound, seconds = run_check(parser, fake_share, {"bad": 1}, args, journal)
+    total, bound, seconds = run_check(parser, fake_share, {"bad": 1}, args)
+    assert (tmp_path / "journal_seed3.jsonl").exists()
     assert (total["rollouts"], total["chunks"], total["unsafe"]) == (10, 3, 1) and seconds >= 0
     assert bound == violation_bound(1, 10)
     assert CALLS == [(3, 0), (3, 1), (3, 2)]
     with pytest.raises(SystemExit) as exit_info:
-        run_check(parser, fake_share, {"bad": 2}, args, journal)
+        run_check(parser, fake_share, {"bad": 2}, args)
     assert exit_info.value.code == 2
     error = capsys.readouterr().err
     assert error.startswith("check_fake.py: error: ") and "is not the journal of this check" in error
+
+
+def test_the_default_journal_is_the_template_filled_with_the_flags():
+    """A check's default journal is spelt once: the template its help shows, filled in."""
+    import argparse
+
+    from dualshield.montecarlo import add_check_arguments, journal_path
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--delta", type=float, default=0.3)
+    add_check_arguments(parser, "check_results/margin_delta{delta:g}_seed{seed}.jsonl")
+    assert "check_results/margin_delta{delta:g}_seed{seed}.jsonl" in parser.format_help().replace("\n", "").replace(" ", "")
+    assert journal_path(parser.parse_args(["--seed", "4"])) == "check_results/margin_delta0.3_seed4.jsonl"
+    assert journal_path(parser.parse_args(["--journal", "mine.jsonl"])) == "mine.jsonl"
