@@ -95,6 +95,9 @@ class PlannerOptions:
             raise ValueError("post counts must be >= 0")
         if self.lookahead_steps < 0:
             raise ValueError(f"lookahead_steps must be >= 0, got {self.lookahead_steps}")
+        if self.lookahead_steps and not self.proposal_speeds:
+            raise ValueError("lookahead_steps needs proposal_speeds: without the turns and the wait to fall "
+                             "back on, the look-ahead has nothing to choose")
         speeds = tuple(float(c) for c in self.proposal_speeds)
         if not all(SPEED_MIN < c <= SPEED_MAX for c in speeds):
             raise ValueError(f"proposal_speeds must lie in ({SPEED_MIN}, {SPEED_MAX}] m/s, got {self.proposal_speeds}")

@@ -44,9 +44,11 @@ def choose_proposal(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.nda
     (without proposals: the nominal's)."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    if proposals is None:
+        # Nothing to choose between: the nominal goes to the shield unchecked.
+        return np.asarray(nominal[0], dtype=float), "nominal"
     hint = shield.last_manoeuvre
-    # Without proposals there is nothing to choose: the nominal goes to the shield unchecked.
-    if proposals is None or committed(shield, ego, hvs, posts, nominal[:steps], hint):
+    if committed(shield, ego, hvs, posts, nominal[:steps], hint):
         return np.asarray(nominal[0], dtype=float), "nominal"
     for turn in proposals[1:]:
         if committed(shield, ego, hvs, posts, turn[:steps], hint):
