@@ -344,6 +344,13 @@ class BackupShield:
         check), else of the first verified in library order; ``(None, best slack)`` if none is.
         The manoeuvre's last hold is dropped, so a single control is checked over the library's
         own length (the shield's step)."""
+        found, slack, _ = self._first_verified(ego, hvs, posts, control, hint)
+        return found, slack
+
+    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any,
+                        hint: int | None) -> tuple[int | None, float, np.ndarray | None]:
+        """:meth:`accepts`, plus the verified sequence ``(m + K − 1, 2)`` (the controls, then
+        the manoeuvre less its last hold), ``None`` when none is."""
         controls = np.asarray(control, np.float32)
         if controls.shape[-1:] != (2,) or controls.ndim > 2:
             raise ValueError(f"control must have shape (2,) or (m, 2) of [w, a], got {controls.shape}")
@@ -353,13 +360,13 @@ class BackupShield:
             after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)
             slack = float(self.slack(ego, hvs, posts, after)[0])
             if slack >= 0:
-                return hint, slack
+                return hint, slack, after[0]
         after = np.concatenate([np.broadcast_to(controls, (len(library),) + controls.shape), library[:, :-1]], axis=1)
         slack = self.slack(ego, hvs, posts, after)
         if slack.max() >= 0:
             first = int(np.argmax(slack >= 0))
-            return first, float(slack[first])
-        return None, float(slack.max())
+            return first, float(slack[first]), after[first]
+        return None, float(slack.max()), None
 
     @property
     def last_manoeuvre(self) -> int | None:
@@ -372,9 +379,8 @@ class BackupShield:
         proposed = np.clip(np.asarray(inner.control if inner is not None else u_nom, dtype=np.float32),
                            EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
         library = self.library.controls
-        found, slack = self.accepts(ego, hvs, posts, proposed, self._last)
+        found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last)
         if found is not None:
-            after = np.concatenate([proposed[None], library[found, :-1]], axis=0)
             return self._follow(after, inner, "proposed", slack, found)
         slack = self.slack(ego, hvs, posts, library)
         if slack.max() >= 0:
