@@ -25,6 +25,7 @@ from highway_uturn.kinematics import clip_control, effective_acceleration, speed
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, to_normalised, warm_start
+from planners.lookahead import FALLBACKS, choose_proposal
 from shield.games import LANE_VALUE_MARGIN
 
 
@@ -81,6 +82,9 @@ class PlannerOptions:
             now), else the first such U-turn of the proposals, else the wait
             (:mod:`planners.lookahead`); ``0`` off. Ours, behind the backup shield: a turn it
             refuses half-way makes the EV roll on while it waits.
+        lookahead_fallback: what the look-ahead proposes when neither the nominal nor a
+            proposal turn is committed: ``"wait"`` (braking to a stop) or ``"nominal"`` (the
+            nominal, checked by the shield step by step as without the look-ahead).
     """
 
     guidance_posts: int = 4
@@ -89,12 +93,15 @@ class PlannerOptions:
     post_field_headings: int = 32
     proposal_speeds: tuple[float, ...] = ()
     lookahead_steps: int = 0
+    lookahead_fallback: str = "wait"
 
     def __post_init__(self) -> None:
         if self.guidance_posts < 0 or self.shield_posts < 0:
             raise ValueError("post counts must be >= 0")
         if self.lookahead_steps < 0:
             raise ValueError(f"lookahead_steps must be >= 0, got {self.lookahead_steps}")
+        if self.lookahead_fallback not in FALLBACKS:
+            raise ValueError(f"lookahead_fallback must be one of {FALLBACKS}, got {self.lookahead_fallback!r}")
         if self.lookahead_steps and not self.proposal_speeds:
             raise ValueError("lookahead_steps needs proposal_speeds: without the turns and the wait to fall "
                              "back on, the look-ahead has nothing to choose")
@@ -262,10 +269,9 @@ class DiffusionPlanner:
         action, proposed_by = nominal[0].copy(), "nominal"
         if self.shield is not None:
             if self.options.lookahead_steps:
-                from planners.lookahead import choose_proposal
-
                 action, proposed_by = choose_proposal(self.shield, ego, hvs, posts, nominal, proposals,
-                                                      self.options.lookahead_steps)
+                                                      self.options.lookahead_steps,
+                                                      self.options.lookahead_fallback)
             # All posts: the filter picks its nearest ones itself and labels them by row.
             diagnostics = self.shield(ego, hvs, posts, action)
             action = np.asarray(diagnostics.control, dtype=float).copy()

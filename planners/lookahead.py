@@ -10,7 +10,10 @@ through the shield's own test as one sequence: a plan is *committed* when some l
 manoeuvre after all of them is verified from now, against every in-lane motion of the HVs. The
 shield will then accept each of those controls in turn, whatever the HVs do. The nominal is
 proposed when it is committed, else the first committed U-turn of the proposals, else the wait
-(braking to a stop, heading held), where the EV can start the turn once the gap opens.
+(braking to a stop, heading held), where the EV can start the turn once the gap opens, or
+(``fallback="nominal"``) the nominal after all, which the shield accepts or replaces one step at
+a time: that keeps the default's inching into a gap that a cooperative HV opens by slowing,
+which no worst-case commitment can promise.
 
 This chooses what to propose; the proof stays the shield's, which checks every executed control.
 
@@ -35,15 +38,21 @@ def committed(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, 
     return shield.accepts(ego, hvs, posts, controls, hint)[0] is not None
 
 
+FALLBACKS = ("wait", "nominal")
+
+
 def choose_proposal(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, nominal: np.ndarray,
-                    proposals: np.ndarray | None, steps: int) -> tuple[np.ndarray, str]:
+                    proposals: np.ndarray | None, steps: int, fallback: str = "wait") -> tuple[np.ndarray, str]:
     """The control ``(2,)`` to propose and where it came from (``"nominal"``, ``"turn"`` or
     ``"wait"``): the nominal ``(N, 2)`` if its first ``steps`` controls are committed, else the
     first committed U-turn of ``proposals`` (``(1 + S, N, 2)``: the wait, then the turns, as
-    :func:`planners.scripted.uturn_proposals` returns them), else the wait's first control
-    (without proposals: the nominal's)."""
+    :func:`planners.scripted.uturn_proposals` returns them), else, by ``fallback``, the wait's
+    first control or the nominal's, for the shield to accept one step at a time (without
+    proposals: the nominal's)."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    if fallback not in FALLBACKS:
+        raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
     if proposals is None:
         # Nothing to choose between: the nominal goes to the shield unchecked.
         return np.asarray(nominal[0], dtype=float), "nominal"
@@ -53,4 +62,6 @@ def choose_proposal(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.nda
     for turn in proposals[1:]:
         if committed(shield, ego, hvs, posts, turn[:steps], hint):
             return np.asarray(turn[0], dtype=float), "turn"
+    if fallback == "nominal":
+        return np.asarray(nominal[0], dtype=float), "nominal"
     return np.asarray(proposals[0, 0], dtype=float), "wait"

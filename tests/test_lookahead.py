@@ -69,6 +69,13 @@ def test_the_nominal_then_the_first_committed_turn_then_the_wait():
     control, source = choose_proposal(StubShield(0.1), EGO, FAST_HV, POSTS_XY, _plan(0.8), proposals, 10)
     assert source == "wait"
     np.testing.assert_array_equal(control, wait[0])
+    # Falling back on the nominal: the committed turn still comes first, then the nominal.
+    control, source = choose_proposal(StubShield(0.6), EGO, FAST_HV, POSTS_XY, _plan(0.8), proposals, 10, "nominal")
+    assert source == "turn" and control[0] == 0.5
+    control, source = choose_proposal(StubShield(0.1), EGO, FAST_HV, POSTS_XY, _plan(0.8), proposals, 10, "nominal")
+    assert source == "nominal" and control[0] == 0.8
+    with pytest.raises(ValueError, match="fallback must be one of"):
+        choose_proposal(StubShield(0.1), EGO, FAST_HV, POSTS_XY, _plan(0.8), proposals, 10, "brake")
     # Without proposals the nominal goes to the shield as it is; the shield itself decides.
     control, source = choose_proposal(StubShield(0.1), EGO, FAST_HV, POSTS_XY, _plan(0.8), None, 10)
     assert source == "nominal" and control[0] == 0.8

@@ -335,6 +335,8 @@ def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_valu
         PlannerOptions(proposal_speeds=(5.0,))
     with pytest.raises(ValueError, match="lookahead_steps needs proposal_speeds"):
         PlannerOptions(lookahead_steps=5)
+    with pytest.raises(ValueError, match="lookahead_fallback must be one of"):
+        PlannerOptions(lookahead_fallback="brake")
 
 
 def test_the_lane_dualshield_checks_the_posts_by_the_row(tiny_lane_value_functions, shield_cache_dir, monkeypatch):
