@@ -57,19 +57,14 @@ def speed_after(speed: Any, accel: Any, t: Any, xp: Any = np) -> Any:
     return xp.clip(speed + accel * t, SPEED_MIN, SPEED_MAX)
 
 
-def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -> Any:
-    """State ``(..., 4)`` after time ``t`` (s) at constant yaw rate and acceleration.
-
-    ``accel`` must already respect the speed bounds over ``t`` (see
-    :func:`effective_acceleration`); the heading of the result is wrapped to [-π, π).
-    """
-    px, py, theta, v = (state[..., i] for i in range(4))
-    w, a = yaw_rate, accel
-    theta1 = theta + w * t
-    v1 = speed_after(v, a, t, xp)
-
+def flow_displacement(theta: Any, v: Any, w: Any, a: Any, t: Any, v1: Any, xp: Any = np) -> tuple[Any, Any]:
+    """Displacement ``(dx, dy)`` (m) over ``t`` (s) from heading ``theta`` and speed ``v`` at
+    constant yaw rate ``w`` and acceleration ``a``, ending at speed ``v1 = v + a t``: the closed
+    form, or its Taylor expansion below :data:`SMALL_YAW_RATE`. ``xp`` needs ``abs``, ``where``,
+    ``cos`` and ``sin`` (numpy, jax.numpy, or the NMPC's CasADi namespace)."""
     small = xp.abs(w) < SMALL_YAW_RATE
-    w_safe = xp.where(small, 1.0, w)  # keeps gradients of the unused branch finite
+    w_safe = xp.where(small, 1.0, w)  # keeps the unused branch (and its gradients) finite
+    theta1 = theta + w * t
     c0, s0, c1, s1 = xp.cos(theta), xp.sin(theta), xp.cos(theta1), xp.sin(theta1)
     dx_exact = (v1 * s1 - v * s0) / w_safe + a * (c1 - c0) / w_safe**2
     dy_exact = (-v1 * c1 + v * c0) / w_safe + a * (s1 - s0) / w_safe**2
@@ -79,8 +74,19 @@ def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -
     m2 = v * t**3 / 6 + a * t**4 / 8
     dx_series = c0 * m0 - w * s0 * m1 - w**2 * c0 * m2
     dy_series = s0 * m0 + w * c0 * m1 - w**2 * s0 * m2
-    dx = xp.where(small, dx_series, dx_exact)
-    dy = xp.where(small, dy_series, dy_exact)
+    return xp.where(small, dx_series, dx_exact), xp.where(small, dy_series, dy_exact)
+
+
+def unicycle_flow(state: Any, yaw_rate: Any, accel: Any, t: Any, xp: Any = np) -> Any:
+    """State ``(..., 4)`` after time ``t`` (s) at constant yaw rate and acceleration.
+
+    ``accel`` must already respect the speed bounds over ``t`` (see
+    :func:`effective_acceleration`); the heading of the result is wrapped to [-π, π).
+    """
+    px, py, theta, v = (state[..., i] for i in range(4))
+    theta1 = theta + yaw_rate * t
+    v1 = speed_after(v, accel, t, xp)
+    dx, dy = flow_displacement(theta, v, yaw_rate, accel, t, v1, xp)
     return xp.stack([px + dx, py + dy, wrap_angle(theta1, xp), v1], axis=-1)
 
 

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import casadi as ca
@@ -83,7 +84,7 @@ from highway_uturn.constants import (
     VEHICLE_WIDTH,
 )
 from highway_uturn.geometry import circle_centres
-from highway_uturn.kinematics import SMALL_YAW_RATE
+from highway_uturn.kinematics import flow_displacement
 from planners.costs import CostWeights
 
 STATE_DIM = 4
@@ -176,29 +177,20 @@ class NMPCConfig:
 # --- model and cost terms, generic over numpy and casadi --------------------------------
 
 
+# The array functions flow_displacement needs, over CasADi symbols.
+CASADI_MATH = SimpleNamespace(abs=ca.fabs, where=ca.if_else, cos=ca.cos, sin=ca.sin)
+
+
 def zoh_unicycle_step(state: Any, control: Any, dt: float = DT) -> Any:
     """Exact ZOH unicycle step over CasADi symbols (``state (4,)``, ``control (2,)``).
 
-    Same closed form and small-``w`` Taylor branch as ``unicycle_flow``; no heading wrap and no
+    The simulator's closed form and small-``w`` Taylor branch (``flow_displacement``); no heading wrap and no
     acceleration clipping (see the module docstring). Returns a ``(4, 1)`` CasADi expression.
     """
     px, py, theta, v = state[0], state[1], state[2], state[3]
     w, a = control[0], control[1]
-    t = dt
-    theta1 = theta + w * t
-    v1 = v + a * t
-    small = ca.fabs(w) < SMALL_YAW_RATE  # the simulator's switch to the Taylor expansion
-    w_safe = ca.if_else(small, 1.0, w)  # keeps the unused branch (and its derivatives) finite
-    c0, s0, c1, s1 = ca.cos(theta), ca.sin(theta), ca.cos(theta1), ca.sin(theta1)
-    dx_exact = (v1 * s1 - v * s0) / w_safe + a * (c1 - c0) / w_safe**2
-    dy_exact = (-v1 * c1 + v * c0) / w_safe + a * (s1 - s0) / w_safe**2
-    m0 = v * t + a * t**2 / 2
-    m1 = v * t**2 / 2 + a * t**3 / 3
-    m2 = v * t**3 / 6 + a * t**4 / 8
-    dx_series = c0 * m0 - w * s0 * m1 - w**2 * c0 * m2
-    dy_series = s0 * m0 + w * c0 * m1 - w**2 * s0 * m2
-    dx = ca.if_else(small, dx_series, dx_exact)
-    dy = ca.if_else(small, dy_series, dy_exact)
+    theta1, v1 = theta + w * dt, v + a * dt
+    dx, dy = flow_displacement(theta, v, w, a, dt, v1, CASADI_MATH)
     return ca.vertcat(px + dx, py + dy, theta1, v1)
 
 
