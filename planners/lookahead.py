@@ -13,7 +13,9 @@ proposed when it is committed, else the first committed U-turn of the proposals,
 (braking to a stop, heading held), where the EV can start the turn once the gap opens, or
 (``fallback="nominal"``) the nominal after all, which the shield accepts or replaces one step at
 a time: that keeps the default's inching into a gap that a cooperative HV opens by slowing,
-which no worst-case commitment can promise.
+which no worst-case commitment can promise. ``fallback="stoppable"`` inches only as far as the
+EV can still brake to rest in the clear: past that point the shield's only escapes run on at
+full throttle, which is how a waiting EV rolls west.
 
 This chooses what to propose; the proof stays the shield's, which checks every executed control.
 
@@ -38,7 +40,7 @@ def committed(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, 
     return shield.accepts(ego, hvs, posts, controls, hint)[0] is not None
 
 
-FALLBACKS = ("wait", "nominal")
+FALLBACKS = ("wait", "nominal", "stoppable")
 
 
 def choose_proposal(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, nominal: np.ndarray,
@@ -47,8 +49,10 @@ def choose_proposal(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.nda
     ``"wait"``): the nominal ``(N, 2)`` if its first ``steps`` controls are committed, else the
     first committed U-turn of ``proposals`` (``(1 + S, N, 2)``: the wait, then the turns, as
     :func:`planners.scripted.uturn_proposals` returns them), else, by ``fallback``, the wait's
-    first control or the nominal's, for the shield to accept one step at a time (without
-    proposals: the nominal's)."""
+    first control (``"wait"``), the nominal's, for the shield to accept one step at a time
+    (``"nominal"``), or the nominal's only while the EV can still brake to rest in the clear
+    after it (``"stoppable"``: :meth:`shield.backup.BackupShield.stops_after`), else the wait's
+    (without proposals: the nominal's)."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if fallback not in FALLBACKS:
@@ -62,6 +66,6 @@ def choose_proposal(shield: Any, ego: np.ndarray, hvs: np.ndarray, posts: np.nda
     for turn in proposals[1:]:
         if committed(shield, ego, hvs, posts, turn[:steps], hint):
             return np.asarray(turn[0], dtype=float), "turn"
-    if fallback == "nominal":
+    if fallback == "nominal" or (fallback == "stoppable" and shield.stops_after(ego, hvs, posts, nominal[0])):
         return np.asarray(nominal[0], dtype=float), "nominal"
     return np.asarray(proposals[0, 0], dtype=float), "wait"

@@ -141,6 +141,11 @@ class BackupLibrary:
     def holds(self) -> int:
         return self.controls.shape[1]
 
+    @property
+    def stops(self) -> np.ndarray:
+        """``(M,)`` bool: the manoeuvres that end braking (to rest), not running on."""
+        return self.controls[:, -1, 1] < 0
+
 
 def _ev_segments(ego: jax.Array, sequences: jax.Array, substeps: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """The EV's circle centres at the middle of each sub-interval ``(C, S)`` per coordinate
@@ -347,15 +352,25 @@ class BackupShield:
         found, slack, _ = self._first_verified(ego, hvs, posts, control, hint)
         return found, slack
 
-    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any,
-                        hint: int | None) -> tuple[int | None, float, np.ndarray | None]:
-        """:meth:`accepts`, plus the verified sequence ``(m + K − 1, 2)`` (the controls, then
-        the manoeuvre less its last hold), ``None`` when none is."""
+    def stops_after(self, ego: Any, hvs: Any, posts: Any, control: Any) -> bool:
+        """Whether, after ``control`` (as in :meth:`accepts`), the EV can still brake to rest
+        where every in-lane HV motion leaves it clear: some library manoeuvre that ends braking
+        (:attr:`BackupLibrary.stops`) is verified after it."""
+        return self._first_verified(ego, hvs, posts, control, None, self.library.controls[self.library.stops])[0] \
+            is not None
+
+    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None,
+                        library: np.ndarray | None = None) -> tuple[int | None, float, np.ndarray | None]:
+        """:meth:`accepts` over ``library`` (default: the shield's; ``hint`` indexes it), plus
+        the verified sequence ``(m + K − 1, 2)`` (the controls, then the manoeuvre less its last
+        hold), ``None`` when none is."""
         controls = np.asarray(control, np.float32)
         if controls.shape[-1:] != (2,) or controls.ndim > 2:
             raise ValueError(f"control must have shape (2,) or (m, 2) of [w, a], got {controls.shape}")
         controls = controls.reshape(-1, 2)
-        library = self.library.controls
+        library = self.library.controls if library is None else library
+        if not len(library):
+            return None, -math.inf, None
         if hint is not None:  # most steps: the manoeuvre that worked last time still does
             after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)
             slack = float(self.slack(ego, hvs, posts, after)[0])

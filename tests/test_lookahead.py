@@ -29,7 +29,11 @@ class StubShield:
 
     def accepts(self, ego, hvs, posts, controls, hint=None):
         self.calls += 1
-        return (0 if hint is None else hint, 1.0) if np.max(np.asarray(controls)[:, 0]) <= self.w_limit else (None, -1.0)
+        controls = np.asarray(controls).reshape(-1, 2)
+        return (0 if hint is None else hint, 1.0) if np.max(controls[:, 0]) <= self.w_limit else (None, -1.0)
+
+    def stops_after(self, ego, hvs, posts, control):  # braking stays possible below half the limit
+        return float(np.asarray(control).reshape(-1, 2)[:, 0].max()) <= self.w_limit / 2
 
 
 def _plan(w: float, steps: int = 20) -> np.ndarray:
@@ -74,6 +78,13 @@ def test_the_nominal_then_the_first_committed_turn_then_the_wait():
     assert source == "turn" and control[0] == 0.5
     control, source = choose_proposal(StubShield(0.1), EGO, FAST_HV, POSTS_XY, _plan(0.8), proposals, 10, "nominal")
     assert source == "nominal" and control[0] == 0.8
+    # "stoppable": the nominal only while braking to rest stays verified after it.
+    # The plans below turn harder later on, so that only their first control is stoppable.
+    gentle_first, firm_first = (np.concatenate([_plan(w, 2), _plan(0.9, 18)]) for w in (0.2, 0.3))
+    control, source = choose_proposal(StubShield(0.5), EGO, FAST_HV, POSTS_XY, gentle_first, proposals[:1], 10, "stoppable")
+    assert source == "nominal" and control[0] == 0.2
+    control, source = choose_proposal(StubShield(0.5), EGO, FAST_HV, POSTS_XY, firm_first, proposals[:1], 10, "stoppable")
+    assert source == "wait"
     with pytest.raises(ValueError, match="fallback must be one of"):
         choose_proposal(StubShield(0.1), EGO, FAST_HV, POSTS_XY, _plan(0.8), proposals, 10, "brake")
     # Without proposals the nominal goes to the shield as it is; the shield itself decides.
@@ -93,3 +104,15 @@ def test_only_the_first_steps_are_checked_in_one_call():
     assert not committed(stub, EGO, FAST_HV, POSTS_XY, late_turn[:5])
     with pytest.raises(ValueError, match="steps"):
         choose_proposal(stub, EGO, FAST_HV, POSTS_XY, _plan(0.2), None, 0)
+
+
+def test_stops_after_tells_braking_to_rest_from_running_on():
+    """``stops_after`` asks for a manoeuvre that ends at rest in the clear: an EV in its own lane
+    can brake; one heading south through the opening in front of a fast HV can only run on."""
+    shield = BackupShield(library=SMALL_LIBRARY)
+    assert SMALL_LIBRARY.stops.sum() == len(BackupLibrary.braking(holds=50, lead_holds=(0, 3, 8), n_yaw_rates=5).controls)
+    brake, throttle = np.array([0.0, EV_CONTROL_BOX.a_min]), np.array([0.0, EV_CONTROL_BOX.a_max])
+    assert shield.stops_after(EGO, FAST_HV, POSTS_XY, brake)
+    entering = np.array([1.0, 0.4, -1.5, 1.5])
+    assert shield.accepts(entering, FAST_HV, POSTS_XY, throttle)[0] is not None
+    assert not shield.stops_after(entering, FAST_HV, POSTS_XY, throttle)
