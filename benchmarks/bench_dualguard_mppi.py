@@ -35,21 +35,12 @@ from planners.dualguard_mppi import (
     hv_states_over_horizon,
     make_dualguard_mppi,
 )
-
-HVS = np.array([[-4.0, -0.75, 0.0, 1.4], [-9.0, -0.75, 0.0, 0.9]])
-
-
-def _time(fn, *args, repeats: int = 5) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    start = time.perf_counter()
-    for _ in range(repeats):
-        jax.block_until_ready(fn(*args))
-    return (time.perf_counter() - start) / repeats
+from timing import PLANNING_SCENE_HVS, time_compiled
 
 
 def closed_loop(planner: DualGuardMPPIPlanner, steps: int) -> dict[str, float | np.ndarray]:
     """Per-step ``act`` times over ``steps`` warm steps, and the compile time apart."""
-    ego, hvs = np.array(EV_INITIAL_STATE), HVS.copy()
+    ego, hvs = np.array(EV_INITIAL_STATE), PLANNING_SCENE_HVS.copy()
     obs = {"ego": ego, "hvs": hvs, "posts": POSTS_XY}
     planner.reset(obs, 0)
     start = time.perf_counter()
@@ -76,7 +67,7 @@ def breakdown(planner: DualGuardMPPIPlanner) -> dict[str, float]:
     x0 = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
     controls = jax.random.uniform(key, (config.n_samples, config.horizon, 2), minval=-1.0, maxval=1.0)
     controls = controls * jnp.asarray(EV_CONTROL_BOX.high, jnp.float32)
-    hv_states = hv_states_over_horizon(jnp.asarray(HVS, jnp.float32), config.horizon, config.dt)
+    hv_states = hv_states_over_horizon(jnp.asarray(PLANNING_SCENE_HVS, jnp.float32), config.horizon, config.dt)
     posts = jnp.asarray(POSTS_XY, jnp.float32)
 
     guarded = jax.jit(
@@ -86,13 +77,13 @@ def breakdown(planner: DualGuardMPPIPlanner) -> dict[str, float]:
     )
     plain = jax.jit(jax.vmap(unicycle_rollout, in_axes=(None, 0)))
     states = plain(x0, controls)
-    scene = Scene(predict_constant_velocity(jnp.asarray(HVS, jnp.float32), config.horizon, config.dt), posts,
+    scene = Scene(predict_constant_velocity(jnp.asarray(PLANNING_SCENE_HVS, jnp.float32), config.horizon, config.dt), posts,
                   planner.value_functions if planner.safety == "hj" else None)
     cost = jax.jit(lambda u, x: make_cost(planner.weights, planner.safety)(u, x, scene).total)
     return {
-        "guarded rollouts": _time(guarded, planner.value_functions, controls),
-        "plain rollouts": _time(plain, x0, controls),
-        f"cost ({planner.safety})": _time(cost, controls, states),
+        "guarded rollouts": time_compiled(guarded, planner.value_functions, controls),
+        "plain rollouts": time_compiled(plain, x0, controls),
+        f"cost ({planner.safety})": time_compiled(cost, controls, states),
     }
 
 

@@ -34,20 +34,11 @@ from planners import enable_fast_noise
 from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
 from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, unicycle_rollout
-
-HVS = np.array([[-4.0, -0.75, 0.0, 1.4], [-9.0, -0.75, 0.0, 0.9]])
-
-
-def _time(fn, *args, repeats: int = 5) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    start = time.perf_counter()
-    for _ in range(repeats):
-        jax.block_until_ready(fn(*args))
-    return (time.perf_counter() - start) / repeats
+from timing import PLANNING_SCENE_HVS, time_compiled
 
 
 def closed_loop(planner: DiffusionPlanner, steps: int) -> dict[str, float]:
-    ego, hvs = np.array(EV_INITIAL_STATE), HVS.copy()
+    ego, hvs = np.array(EV_INITIAL_STATE), PLANNING_SCENE_HVS.copy()
     obs = {"ego": ego, "hvs": hvs, "posts": POSTS_XY}
     planner.reset(obs, 0)
     start = time.perf_counter()
@@ -91,7 +82,7 @@ def _sequential_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
 def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     config, weights = planner.config, planner.weights
     ego = np.array(EV_INITIAL_STATE)
-    scene = planner.scene(ego, HVS, POSTS_XY)
+    scene = planner.scene(ego, PLANNING_SCENE_HVS, POSTS_XY)
     key = jax.random.PRNGKey(0)
     z = jax.random.uniform(key, (config.n_samples, config.horizon, 2), minval=-1, maxval=1)
     box = config.control_box
@@ -101,28 +92,28 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
 
     rollout = jax.jit(jax.vmap(unicycle_rollout, in_axes=(None, 0)))
     states = rollout(x0, controls)
-    parts = {"rollout": _time(rollout, x0, controls)}
+    parts = {"rollout": time_compiled(rollout, x0, controls)}
     # Baseline of the same run: the simulator's whole step under lax.scan.
     sequential = jax.jit(jax.vmap(_sequential_rollout, in_axes=(None, 0)))
-    parts["  same, whole step scanned"] = _time(sequential, x0, controls)
+    parts["  same, whole step scanned"] = time_compiled(sequential, x0, controls)
     if planner.safety == "hj":
         from shield.value_function import world_values
 
         values = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, planner.values_fn), weights))
-        parts["value queries (HVs + post field)"] = _time(values, states, scene)
+        parts["value queries (HVs + post field)"] = time_compiled(values, states, scene)
         # Baselines of the same run: the posts one by one (the nearest ones, exact), and
         # that without fixing the HV speeds (5D queries).
         nearest = jnp.asarray(POSTS_XY[nearest_posts(ego, POSTS_XY, planner.options.guidance_posts)], jnp.float32)
         by_post = scene._replace(posts=nearest, value_functions=replace(scene.value_functions, post_field=None))
-        parts["  same, 4 nearest posts one by one"] = _time(values, states, by_post)
+        parts["  same, 4 nearest posts one by one"] = time_compiled(values, states, by_post)
         full_scene = scene._replace(posts=nearest, value_functions=planner.value_functions)
         full = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, world_values), weights))
-        parts["  same, and 5D HV queries"] = _time(full, states, full_scene)
+        parts["  same, and 5D HV queries"] = time_compiled(full, states, full_scene)
     if planner.safety == "distance":
         clearance = jax.jit(lambda s, sc: safety_penalty(clearance_margins(s, sc), weights))
-        parts["clearance penalty (HVs + posts)"] = _time(clearance, states, scene)
+        parts["clearance penalty (HVs + posts)"] = time_compiled(clearance, states, scene)
     perf = jax.jit(lambda u, s: performance_cost(u, s, weights))
-    parts["performance cost"] = _time(perf, controls, states)
+    parts["performance cost"] = time_compiled(perf, controls, states)
     costs = perf(controls, states)
 
     @jax.jit
@@ -130,15 +121,15 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
         w = normalised_weights(c, config.temperature, config.std_floor)
         return jnp.tensordot(w, zz, axes=1)
 
-    parts["weights + weighted mean"] = _time(weigh, costs, z)
+    parts["weights + weighted mean"] = time_compiled(weigh, costs, z)
     noise = jax.jit(lambda k: jax.random.normal(k, z.shape))
-    parts["sampling noise"] = _time(noise, key)
+    parts["sampling noise"] = time_compiled(noise, key)
     if planner.safety == "hj":
         # once per control step, not per denoising step
         from shield.value_function import fix_hv_speeds
 
-        hv_speeds = jnp.asarray(HVS[:, 3], jnp.float32)
-        per_step = _time(fix_hv_speeds, planner.value_functions, hv_speeds) / config.warm_steps
+        hv_speeds = jnp.asarray(PLANNING_SCENE_HVS[:, 3], jnp.float32)
+        per_step = time_compiled(fix_hv_speeds, planner.value_functions, hv_speeds) / config.warm_steps
         parts["fixing HV speeds (per step / N_ws)"] = per_step
     return parts
 
@@ -177,10 +168,10 @@ def threefry_report(config: DiffusionConfig) -> None:
     shape = (config.n_samples - 1, config.horizon, 2)
     key = jax.random.PRNGKey(0)
     rolled = jax.jit(lambda k: jax.random.normal(k, shape))
-    rolled_time, rolled_bits = _time(rolled, key), np.asarray(rolled(key))
+    rolled_time, rolled_bits = time_compiled(rolled, key), np.asarray(rolled(key))
     applied = enable_fast_noise()
     straight = jax.jit(lambda k: jax.random.normal(k, shape))
-    straight_time, same = _time(straight, key), np.array_equal(rolled_bits, np.asarray(straight(key)))
+    straight_time, same = time_compiled(straight, key), np.array_equal(rolled_bits, np.asarray(straight(key)))
     second = "straight-line" if applied else "no straight-line rule found, JAX's again"
     print(f"noise of one denoising step {shape}: JAX's CPU lowering {rolled_time * 1e3:.2f} ms, "
           f"{second} {straight_time * 1e3:.2f} ms ({rolled_time / straight_time:.2f}x), same bits: {same}")

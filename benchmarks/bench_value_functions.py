@@ -22,7 +22,6 @@ import re
 import subprocess
 import sys
 import tempfile
-import time
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +30,7 @@ import numpy as np
 from shield import native
 from shield import load_value_functions
 from shield.value_function import SafetyValueFunctions, ValueFunction, fix_hv_speeds
+from timing import time_compiled
 
 
 def naive_value(vf: ValueFunction, x: jax.Array) -> jax.Array:
@@ -65,16 +65,6 @@ def naive_value_and_grad(vf: ValueFunction, x: jax.Array):
     return jax.vmap(jax.value_and_grad(lambda s: naive_value(vf, s)))(x)
 
 
-def time_call(fn, *args, repeats: int = 20) -> float:
-    jax.block_until_ready(fn(*args))
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        samples.append(time.perf_counter() - start)
-    return float(np.median(samples))
-
-
 def random_states(vf: ValueFunction, n: int, seed: int = 0) -> jax.Array:
     rng = np.random.default_rng(seed)
     lo = np.array(vf.lo)
@@ -87,31 +77,31 @@ def bench_queries(vfs: SafetyValueFunctions, preset: str, batch: int) -> None:
     x = random_states(vf, batch)
     print(f"query throughput, {preset} HV grid {vf.shape}, batch {batch}, value + gradient, float32:")
     naive = jax.jit(naive_value_and_grad)  # the reference the issue asks to beat
-    t_naive = time_call(naive, vf, x, repeats=5)
+    t_naive = time_compiled(naive, vf, x, repeats=5)
     print(f"  naive (one gather per corner, autodiff)  {t_naive * 1e3:8.2f} ms  {batch / t_naive:10.3g} /s")
     fused = jax.jit(lambda v, s: v.value_and_grad(s))
     values_only = jax.jit(lambda v, s: v.value(s))
     results = {}
     for k in (0, 2, 3, vf.ndim):
         layout = vf.with_packed_axes(k).with_kernel("jax")
-        t = time_call(fused, layout, x)
+        t = time_compiled(fused, layout, x, repeats=20)
         results[f"jax, packed_axes={k}"] = t
         mib = layout.table.size * 4 / 2**20
         print(f"  jax, packed_axes={k} ({2 ** (vf.ndim - k):2d} rows of {2 ** k:2d}, table {mib:7.1f} MiB)"
               f"  {t * 1e3:8.2f} ms  {batch / t:10.3g} /s  ratio to naive {t_naive / t:5.1f}x")
-    t_value = time_call(values_only, vf.with_kernel("jax"), x)
+    t_value = time_compiled(values_only, vf.with_kernel("jax"), x, repeats=20)
     print(f"  jax, value only, packed_axes={vf.packed_axes}              {t_value * 1e3:8.2f} ms  {batch / t_value:10.3g} /s")
     if native.available():
-        t = time_call(fused, vf.with_kernel("native"), x)
+        t = time_compiled(fused, vf.with_kernel("native"), x, repeats=20)
         results["native kernel"] = t
         print(f"  native kernel (shield/multilinear.cc), packed_axes={vf.ndim}  {t * 1e3:8.2f} ms  {batch / t:10.3g} /s"
               f"  ratio to naive {t_naive / t:5.1f}x")
-        t_value = time_call(values_only, vf.with_kernel("native"), x)
+        t_value = time_compiled(values_only, vf.with_kernel("native"), x, repeats=20)
         print(f"  native kernel, value only                 {t_value * 1e3:8.2f} ms  {batch / t_value:10.3g} /s")
     else:
         print("  native kernel: off (no C++ compiler, or $DUALSHIELD_NATIVE=0)")
     closed = jax.jit(lambda s: vf.value_and_grad(s))
-    t_closed = time_call(closed, x)
+    t_closed = time_compiled(closed, x, repeats=20)
     print(f"  closed over (constant), kernel {vf.kernel!r}      {t_closed * 1e3:8.2f} ms  {batch / t_closed:10.3g} /s")
     best = min(results, key=results.get)
     print(f"  best: {best}, {batch / results[best]:.3g} /s (target 2e7), ratio to naive {t_naive / results[best]:.1f}x")
@@ -131,7 +121,7 @@ def bench_value_between(vfs: SafetyValueFunctions, samples: int = 2000, horizon:
     query = jax.jit(lambda secs, e, o: [s.value_between(e, o[:, m]) for m, s in enumerate(secs)])
     print(f"value_between, {samples} x {horizon} EV states x {len(sections)} HV sections {sections[0].shape}, values:")
     for kernel in ("jax", "native") if native.available() else ("jax",):
-        t = time_call(query, tuple(s.with_kernel(kernel) for s in sections), ego, hvs)
+        t = time_compiled(query, tuple(s.with_kernel(kernel) for s in sections), ego, hvs, repeats=20)
         print(f"  {kernel:6s}  {t * 1e3:8.2f} ms  {n * len(sections) / t:10.3g} /s")
 
 
