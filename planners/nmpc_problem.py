@@ -96,11 +96,15 @@ COLLISION_MODELS = ("footprint", "point")
 CORNER_GAP = math.hypot(VEHICLE_LENGTH / 2 - CIRCLE_OFFSET, VEHICLE_WIDTH / 2) - CIRCLE_RADIUS
 # Ours: hard constraints put the optimum exactly on the circles' boundary, where the
 # simulator (which checks rectangles, also between samples) registers a corner contact. The
-# default margins cover the corner gaps — the EV's against a post, the EV's plus the HV's
+# margins must cover the corner gaps — the EV's against a post, the EV's plus the HV's
 # between two vehicles — plus 1 cm for the motion between two samples.
 INTERSAMPLE_ALLOWANCE = 0.01
 DEFAULT_POST_MARGIN = CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.030 m
-DEFAULT_HV_MARGIN = 2 * CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.050 m
+CORNER_HV_MARGIN = 2 * CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.050 m
+# A plan at the corners' floor passes an HV by centimetres, so any departure from the
+# constant-velocity prediction (a cooperative HV yielding, an adversarial one speeding up) is
+# a contact; the default was swept on held-out seeds 1 and 2 (docs/results.md, "NMPC's HV margin").
+DEFAULT_HV_MARGIN = 0.2
 
 # IPOPT's final statuses that mean "converged".
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -115,7 +119,7 @@ class NMPCConfig:
     ``γ_spin``, ``c_v``; the project's ``w_goal``, ``w_reg``; its safety weights are unused
     here, collisions being constraints). ``smooth_eps`` (m for ``py``, dimensionless for ``cos θ``) is the width of
     the smooth ``max``. ``hv_margin`` and ``post_margin`` (m) inflate the collision
-    radii to HVs and posts (defaults ≈ 0.05 m and 0.03 m, see ``DEFAULT_HV_MARGIN``). ``max_cpu_time`` (s, CPU
+    radii to HVs and posts (defaults ``DEFAULT_HV_MARGIN`` and ``DEFAULT_POST_MARGIN``). ``max_cpu_time`` (s, CPU
     time of the process, so that other processes sharing the cores do not trigger it) and
     ``max_iter`` bound one IPOPT solve.
     """

@@ -28,6 +28,7 @@ from planners.base import PlanRecord
 from planners.nmpc import BRAKE_CONTROL, NMPCPlanner, make_nmpc, rollout
 from planners.nmpc_problem import (
     CORNER_GAP,
+    CORNER_HV_MARGIN,
     DEFAULT_HV_MARGIN,
     DEFAULT_POST_MARGIN,
     NMPCConfig,
@@ -127,6 +128,7 @@ def test_config_rejects_bad_values():
     assert NMPCConfig().hv_radius == pytest.approx(FOOTPRINT_HV_RADIUS + DEFAULT_HV_MARGIN)
     assert NMPCConfig().post_radius == pytest.approx(FOOTPRINT_POST_RADIUS + DEFAULT_POST_MARGIN)
     assert 0.02 < CORNER_GAP < 0.021  # the spec's "about 2 cm"
+    assert DEFAULT_HV_MARGIN >= CORNER_HV_MARGIN  # the default never drops below both corner gaps
 
 
 def test_bad_observation_raises(planner):
