@@ -25,6 +25,7 @@ units m, rad, m/s. The value is only valid for the posts it was solved for
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any, Callable
 
 import jax
@@ -92,6 +93,7 @@ class PostRow:
         self.posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
         self.posts.setflags(write=False)
         self._failure = row_failure(self.posts)
+        self._warned = False
         self._value = jax.jit(lambda ego: self.vf.value(row_state(ego)))
         self._next = jax.jit(self._next_values)
 
@@ -103,6 +105,17 @@ class PostRow:
         order = np.lexsort(posts.T[::-1])
         mine = np.lexsort(self.posts.T[::-1])
         return bool(np.allclose(posts[order], self.posts[mine], atol=1e-3))
+
+    def usable_for(self, posts: Any) -> bool:
+        """:meth:`matches`, warning once per row when it does not: the caller then falls back on
+        the posts one by one, which certify no row."""
+        if self.matches(posts):
+            return True
+        if not self._warned:
+            warnings.warn("the observed posts are not the post row's; checking the nearest posts one by one "
+                          "(no certificate for a row)", RuntimeWarning, stacklevel=3)
+            self._warned = True
+        return False
 
     def value(self, ego: Any) -> jax.Array:
         """``V (...)`` (m) at world states ``ego (..., 4)``."""
@@ -117,6 +130,13 @@ class PostRow:
         times = jnp.asarray([DT / 2, DT], jnp.float32)
         ego_t = held_control_flow(ego[None, None, :], controls[:, None, :], times[None, :], DT, EV_CONTROL_BOX, jnp)
         return jnp.minimum(self._failure(row_state(ego_t[:, 0])), self.vf.value(row_state(ego_t[:, 1])))
+
+
+def world_value_and_grad(vf: Any, ego: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The row's ``(V (...), ∂V/∂[px, py, θ, v] (..., 4))`` at world states ``ego (..., 4)``
+    (pure JAX: ``vf`` is :attr:`PostRow.vf`, passed to a jitted caller as an argument)."""
+    value, grad = vf.value_and_grad(row_state(ego))
+    return value, grad[..., :4]
 
 
 def cache_key(grid: GameGrid, posts: np.ndarray) -> dict[str, Any]:

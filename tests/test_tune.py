@@ -200,7 +200,7 @@ def test_every_planner_reaches_the_issues_knobs():
     named = {
         "dualshield": {"gamma", "safety_threshold", "temperature", "k_alpha", "gamma_opening", "gamma_edge"},
         "mbd": {"gamma", "safety_threshold", "temperature", "gamma_opening", "gamma_edge"},
-        "dualguard_mppi": {"gamma", "safety_threshold", "temperature", "noise_std", "threshold"},
+        "dualguard_mppi": {"gamma", "safety_threshold", "temperature", "noise_std", "threshold", "post_row"},
         "nmpc": {"hv_margin", "post_margin", "gamma_b", "gamma_opening", "gamma_edge"},
     }
     for planner, knobs in named.items():
