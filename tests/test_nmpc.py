@@ -77,8 +77,15 @@ def test_smooth_max_bounds_max_from_above_within_half_eps():
     assert np.all(smooth - np.maximum(x, 0) <= eps / 2 + 1e-15)
 
 
-def test_nlp_objective_matches_numpy_cost(planner):
-    problem = planner.problem
+def _wait_planner():
+    from planners.costs import CostWeights
+
+    return NMPCPlanner(weights=CostWeights(gamma_opening=4.0, gamma_edge=2.0, opening_stop_decel=1.0))
+
+
+@pytest.mark.parametrize("which", ["defaults", "wait terms"])
+def test_nlp_objective_matches_numpy_cost(planner, which):
+    problem = (planner if which == "defaults" else _wait_planner()).problem
     rng = np.random.default_rng(1)
     controls = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high, size=(problem.config.horizon, 2))
     states = rollout(START, controls)
