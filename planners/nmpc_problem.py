@@ -101,10 +101,9 @@ CORNER_GAP = math.hypot(VEHICLE_LENGTH / 2 - CIRCLE_OFFSET, VEHICLE_WIDTH / 2) -
 INTERSAMPLE_ALLOWANCE = 0.01
 DEFAULT_POST_MARGIN = CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.030 m
 CORNER_HV_MARGIN = 2 * CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.050 m
-# A plan at the corners' floor passes an HV by centimetres, so any departure from the
-# constant-velocity prediction (a cooperative HV yielding, an adversarial one speeding up) is
-# a contact; the default was swept on held-out seeds 1 and 2 (docs/results.md, "NMPC's HV margin").
-DEFAULT_HV_MARGIN = 0.2
+# Swept on held-out seeds 1–4 (docs/results.md, "NMPC's HV margin"): 0.2 m trades 3 % of the
+# successes for half the collisions, no better setting, so the default stays at the floor.
+DEFAULT_HV_MARGIN = CORNER_HV_MARGIN
 
 # IPOPT's final statuses that mean "converged".
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
