@@ -378,6 +378,7 @@ class DualGuardMPPIPlanner:
         self.weights = weights
         self.safety = safety
         self.post_row = post_row
+        self._row_warned = False
         self._step = make_mppi_step(config, make_cost(weights, safety, values_fn), safety)
         self._key: Array | None = None
         self._z_prev: Array | None = None
@@ -403,7 +404,11 @@ class DualGuardMPPIPlanner:
             z_mean, n_iter = jnp.zeros((self.config.horizon, 2)), self.config.n_iterations_cold
         else:
             z_mean, n_iter = warm_start_shift(self._z_prev), self.config.n_iterations
-        row = self.post_row.vf if self.post_row is not None and self.post_row.usable_for(posts) else None
+        row = None
+        if self.post_row is not None:
+            usable = self.post_row.usable_for(posts, warn=not self._row_warned)
+            self._row_warned = self._row_warned or not usable
+            row = self.post_row.vf if usable else None
         out = self._step(z_mean, ego, hvs, posts, self.value_functions, key, n_iter, row)
         out = jax.block_until_ready(out)
         self._z_prev = out.z

@@ -93,7 +93,6 @@ class PostRow:
         self.posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
         self.posts.setflags(write=False)
         self._failure = row_failure(self.posts)
-        self._warned = False
         self._value = jax.jit(lambda ego: self.vf.value(row_state(ego)))
         self._next = jax.jit(self._next_values)
 
@@ -106,15 +105,14 @@ class PostRow:
         mine = np.lexsort(self.posts.T[::-1])
         return bool(np.allclose(posts[order], self.posts[mine], atol=1e-3))
 
-    def usable_for(self, posts: Any) -> bool:
-        """:meth:`matches`, warning once per row when it does not: the caller then falls back on
-        the posts one by one, which certify no row."""
+    def usable_for(self, posts: Any, warn: bool = True) -> bool:
+        """:meth:`matches`, with a warning (``warn``) when it does not: the caller then falls
+        back on the posts one by one, which certify no row. Callers pass ``warn`` to say it once."""
         if self.matches(posts):
             return True
-        if not self._warned:
+        if warn:
             warnings.warn("the observed posts are not the post row's; checking the nearest posts one by one "
                           "(no certificate for a row)", RuntimeWarning, stacklevel=3)
-            self._warned = True
         return False
 
     def value(self, ego: Any) -> jax.Array:

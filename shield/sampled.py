@@ -89,7 +89,7 @@ class SampledDataFilter:
     ``post_row`` (:class:`shield.post_row.PostRow`, optional): the posts' certificate as one
     constraint, the row's value, instead of the ``n_posts`` nearest posts' values one by one
     (which are no certificate for a row: docs/value_functions.md); where the observed posts are
-    not the row's, the row warns once and the filter checks the nearest posts.
+    not the row's, the filter warns once and checks the nearest posts.
     ``post_decay``: the same for the post constraints (``None``: as ``decay``). A post does
     not move, so its value falls only as fast as the EV closes in; a rate limit there slows
     every U-turn through the opening, and the post game's error is not the lane game's.
@@ -102,6 +102,7 @@ class SampledDataFilter:
     decay: float | None = None
     post_decay: float | None = None
     post_row: Any = None
+    _warned: bool = field(default=False, init=False, repr=False)
     _u: np.ndarray = field(init=False, repr=False)
     _d: jax.Array = field(init=False, repr=False)
 
@@ -143,7 +144,7 @@ class SampledDataFilter:
             h_next.append(np.asarray(worst_next_values(self.base.hv_vf, ego32, jnp.asarray(hv), cand, self._d, mid=self.mid)) - delta)
             is_post.append(False)
         posts = np.asarray(posts, np.float32).reshape(-1, 2)
-        row = self.post_row is not None and len(posts) > 0 and self.post_row.usable_for(posts)
+        row = self.post_row is not None and len(posts) > 0 and self._row_usable(posts)
         if row:
             h_now.append(float(self.post_row.value(ego32)) - post_delta)
             h_next.append(np.asarray(self.post_row.next_values(ego32, cand)) - post_delta)
@@ -171,6 +172,10 @@ class SampledDataFilter:
         return SampledResult(candidates[i].astype(float), res, bool(ok.any()), float(h.min()),
                              float(h_next[worst][i]), float(need[worst]))
 
+    def _row_usable(self, posts: np.ndarray) -> bool:
+        usable = self.post_row.usable_for(posts, warn=not self._warned)
+        self._warned = self._warned or not usable
+        return usable
 
 
 @dataclass

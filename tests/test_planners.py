@@ -339,13 +339,13 @@ def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_valu
         PlannerOptions(lookahead_fallback="brake")
 
 
-def test_the_lane_dualshield_checks_the_posts_by_the_row(tiny_lane_value_functions, shield_cache_dir, monkeypatch):
+def test_the_lane_dualshield_checks_the_posts_by_the_row(tiny_lane_value_functions, tiny_post_row, monkeypatch):
     """``make_dualshield_lane`` hands the post row of its grid to the sampled filter (and does not
     build one for a shield of the caller's, or with ``post_row=False``)."""
     from planners import diffusion_planner
     from shield import post_row
 
-    row = post_row.load_post_row("tiny", cache_dir=shield_cache_dir, progress=False)
+    row = tiny_post_row
     asked = []
     monkeypatch.setattr(post_row, "load_post_row", lambda grid: asked.append(grid) or row)
     filtered = dict(grid="tiny", config=SMALL, value_filter=True, backup=False)

@@ -20,8 +20,8 @@ NO_HVS = np.zeros((0, 4))
 
 
 @pytest.fixture(scope="module")
-def row(shield_cache_dir):
-    return post_row.load_post_row("tiny", cache_dir=shield_cache_dir, progress=False)
+def row(tiny_post_row):
+    return tiny_post_row
 
 
 def test_the_lattice_holds_the_row_and_refuses_bad_input():
