@@ -67,7 +67,8 @@ def breakdown(planner: DualGuardMPPIPlanner) -> dict[str, float]:
     x0 = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
     controls = jax.random.uniform(key, (config.n_samples, config.horizon, 2), minval=-1.0, maxval=1.0)
     controls = controls * jnp.asarray(EV_CONTROL_BOX.high, jnp.float32)
-    hv_states = hv_states_over_horizon(jnp.asarray(PLANNING_SCENE_HVS, jnp.float32), config.horizon, config.dt)
+    hvs = jnp.asarray(PLANNING_SCENE_HVS, jnp.float32)
+    hv_states = hv_states_over_horizon(hvs, config.horizon, config.dt)
     posts = jnp.asarray(POSTS_XY, jnp.float32)
 
     guarded = jax.jit(
@@ -77,7 +78,7 @@ def breakdown(planner: DualGuardMPPIPlanner) -> dict[str, float]:
     )
     plain = jax.jit(jax.vmap(unicycle_rollout, in_axes=(None, 0)))
     states = plain(x0, controls)
-    scene = Scene(predict_constant_velocity(jnp.asarray(PLANNING_SCENE_HVS, jnp.float32), config.horizon, config.dt), posts,
+    scene = Scene(predict_constant_velocity(hvs, config.horizon, config.dt), posts,
                   planner.value_functions if planner.safety == "hj" else None)
     cost = jax.jit(lambda u, x: make_cost(planner.weights, planner.safety)(u, x, scene).total)
     return {

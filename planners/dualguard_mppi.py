@@ -48,8 +48,8 @@ from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict
 from planners.diffusion import DEFAULT_N_RECORD, CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
 from shield.constraints import constraint_terms, critical_constraint
-from shield.post_row import world_value_and_grad
 from shield.control import box_maximiser
+from shield.post_row import world_value_and_grad
 
 
 @dataclass(frozen=True)

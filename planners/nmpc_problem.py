@@ -101,8 +101,8 @@ CORNER_GAP = math.hypot(VEHICLE_LENGTH / 2 - CIRCLE_OFFSET, VEHICLE_WIDTH / 2) -
 INTERSAMPLE_ALLOWANCE = 0.01
 DEFAULT_POST_MARGIN = CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.030 m
 CORNER_HV_MARGIN = 2 * CORNER_GAP + INTERSAMPLE_ALLOWANCE  # ≈ 0.050 m
-# Swept on held-out seeds 1–4 (docs/results.md, "NMPC's HV margin"): 0.2 m trades 3 % of the
-# successes for half the collisions, no better setting, so the default stays at the floor.
+# The default is the floor: a wider HV margin trades successes for fewer collisions on held-out
+# seeds, no better setting (docs/results.md, "NMPC's HV margin").
 DEFAULT_HV_MARGIN = CORNER_HV_MARGIN
 
 # IPOPT's final statuses that mean "converged".

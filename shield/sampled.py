@@ -102,9 +102,9 @@ class SampledDataFilter:
     decay: float | None = None
     post_decay: float | None = None
     post_row: Any = None
-    _warned: bool = field(default=False, init=False, repr=False)
     _u: np.ndarray = field(init=False, repr=False)
     _d: jax.Array = field(init=False, repr=False)
+    _warned: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mid not in MID_CHECKS:
