@@ -323,6 +323,7 @@ def make_dualshield(
     post_decay: float | None = None,
     post_row: Any = None,
     backup: bool = False,
+    backup_fallback: str = "nearest_stop",
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
 ) -> DiffusionPlanner:
@@ -336,7 +337,8 @@ def make_dualshield(
     where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay``, ``post_decay`` and
     ``post_row``, a :class:`shield.post_row.PostRow` for the posts' certificate) if
     ``sampled_shield`` (the lane game only), and that in :class:`shield.backup.BackupShield` if
-    ``backup`` (the control executed only with a verified braking manoeuvre after it).
+    ``backup`` (the control executed only with a verified manoeuvre after it; ``backup_fallback``
+    its :attr:`shield.backup.BackupShield.fallback`).
     ``config_overrides`` (e.g. ``n_samples=200``)
     replace fields of ``config``; an unknown name raises ``ValueError``. On the lane game
     :func:`make_dualshield_lane` holds the settings that work behind its certificate.
@@ -358,7 +360,7 @@ def make_dualshield(
         if backup:
             from shield.backup import BackupShield
 
-            shield = BackupShield(shield)
+            shield = BackupShield(shield, fallback=backup_fallback)
     return DiffusionPlanner(
         "dualshield",
         _config_with(config, config_overrides),
@@ -422,6 +424,7 @@ def make_dualshield_lane(
     post_decay: float | None = None,
     post_row: bool = True,
     backup: bool = True,
+    backup_fallback: str = "nearest_stop",
     value_filter: bool = False,
     values_fn: WorldValuesFn | None = None,
     **config_overrides: Any,
@@ -431,7 +434,8 @@ def make_dualshield_lane(
     programme) in the guidance, the cost and proposals of :data:`LANE_WEIGHTS` and
     :data:`LANE_OPTIONS`, and the backup-verified shield (:class:`shield.backup.BackupShield`)
     on the executed control: the lattice values guide, a verified manoeuvre certifies
-    (docs/shield_filter.md, "The backup-verified shield").
+    (docs/shield_filter.md, "The backup-verified shield"); ``backup_fallback`` is its
+    :attr:`shield.backup.BackupShield.fallback`.
 
     ``value_filter=True`` puts the sampled-data filter on the value functions
     (:class:`shield.sampled.SampledDataFilter`, with ``decay``, the share of ``V − δ`` one hold
@@ -445,7 +449,7 @@ def make_dualshield_lane(
         if shield is None:
             from shield.backup import BackupShield
 
-            shield = BackupShield()
+            shield = BackupShield(fallback=backup_fallback)
     row = None
     if post_row and shield is None and value_filter:
         from shield.post_row import load_post_row
@@ -454,5 +458,6 @@ def make_dualshield_lane(
     return make_dualshield(
         value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
         solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,
-        decay=decay, post_decay=post_decay, post_row=row, backup=backup, values_fn=values_fn, **config_overrides,
+        decay=decay, post_decay=post_decay, post_row=row, backup=backup, backup_fallback=backup_fallback,
+        values_fn=values_fn, **config_overrides,
     )

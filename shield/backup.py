@@ -19,9 +19,9 @@ held controls, :class:`BackupLibrary`) is *verified* when
   EV holds still, which no in-lane HV can disturb).
 
 The shield (:class:`BackupShield`) executes the control its inner shield proposes when some
-library manoeuvre after it is verified, and stores that manoeuvre; else the first verified
-library manoeuvre from now (braking first: the library's order); else it follows the stored
-one, whose remainder stays verified (an HV's reachable interval from where it is now lies inside
+library manoeuvre after it is verified, and stores that manoeuvre; else the verified library
+manoeuvre from now that comes to rest nearest to where the EV is (one that runs on only when no
+braking one is verified); else it follows the stored one, whose remainder stays verified (an HV's reachable interval from where it is now lies inside
 the one from where it was). A state with a verified
 manoeuvre therefore keeps one forever (up to float32 rounding, which ``margin`` covers with the
 dual-circle model's 2 cm at the rectangles' corners): the pattern of backup control barrier
@@ -55,7 +55,7 @@ from highway_uturn.constants import (
     SPEED_MAX,
 )
 from highway_uturn.geometry import circle_centres
-from highway_uturn.kinematics import held_control_flow
+from highway_uturn.kinematics import held_control_flow, unicycle_step
 from shield.lane import DEFAULT_BAND, LaneBand, lane_sign
 
 MARGIN = 0.05  # m: the dual circles miss the rectangles' corners by up to 2 cm per vehicle
@@ -145,6 +145,16 @@ class BackupLibrary:
     def stops(self) -> np.ndarray:
         """``(M,)`` bool: the manoeuvres that end braking (to rest), not running on."""
         return self.controls[:, -1, 1] < 0
+
+
+def end_states(ego: Any, sequences: Any) -> np.ndarray:
+    """``(C, 4)``: where each of ``sequences (C, K, 2)`` held from ``ego (4,)`` leaves the EV
+    (the simulator's step, numpy)."""
+    sequences = np.asarray(sequences, dtype=float)
+    states = np.broadcast_to(np.asarray(ego, dtype=float), (len(sequences), 4))
+    for k in range(sequences.shape[1]):
+        states = unicycle_step(states, sequences[:, k])
+    return states
 
 
 def _ev_segments(ego: jax.Array, sequences: jax.Array, substeps: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -288,11 +298,15 @@ def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
     return per_state(egos, hvs)
 
 
+FALLBACKS = ("nearest_stop", "library_order")
+
+
 @dataclass(frozen=True)
 class BackupResult:
     """The executed ``control (2,)``, the inner shield's result ``inner`` (or ``None``), where the
     control came from (``source``: ``"proposed"``, the inner's control with a verified manoeuvre
-    after it; ``"backup"``, the first verified library manoeuvre from now; ``"plan"``, the stored
+    after it; ``"backup"``, a verified library manoeuvre from now (:attr:`BackupShield.fallback`);
+    ``"plan"``, the stored
     manoeuvre; ``"unverified"``, none verified: the stored manoeuvre still, else the proposal),
     whether it is ``verified`` and its ``slack`` (m)."""
 
@@ -307,12 +321,20 @@ class BackupResult:
 class BackupShield:
     """Wraps a shield ``inner`` (``(ego, hvs, posts, u_nom) -> result`` with ``.control``; ``None``:
     the nominal itself is proposed); called the same way, it returns a :class:`BackupResult`.
-    Holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start."""
+    Holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start.
+
+    ``fallback``: which verified library manoeuvre from now replaces a refused proposal.
+    ``"nearest_stop"`` (default): the braking one that brings the EV to rest nearest to where it
+    is, else the running one that ends nearest. ``"library_order"``: the first in the library's
+    order (braking first). Both are verified; they differ in where a refused EV waits. In the
+    library's order a long lead-in at full throttle often comes first once braking straight away
+    no longer verifies, and the EV rolls on past the opening while it waits (docs/results.md)."""
 
     inner: Any = None
     library: BackupLibrary = field(default_factory=BackupLibrary.default)
     margin: float = MARGIN
     substeps: int = SUBSTEPS
+    fallback: str = "nearest_stop"
     _plan: np.ndarray | None = field(default=None, init=False, repr=False)
     _last: int | None = field(default=None, init=False, repr=False)
 
@@ -321,6 +343,8 @@ class BackupShield:
             raise ValueError(f"margin must be a finite number >= 0, got {self.margin!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
 
     def reset(self) -> None:
         """Forget the stored manoeuvre (a new episode)."""
@@ -383,6 +407,19 @@ class BackupShield:
             return first, float(slack[first]), after[first]
         return None, float(slack.max()), None
 
+    def fallback_manoeuvre(self, ego: Any, verified: np.ndarray) -> int:
+        """The library index that replaces a refused proposal among the ``verified (M,)`` ones
+        (at least one), by :attr:`fallback`."""
+        verified = np.asarray(verified, dtype=bool)
+        if not verified.any():
+            raise ValueError("no verified manoeuvre to choose from")
+        if self.fallback == "library_order":
+            return int(np.argmax(verified))
+        stopping = verified & self.library.stops
+        candidates = np.flatnonzero(stopping if stopping.any() else verified)
+        ends = end_states(ego, self.library.controls[candidates])
+        return int(candidates[np.argmin(np.hypot(ends[:, 0] - ego[0], ends[:, 1] - ego[1]))])
+
     @property
     def last_manoeuvre(self) -> int | None:
         """The library index of the manoeuvre behind the last executed control (``None`` after
@@ -399,8 +436,8 @@ class BackupShield:
             return self._follow(after, inner, "proposed", slack, found)
         slack = self.slack(ego, hvs, posts, library)
         if slack.max() >= 0:
-            first = int(np.argmax(slack >= 0))
-            return self._follow(library[first], inner, "backup", float(slack[first]), first)
+            chosen = self.fallback_manoeuvre(ego, slack >= 0)
+            return self._follow(library[chosen], inner, "backup", float(slack[chosen]), chosen)
         if self._plan is not None:
             plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
             if plan_slack >= 0:

@@ -10,7 +10,7 @@ from highway_uturn.constants import (DT, EV_CONTROL_BOX, HV_CONTROL_BOX, LANE_WI
                                      VEHICLE_LENGTH, VEHICLE_WIDTH)
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import held_control_flow, unicycle_step
-from shield.backup import BackupLibrary, BackupShield, braking_travel, throttle_travel
+from shield.backup import BackupLibrary, BackupShield, braking_travel, end_states, throttle_travel
 from shield.lane import DEFAULT_BAND
 
 SMALL_LIBRARY = BackupLibrary.braking(holds=50, lead_holds=(0, 3, 8), n_yaw_rates=5)
@@ -49,6 +49,10 @@ def test_the_library_and_bad_input():
         BackupShield(margin=-0.1)
     with pytest.raises(ValueError, match="substeps"):
         BackupShield(substeps=0)
+    with pytest.raises(ValueError, match="fallback must be one of"):
+        BackupShield(fallback="first")
+    with pytest.raises(ValueError, match="no verified manoeuvre"):
+        BackupShield().fallback_manoeuvre(np.zeros(4), np.zeros(len(BackupLibrary.default().controls), bool))
 
 
 def test_an_in_lane_hv_stays_inside_its_reachable_interval():
@@ -270,6 +274,32 @@ def test_the_shield_wraps_an_inner_shield():
     result = shield(np.array([5.0, 0.75, math.pi, 0.5]), np.zeros((0, 4)), POSTS_XY, np.array([1.0, 1.0]))
     assert len(calls) == 1 and result.source == "proposed"
     np.testing.assert_allclose(result.control, [0.0, -1.0])
+
+
+def test_a_refused_ev_comes_to_rest_nearest_to_where_it_is():
+    """The EV has begun its turn in front of a slow HV, and a full-throttle turn on is refused.
+    The replacement is the verified braking manoeuvre that stops nearest; in the library's order
+    the first verified one accelerates west first and stops a metre farther on. With no braking
+    manoeuvre verified, the nearest-ending run is chosen."""
+    ego = np.array([1.225, 0.467, -2.631, 0.435])
+    hvs = np.array([[-1.983, LOWER_LANE_Y, 0.0, 0.501]])
+    shield = BackupShield()
+    library = shield.library
+    verified = shield.slack(ego, hvs, POSTS_XY, library.controls) >= 0
+    ends = end_states(ego, library.controls)
+    distance = np.hypot(ends[:, 0] - ego[0], ends[:, 1] - ego[1])
+    stopping = verified & library.stops
+    chosen = shield.fallback_manoeuvre(ego, verified)
+    assert stopping[chosen] and distance[chosen] == distance[stopping].min()
+    first = BackupShield(fallback="library_order").fallback_manoeuvre(ego, verified)
+    assert first == int(np.argmax(verified)) and distance[first] > distance[chosen] + 0.5
+    result = shield(ego, hvs, POSTS_XY, np.array([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max]))
+    assert result.source == "backup" and result.verified
+    np.testing.assert_allclose(result.control, library.controls[chosen, 0])
+    running = verified & ~library.stops
+    assert running.any()
+    only_running = shield.fallback_manoeuvre(ego, running)
+    assert running[only_running] and distance[only_running] == distance[running].min()
 
 
 def test_accepts_tries_the_hint_first_and_says_when_nothing_is_verified():
