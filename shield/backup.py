@@ -147,14 +147,19 @@ class BackupLibrary:
         return self.controls[:, -1, 1] < 0
 
 
+@jax.jit
+def _end_states(ego: jax.Array, sequences: jax.Array) -> jax.Array:
+    def hold(states, controls):
+        return unicycle_step(states, controls, xp=jnp), None
+
+    start = jnp.broadcast_to(ego, (sequences.shape[0], 4))
+    return jax.lax.scan(hold, start, jnp.swapaxes(sequences, 0, 1))[0]
+
+
 def end_states(ego: Any, sequences: Any) -> np.ndarray:
     """``(C, 4)``: where each of ``sequences (C, K, 2)`` held from ``ego (4,)`` leaves the EV
-    (the simulator's step, numpy)."""
-    sequences = np.asarray(sequences, dtype=float)
-    states = np.broadcast_to(np.asarray(ego, dtype=float), (len(sequences), 4))
-    for k in range(sequences.shape[1]):
-        states = unicycle_step(states, sequences[:, k])
-    return states
+    (the simulator's step; float32, compiled once per shape of ``sequences``)."""
+    return np.asarray(_end_states(jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32)))
 
 
 def _ev_segments(ego: jax.Array, sequences: jax.Array, substeps: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -417,7 +422,7 @@ class BackupShield:
             return int(np.argmax(verified))
         stopping = verified & self.library.stops
         candidates = np.flatnonzero(stopping if stopping.any() else verified)
-        ends = end_states(ego, self.library.controls[candidates])
+        ends = end_states(ego, self.library.controls)[candidates]  # the whole library: one compiled shape
         return int(candidates[np.argmin(np.hypot(ends[:, 0] - ego[0], ends[:, 1] - ego[1]))])
 
     @property
