@@ -55,7 +55,7 @@ from highway_uturn.constants import (
     SPEED_MAX,
 )
 from highway_uturn.geometry import circle_centres
-from highway_uturn.kinematics import held_control_flow, unicycle_step
+from highway_uturn.kinematics import held_control_flow
 from shield.lane import DEFAULT_BAND, LaneBand, lane_sign
 
 MARGIN = 0.05  # m: the dual circles miss the rectangles' corners by up to 2 cm per vehicle
@@ -149,11 +149,7 @@ class BackupLibrary:
 
 @jax.jit
 def _end_states(ego: jax.Array, sequences: jax.Array) -> jax.Array:
-    def hold(states, controls):
-        return unicycle_step(states, controls, xp=jnp), None
-
-    start = jnp.broadcast_to(ego, (sequences.shape[0], 4))
-    return jax.lax.scan(hold, start, jnp.swapaxes(sequences, 0, 1))[0]
+    return _ev_segments(ego, sequences, 1)[3]  # the verified motion; XLA drops the rest
 
 
 def end_states(ego: Any, sequences: Any) -> np.ndarray:

@@ -287,6 +287,10 @@ def test_a_refused_ev_comes_to_rest_nearest_to_where_it_is():
     library = shield.library
     verified = shield.slack(ego, hvs, POSTS_XY, library.controls) >= 0
     ends = end_states(ego, library.controls)
+    simulated = np.broadcast_to(ego, (len(library.controls), 4))
+    for k in range(library.holds):
+        simulated = unicycle_step(simulated, library.controls[:, k].astype(float))
+    np.testing.assert_allclose(ends[:, :2], simulated[:, :2], atol=1e-4)  # the simulator's motion
     distance = np.hypot(ends[:, 0] - ego[0], ends[:, 1] - ego[1])
     stopping = verified & library.stops
     chosen = shield.fallback_manoeuvre(ego, verified)
