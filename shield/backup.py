@@ -21,12 +21,12 @@ held controls, :class:`BackupLibrary`) is *verified* when
 The shield (:class:`BackupShield`) executes the control its inner shield proposes when some
 library manoeuvre after it is verified, and stores that manoeuvre; else the verified library
 manoeuvre from now that comes to rest nearest to where the EV is (one that runs on only when no
-braking one is verified); else it follows the stored one, whose remainder stays verified (an HV's reachable interval from where it is now lies inside
-the one from where it was). A state with a verified
-manoeuvre therefore keeps one forever (up to float32 rounding, which ``margin`` covers with the
-dual-circle model's 2 cm at the rectangles' corners): the pattern of backup control barrier
-functions (Gurriet et al., 2020) and gatekeeper (Agrawal & Panagou, 2024). The HVs are taken
-jointly, so an EV squeezed between a braking leader and an accelerating follower is seen, which
+braking one is verified); else it follows the stored one, whose remainder stays verified (an
+HV's reachable interval from where it is now lies inside the one from where it was). A state
+with a verified manoeuvre therefore keeps one forever (up to float32 rounding, which ``margin``
+covers with the dual-circle model's 2 cm at the rectangles' corners): the pattern of backup
+control barrier functions (Gurriet et al., 2020) and gatekeeper (Agrawal & Panagou, 2024). The
+HVs are taken jointly, so an EV squeezed between a braking leader and an accelerating follower is seen, which
 the minimum of single-HV values is not.
 
 Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``, posts ``(P, 2)``; m, rad, m/s.

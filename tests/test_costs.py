@@ -155,7 +155,6 @@ def test_wait_cost_charges_rolling_past_the_opening_and_turning_north_in_the_wes
     assert cost(1.5, -0.75, math.pi / 2) == 0.0  # north in the target lane: the rule is the westbound lane's
 
 
-
 def test_wait_cost_can_charge_the_stopping_point_instead_of_the_position():
     weights = CostWeights(w_goal=0.0, gamma_turn=0.0, gamma_opening=4.0, opening_x=1.0, opening_stop_decel=1.0)
     controls = jnp.zeros((1, 1, 2))
@@ -173,6 +172,7 @@ def test_wait_cost_can_charge_the_stopping_point_instead_of_the_position():
     assert cost(1.2, -math.pi / 2, 2.0) == pytest.approx(0.0, abs=1e-5)
     with pytest.raises(ValueError, match="non-negative"):
         CostWeights(opening_stop_decel=-1.0)
+
 
 def test_constant_velocity_prediction():
     hvs = jnp.asarray([[-4.0, -0.75, 0.0, 1.5], [0.0, 0.0, math.pi / 2, 1.0]])
