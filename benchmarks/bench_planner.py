@@ -14,7 +14,14 @@ the noise of one denoising step under JAX's own CPU lowering of threefry and und
 straight-line one of :func:`planners.enable_fast_noise`, with their ratio; the planners are
 then timed with fast noise enabled, as the ``dualshield`` command line runs them.
 
-Usage: ``python benchmarks/bench_planner.py [--samples 2000] [--steps 20] [--grid default]``.
+``dualshield_lane`` in ``--planners`` is DualShield on the lane certificate
+(:func:`planners.diffusion_planner.make_dualshield_lane`: the lane game's guidance, proposals
+and the backup-verified shield); with ``dualshield`` beside it, the two planners' warm steps
+are then timed again in alternating rounds and their ratio printed (issue 16: the lane
+DualShield's warm step against the paper's, one sitting).
+
+Usage: ``python benchmarks/bench_planner.py [--samples 2000] [--steps 20] [--grid default]
+[--planners dualshield,mbd] [--rounds 3]``.
 """
 
 from __future__ import annotations
@@ -33,7 +40,13 @@ from highway_uturn.kinematics import unicycle_step
 from planners import enable_fast_noise
 from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
-from planners.diffusion_planner import DiffusionPlanner, make_dualshield, make_mbd, unicycle_rollout
+from planners.diffusion_planner import (
+    DiffusionPlanner,
+    make_dualshield,
+    make_dualshield_lane,
+    make_mbd,
+    unicycle_rollout,
+)
 from timing import PLANNING_SCENE_HVS, time_compiled
 
 
@@ -182,21 +195,32 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=2000)
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--grid", default="default")
-    parser.add_argument("--planners", default="dualshield,mbd")
+    parser.add_argument("--planners", default="dualshield,mbd",
+                        help="comma-separated: dualshield, dualshield_lane, mbd")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of the paired warm-step timing")
     args = parser.parse_args()
+    names = args.planners.split(",")
+    unknown = sorted(set(names) - {"dualshield", "dualshield_lane", "mbd"})
+    if unknown or args.rounds < 1 or args.steps < 1:
+        parser.error(f"unknown planner(s) {unknown}; choose from dualshield, dualshield_lane, mbd"
+                     if unknown else "--rounds and --steps must be >= 1")
     config = DiffusionConfig(n_samples=args.samples)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; N_m={config.n_samples}, N={config.horizon}, "
           f"N_d={config.n_denoise}, N_ws={config.warm_steps}, 2 HVs, {3} shield posts")
     threefry_report(config)  # first: it needs JAX's own lowering for its baseline
     fast = enable_fast_noise()  # the planners run as the dualshield command line runs them
     print(f"planners timed with fast noise {'enabled' if fast else 'unavailable (JAX moved its rule)'}")
-    for name in args.planners.split(","):
+    planners = {}
+    for name in names:
         if name == "dualshield":
             from shield import load_value_functions
 
             planner = make_dualshield(load_value_functions(preset=args.grid), config=config, weights=CostWeights())
+        elif name == "dualshield_lane":
+            planner = make_dualshield_lane(config=config, grid=args.grid)
         else:
             planner = make_mbd(config=config)
+        planners[name] = planner
         print(f"\n== {name} ==")
         for label, seconds in closed_loop(planner, args.steps).items():
             print(f"  {label:36s} {seconds * 1e3:9.1f} ms")
@@ -205,6 +229,24 @@ def main() -> None:
             print(f"  {label:36s} {seconds * 1e3:9.1f} ms   x{config.warm_steps}: {seconds * config.warm_steps * 1e3:7.1f} ms")
         if planner.safety == "hj":
             post_field_report(planner)
+    if {"dualshield", "dualshield_lane"} <= set(planners):
+        paired_report({name: planners[name] for name in ("dualshield", "dualshield_lane")}, args.steps, args.rounds)
+
+
+def paired_report(planners: dict[str, DiffusionPlanner], steps: int, rounds: int) -> None:
+    """Warm-step means of ``planners`` (compiled already) in ``rounds`` alternating rounds of
+    ``steps`` steps each, and the second's over the first's: a ratio from one sitting."""
+    means: dict[str, list[float]] = {name: [] for name in planners}
+    for _ in range(rounds):
+        for name, planner in planners.items():
+            means[name].append(closed_loop(planner, steps)["warm step mean"])
+    (base, base_means), (other, other_means) = means.items()
+    ratios = np.array(other_means) / np.array(base_means)
+    print(f"\n== paired warm steps, {rounds} alternating rounds of {steps} ==")
+    for name, values in means.items():
+        print(f"  {name:36s} " + " ".join(f"{v * 1e3:7.1f}" for v in values) + " ms")
+    print(f"  {other} / {base}: median ratio {np.median(ratios):.3f} (rounds: "
+          + ", ".join(f"{r:.3f}" for r in ratios) + ")")
 
 
 if __name__ == "__main__":
