@@ -7,9 +7,9 @@ feedback. It implements :class:`planners.base.Planner` so it drops into the epis
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -53,7 +53,7 @@ class UTurnFeedbackController:
     @staticmethod
     def brake(ev: np.ndarray) -> np.ndarray:
         """Brake to a stop on the spot, heading unchanged (``[w, a]``): how it waits."""
-        return clip_control(np.array([0.0, -SPEED_GAIN * ev[3]]), EV_CONTROL_BOX)
+        return brake_control(np.asarray(ev, dtype=float))
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         started = time.perf_counter()
@@ -87,13 +87,24 @@ class UTurnFeedbackController:
     def track(self, ev: np.ndarray) -> np.ndarray:
         """The turn and lane-tracking law ``[w, a]`` at EV state ``ev`` (4,), toward the
         target lane at :attr:`cruise_speed`."""
-        px, py, theta, v = ev
-        reference = -math.atan(LATERAL_GAIN * (py - GOAL_STATE[1]))
-        error = float(wrap_angle(reference - theta))  # facing west it is > 0: turn left
-        max_rate = max(v, 0.05) / TURN_RADIUS
-        w = float(np.clip(HEADING_GAIN * error, -max_rate, max_rate))
-        a = SPEED_GAIN * (self.cruise_speed - v)
-        return clip_control(np.array([w, a]), EV_CONTROL_BOX)
+        return track_control(np.asarray(ev, dtype=float), self.cruise_speed)
+
+
+def brake_control(ev: np.ndarray) -> np.ndarray:
+    """:meth:`UTurnFeedbackController.brake` at EV states ``ev (..., 4)``: controls ``(..., 2)``."""
+    return clip_control(np.stack([np.zeros_like(ev[..., 3]), -SPEED_GAIN * ev[..., 3]], axis=-1), EV_CONTROL_BOX)
+
+
+def track_control(ev: np.ndarray, cruise_speed: Any) -> np.ndarray:
+    """:meth:`UTurnFeedbackController.track` at EV states ``ev (..., 4)`` toward cruise speeds
+    ``cruise_speed`` (m/s, broadcast against ``ev[..., 0]``): controls ``(..., 2)``."""
+    py, theta, v = ev[..., 1], ev[..., 2], ev[..., 3]
+    reference = -np.arctan(LATERAL_GAIN * (py - GOAL_STATE[1]))
+    error = wrap_angle(reference - theta)  # facing west it is > 0: turn left
+    max_rate = np.maximum(v, 0.05) / TURN_RADIUS
+    w = np.clip(HEADING_GAIN * error, -max_rate, max_rate)
+    a = SPEED_GAIN * (np.asarray(cruise_speed, dtype=float) - v)
+    return clip_control(np.stack(np.broadcast_arrays(w, a), axis=-1), EV_CONTROL_BOX)
 
 
 def law_rollout(law: Callable[[np.ndarray], np.ndarray], state: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -111,6 +122,12 @@ def uturn_proposals(state: np.ndarray, steps: int, cruise_speeds: Sequence[float
     is (how the scripted controller waits), then the U-turn started now at each of the ``S``
     cruise speeds (m/s). The two manoeuvres a planner behind a certificate chooses between at
     every step: wait for the gap, or take it."""
-    sequences = [law_rollout(UTurnFeedbackController.brake, state, steps)[0]]
-    sequences += [UTurnFeedbackController(cruise_speed=c).track_rollout(state, steps)[0] for c in cruise_speeds]
-    return np.stack(sequences)
+    # All of them in one batched rollout: a planner computes them at every control step.
+    speeds = np.asarray(cruise_speeds, dtype=float).reshape(-1)
+    states = np.repeat(np.asarray(state, dtype=float).reshape(1, 4), 1 + len(speeds), axis=0)
+    controls = np.empty((1 + len(speeds), steps, 2))
+    for k in range(steps):
+        controls[0, k] = brake_control(states[0])
+        controls[1:, k] = track_control(states[1:], speeds)
+        states = unicycle_step(states, controls[:, k])
+    return controls
