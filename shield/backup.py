@@ -147,17 +147,6 @@ class BackupLibrary:
         return self.controls[:, -1, 1] < 0
 
 
-@jax.jit
-def _end_states(ego: jax.Array, sequences: jax.Array) -> jax.Array:
-    return _ev_segments(ego, sequences, 1)[3]  # the verified motion; XLA drops the rest
-
-
-def end_states(ego: Any, sequences: Any) -> np.ndarray:
-    """``(C, 4)``: where each of ``sequences (C, K, 2)`` held from ``ego (4,)`` leaves the EV
-    (the simulator's step; float32, compiled once per shape of ``sequences``)."""
-    return np.asarray(_end_states(jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32)))
-
-
 def _ev_segments(ego: jax.Array, sequences: jax.Array, substeps: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """The EV's circle centres at the middle of each sub-interval ``(C, S)`` per coordinate
     (front x, front y, rear x, rear y), how far a circle may stray from them ``(C, S)``, the
@@ -267,6 +256,14 @@ def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Arra
     and ``posts (P, 2)``. Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
     must then be clear of every HV's band, or behind the HV: :func:`_stop_slack`), one that
     ends at top speed runs straight on (:func:`_run_slack`); any other is ``-inf``."""
+    return verify_with_ends(ego, sequences, hvs, posts, margin, substeps, band)[0]
+
+
+@partial(jax.jit, static_argnames=("substeps", "band"))
+def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
+                     substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND) -> tuple[jax.Array, jax.Array]:
+    """:func:`verify`'s slack ``(C,)`` and the states ``(C, 4)`` the manoeuvres leave the EV in
+    (the simulator's held-control flow, the motion the slack was computed on)."""
     (fx, fy, rx, ry), stray, (t0, t1), end = _ev_segments(ego, sequences, substeps)
     rest = circle_centres(end[:, 0], end[:, 1], end[:, 2], jnp)  # the circles at the end
     end_time = DT * sequences.shape[1]
@@ -287,7 +284,7 @@ def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Arra
     stopped = jnp.where(end[:, 3] <= STOPPED, _stop_slack(rest, end_time, hvs, margin, band), -jnp.inf)
     running = jnp.where(end[:, 3] >= SPEED_MAX - STOPPED, _run_slack(end, rest, end_time, hvs, posts, margin, band),
                         -jnp.inf)
-    return jnp.minimum(jnp.min(slack, axis=1), jnp.maximum(stopped, running))
+    return jnp.minimum(jnp.min(slack, axis=1), jnp.maximum(stopped, running)), end
 
 
 @partial(jax.jit, static_argnames=("substeps",))
@@ -353,10 +350,18 @@ class BackupShield:
 
     def slack(self, ego: Any, hvs: Any, posts: Any, sequences: Any) -> np.ndarray:
         """``(C,)``: :func:`verify` of ``sequences (C, K, 2)`` from ``ego``."""
-        return np.asarray(verify(jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32),
-                                 jnp.asarray(np.asarray(hvs, np.float32).reshape(-1, 4)),
-                                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)),
-                                 self.margin, self.substeps))
+        return np.asarray(verify(*self._arrays(ego, hvs, posts, sequences), self.margin, self.substeps))
+
+    def slack_and_ends(self, ego: Any, hvs: Any, posts: Any, sequences: Any) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`slack` and the end states ``(C, 4)`` of ``sequences`` (:func:`verify_with_ends`)."""
+        slack, ends = verify_with_ends(*self._arrays(ego, hvs, posts, sequences), self.margin, self.substeps)
+        return np.asarray(slack), np.asarray(ends)
+
+    @staticmethod
+    def _arrays(ego: Any, hvs: Any, posts: Any, sequences: Any) -> tuple[jax.Array, ...]:
+        return (jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32),
+                jnp.asarray(np.asarray(hvs, np.float32).reshape(-1, 4)),
+                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)))
 
     def certified(self, egos: Any, hvs: Any, posts: Any) -> np.ndarray:
         """``(B,)``: whether some library manoeuvre is verified from each of ``egos (B, 4)``
@@ -408,9 +413,10 @@ class BackupShield:
             return first, float(slack[first]), after[first]
         return None, float(slack.max()), None
 
-    def fallback_manoeuvre(self, ego: Any, verified: np.ndarray) -> int:
+    def fallback_manoeuvre(self, ego: Any, verified: np.ndarray, ends: np.ndarray) -> int:
         """The library index that replaces a refused proposal among the ``verified (M,)`` ones
-        (at least one), by :attr:`fallback`."""
+        (at least one), by :attr:`fallback`; ``ends (M, 4)``: where each library manoeuvre
+        leaves the EV from ``ego`` (:meth:`slack_and_ends`)."""
         verified = np.asarray(verified, dtype=bool)
         if not verified.any():
             raise ValueError("no verified manoeuvre to choose from")
@@ -418,7 +424,7 @@ class BackupShield:
             return int(np.argmax(verified))
         stopping = verified & self.library.stops
         candidates = np.flatnonzero(stopping if stopping.any() else verified)
-        ends = end_states(ego, self.library.controls)[candidates]  # the whole library: one compiled shape
+        ends = np.asarray(ends)[candidates]
         return int(candidates[np.argmin(np.hypot(ends[:, 0] - ego[0], ends[:, 1] - ego[1]))])
 
     @property
@@ -435,9 +441,9 @@ class BackupShield:
         found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last)
         if found is not None:
             return self._follow(after, inner, "proposed", slack, found)
-        slack = self.slack(ego, hvs, posts, library)
+        slack, ends = self.slack_and_ends(ego, hvs, posts, library)
         if slack.max() >= 0:
-            chosen = self.fallback_manoeuvre(ego, slack >= 0)
+            chosen = self.fallback_manoeuvre(ego, slack >= 0, ends)
             return self._follow(library[chosen], inner, "backup", float(slack[chosen]), chosen)
         if self._plan is not None:
             plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])

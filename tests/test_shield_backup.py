@@ -10,7 +10,7 @@ from highway_uturn.constants import (DT, EV_CONTROL_BOX, HV_CONTROL_BOX, LANE_WI
                                      VEHICLE_LENGTH, VEHICLE_WIDTH)
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import held_control_flow, unicycle_step
-from shield.backup import BackupLibrary, BackupShield, braking_travel, end_states, throttle_travel
+from shield.backup import BackupLibrary, BackupShield, braking_travel, throttle_travel
 from shield.lane import DEFAULT_BAND
 
 SMALL_LIBRARY = BackupLibrary.braking(holds=50, lead_holds=(0, 3, 8), n_yaw_rates=5)
@@ -52,7 +52,8 @@ def test_the_library_and_bad_input():
     with pytest.raises(ValueError, match="fallback must be one of"):
         BackupShield(fallback="first")
     with pytest.raises(ValueError, match="no verified manoeuvre"):
-        BackupShield().fallback_manoeuvre(np.zeros(4), np.zeros(len(BackupLibrary.default().controls), bool))
+        BackupShield().fallback_manoeuvre(np.zeros(4), np.zeros(len(BackupLibrary.default().controls), bool),
+                                          np.zeros((len(BackupLibrary.default().controls), 4)))
 
 
 def test_an_in_lane_hv_stays_inside_its_reachable_interval():
@@ -285,24 +286,25 @@ def test_a_refused_ev_comes_to_rest_nearest_to_where_it_is():
     hvs = np.array([[-1.983, LOWER_LANE_Y, 0.0, 0.501]])
     shield = BackupShield()
     library = shield.library
-    verified = shield.slack(ego, hvs, POSTS_XY, library.controls) >= 0
-    ends = end_states(ego, library.controls)
+    slack, ends = shield.slack_and_ends(ego, hvs, POSTS_XY, library.controls)
+    np.testing.assert_array_equal(slack, shield.slack(ego, hvs, POSTS_XY, library.controls))
+    verified = slack >= 0
     simulated = np.broadcast_to(ego, (len(library.controls), 4))
     for k in range(library.holds):
         simulated = unicycle_step(simulated, library.controls[:, k].astype(float))
     np.testing.assert_allclose(ends[:, :2], simulated[:, :2], atol=1e-4)  # the simulator's motion
     distance = np.hypot(ends[:, 0] - ego[0], ends[:, 1] - ego[1])
     stopping = verified & library.stops
-    chosen = shield.fallback_manoeuvre(ego, verified)
+    chosen = shield.fallback_manoeuvre(ego, verified, ends)
     assert stopping[chosen] and distance[chosen] == distance[stopping].min()
-    first = BackupShield(fallback="library_order").fallback_manoeuvre(ego, verified)
+    first = BackupShield(fallback="library_order").fallback_manoeuvre(ego, verified, ends)
     assert first == int(np.argmax(verified)) and distance[first] > distance[chosen] + 0.5
     result = shield(ego, hvs, POSTS_XY, np.array([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max]))
     assert result.source == "backup" and result.verified
     np.testing.assert_allclose(result.control, library.controls[chosen, 0])
     running = verified & ~library.stops
     assert running.any()
-    only_running = shield.fallback_manoeuvre(ego, running)
+    only_running = shield.fallback_manoeuvre(ego, running, ends)
     assert running[only_running] and distance[only_running] == distance[running].min()
 
 
