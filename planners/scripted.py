@@ -108,13 +108,17 @@ def track_control(ev: np.ndarray, cruise_speed: Any) -> np.ndarray:
 
 
 def law_rollout(law: Callable[[np.ndarray], np.ndarray], state: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """A feedback law ``state (4,) -> [w, a]`` rolled out in the simulator's step from ``state``
-    for ``steps``: controls ``(steps, 2)`` and states ``(steps + 1, 4)``, ``state`` first."""
-    controls, states = [], [np.asarray(state, dtype=float)]
-    for _ in range(steps):
-        controls.append(law(states[-1]))
-        states.append(unicycle_step(states[-1], controls[-1]))
-    return np.array(controls).reshape(steps, 2), np.array(states)
+    """A feedback law ``states (..., 4) -> controls (..., 2)`` rolled out in the simulator's
+    step from ``state (..., 4)`` for ``steps``: controls ``(..., steps, 2)`` and states
+    ``(..., steps + 1, 4)``, ``state`` first."""
+    state = np.asarray(state, dtype=float)
+    controls = np.empty(state.shape[:-1] + (steps, 2))
+    states = np.empty(state.shape[:-1] + (steps + 1, 4))
+    states[..., 0, :] = state
+    for k in range(steps):
+        controls[..., k, :] = law(states[..., k, :])
+        states[..., k + 1, :] = unicycle_step(states[..., k, :], controls[..., k, :])
+    return controls, states
 
 
 def uturn_proposals(state: np.ndarray, steps: int, cruise_speeds: Sequence[float]) -> np.ndarray:
@@ -122,12 +126,11 @@ def uturn_proposals(state: np.ndarray, steps: int, cruise_speeds: Sequence[float
     is (how the scripted controller waits), then the U-turn started now at each of the ``S``
     cruise speeds (m/s). The two manoeuvres a planner behind a certificate chooses between at
     every step: wait for the gap, or take it."""
-    # All of them in one batched rollout: a planner computes them at every control step.
     speeds = np.asarray(cruise_speeds, dtype=float).reshape(-1)
-    states = np.repeat(np.asarray(state, dtype=float).reshape(1, 4), 1 + len(speeds), axis=0)
-    controls = np.empty((1 + len(speeds), steps, 2))
-    for k in range(steps):
-        controls[0, k] = brake_control(states[0])
-        controls[1:, k] = track_control(states[1:], speeds)
-        states = unicycle_step(states, controls[:, k])
-    return controls
+
+    def wait_then_turns(states: np.ndarray) -> np.ndarray:  # row 0 waits, row i turns at speeds[i - 1]
+        return np.concatenate([brake_control(states[:1]), track_control(states[1:], speeds)])
+
+    # One batched rollout for all of them: a planner computes them at every control step.
+    start = np.repeat(np.asarray(state, dtype=float).reshape(1, 4), 1 + len(speeds), axis=0)
+    return law_rollout(wait_then_turns, start, steps)[0]
