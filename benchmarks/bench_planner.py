@@ -201,9 +201,10 @@ def main() -> None:
     args = parser.parse_args()
     names = args.planners.split(",")
     unknown = sorted(set(names) - {"dualshield", "dualshield_lane", "mbd"})
-    if unknown or args.rounds < 1 or args.steps < 1:
-        parser.error(f"unknown planner(s) {unknown}; choose from dualshield, dualshield_lane, mbd"
-                     if unknown else "--rounds and --steps must be >= 1")
+    if unknown:
+        parser.error(f"unknown planner(s) {unknown}; choose from dualshield, dualshield_lane, mbd")
+    if args.rounds < 1 or args.steps < 1:
+        parser.error("--rounds and --steps must be >= 1")
     config = DiffusionConfig(n_samples=args.samples)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; N_m={config.n_samples}, N={config.horizon}, "
           f"N_d={config.n_denoise}, N_ws={config.warm_steps}, 2 HVs, {3} shield posts")

@@ -26,8 +26,8 @@ HV's reachable interval from where it is now lies inside the one from where it w
 with a verified manoeuvre therefore keeps one forever (up to float32 rounding, which ``margin``
 covers with the dual-circle model's 2 cm at the rectangles' corners): the pattern of backup
 control barrier functions (Gurriet et al., 2020) and gatekeeper (Agrawal & Panagou, 2024). The
-HVs are taken jointly, so an EV squeezed between a braking leader and an accelerating follower is seen, which
-the minimum of single-HV values is not.
+HVs are taken jointly, so an EV squeezed between a braking leader and an accelerating follower
+is seen, which the minimum of single-HV values is not.
 
 Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``, posts ``(P, 2)``; m, rad, m/s.
 """
@@ -304,9 +304,8 @@ class BackupResult:
     """The executed ``control (2,)``, the inner shield's result ``inner`` (or ``None``), where the
     control came from (``source``: ``"proposed"``, the inner's control with a verified manoeuvre
     after it; ``"backup"``, a verified library manoeuvre from now (:attr:`BackupShield.fallback`);
-    ``"plan"``, the stored
-    manoeuvre; ``"unverified"``, none verified: the stored manoeuvre still, else the proposal),
-    whether it is ``verified`` and its ``slack`` (m)."""
+    ``"plan"``, the stored manoeuvre; ``"unverified"``, none verified: the stored manoeuvre
+    still, else the proposal), whether it is ``verified`` and its ``slack`` (m)."""
 
     control: np.ndarray
     inner: Any
