@@ -166,6 +166,11 @@ class DiffusionPlanner:
             values_fn = fixed_speed_world_values
         self.values_fn = values_fn
         self._denoise = make_denoiser(config, unicycle_rollout, make_cost(weights, safety, values_fn))
+        self._proposals = None
+        if options.proposal_speeds:
+            from planners.scripted import jitted_uturn_proposals
+
+            self._proposals = jitted_uturn_proposals(config.horizon, options.proposal_speeds)
         self._key: jax.Array | None = None
         self._z_prev: jax.Array | None = None
         self._post_field: tuple[bytes, Any] | None = None  # (posts it was built for, field)
@@ -227,24 +232,20 @@ class DiffusionPlanner:
             self._post_field = (posts.tobytes(), field)
         return self._post_field[1]
 
-    def proposals(self, ego: np.ndarray) -> np.ndarray | None:
-        """The fixed candidates ``(1 + S, N, 2)`` (physical controls) of
+    def proposals(self, ego: np.ndarray) -> jax.Array | None:
+        """The fixed candidates ``(1 + S, N, 2)`` (physical controls, float32) of
         :attr:`PlannerOptions.proposal_speeds` from ``ego (4,)``: braking to a stop, then the
-        U-turns (:func:`planners.scripted.uturn_proposals`); ``None`` without proposals."""
-        if not self.options.proposal_speeds:
-            return None
-        from planners.scripted import uturn_proposals
-
-        return uturn_proposals(ego, self.config.horizon, self.options.proposal_speeds)
+        U-turns (:func:`planners.scripted.uturn_proposals`, compiled); ``None`` without proposals."""
+        return None if self._proposals is None else self._proposals(jnp.asarray(ego, jnp.float32))
 
     def anchors(self, ego: np.ndarray) -> jax.Array | None:
         """:meth:`proposals` as the denoiser's anchors ``(P, N, 2)`` (normalised), or ``None``."""
         return self._anchors(self.proposals(ego))
 
-    def _anchors(self, proposals: np.ndarray | None) -> jax.Array | None:
+    def _anchors(self, proposals: jax.Array | None) -> jax.Array | None:
         if proposals is None:
             return None
-        return to_normalised(jnp.asarray(proposals, jnp.float32), self.config.control_box)
+        return to_normalised(proposals, self.config.control_box)
 
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         """Plan from ``observation``; return the action ``(2,)`` and the step's record."""
@@ -269,7 +270,8 @@ class DiffusionPlanner:
         action, proposed_by = nominal[0].copy(), "nominal"
         if self.shield is not None:
             if self.options.lookahead_steps:
-                action, proposed_by = choose_proposal(self.shield, ego, hvs, posts, nominal, proposals,
+                action, proposed_by = choose_proposal(self.shield, ego, hvs, posts, nominal,
+                                                      None if proposals is None else np.asarray(proposals, float),
                                                       self.options.lookahead_steps,
                                                       self.options.lookahead_fallback)
             # All posts: the filter picks its nearest ones itself and labels them by row.

@@ -90,47 +90,76 @@ class UTurnFeedbackController:
         return track_control(np.asarray(ev, dtype=float), self.cruise_speed)
 
 
-def brake_control(ev: np.ndarray) -> np.ndarray:
-    """:meth:`UTurnFeedbackController.brake` at EV states ``ev (..., 4)``: controls ``(..., 2)``."""
-    return clip_control(np.stack([np.zeros_like(ev[..., 3]), -SPEED_GAIN * ev[..., 3]], axis=-1), EV_CONTROL_BOX)
+def brake_control(ev: Any, xp: Any = np) -> Any:
+    """:meth:`UTurnFeedbackController.brake` at EV states ``ev (..., 4)``: controls ``(..., 2)``;
+    ``xp`` the array namespace (``numpy`` or ``jax.numpy``)."""
+    return clip_control(xp.stack([xp.zeros_like(ev[..., 3]), -SPEED_GAIN * ev[..., 3]], axis=-1), EV_CONTROL_BOX, xp)
 
 
-def track_control(ev: np.ndarray, cruise_speed: Any) -> np.ndarray:
+def track_control(ev: Any, cruise_speed: Any, xp: Any = np) -> Any:
     """:meth:`UTurnFeedbackController.track` at EV states ``ev (..., 4)`` toward cruise speeds
-    ``cruise_speed`` (m/s, broadcast against ``ev[..., 0]``): controls ``(..., 2)``."""
+    ``cruise_speed`` (m/s, broadcast against ``ev[..., 0]``): controls ``(..., 2)``; ``xp`` the
+    array namespace."""
     py, theta, v = ev[..., 1], ev[..., 2], ev[..., 3]
-    reference = -np.arctan(LATERAL_GAIN * (py - GOAL_STATE[1]))
-    error = wrap_angle(reference - theta)  # facing west it is > 0: turn left
-    max_rate = np.maximum(v, 0.05) / TURN_RADIUS
-    w = np.clip(HEADING_GAIN * error, -max_rate, max_rate)
-    a = SPEED_GAIN * (np.asarray(cruise_speed, dtype=float) - v)
-    return clip_control(np.stack(np.broadcast_arrays(w, a), axis=-1), EV_CONTROL_BOX)
+    reference = -xp.arctan(LATERAL_GAIN * (py - GOAL_STATE[1]))
+    error = wrap_angle(reference - theta, xp)  # facing west it is > 0: turn left
+    max_rate = xp.maximum(v, 0.05) / TURN_RADIUS
+    w = xp.clip(HEADING_GAIN * error, -max_rate, max_rate)
+    a = SPEED_GAIN * (xp.asarray(cruise_speed, dtype=ev.dtype) - v)
+    return clip_control(xp.stack(xp.broadcast_arrays(w, a), axis=-1), EV_CONTROL_BOX, xp)
 
 
-def law_rollout(law: Callable[[np.ndarray], np.ndarray], state: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+def law_rollout(law: Callable[[Any], Any], state: Any, steps: int, xp: Any = np) -> tuple[Any, Any]:
     """A feedback law ``states (..., 4) -> controls (..., 2)`` rolled out in the simulator's
     step from ``state (..., 4)`` for ``steps``: controls ``(..., steps, 2)`` and states
-    ``(..., steps + 1, 4)``, ``state`` first."""
-    state = np.asarray(state, dtype=float)
-    controls = np.empty(state.shape[:-1] + (steps, 2))
-    states = np.empty(state.shape[:-1] + (steps + 1, 4))
-    states[..., 0, :] = state
-    for k in range(steps):
-        controls[..., k, :] = law(states[..., k, :])
-        states[..., k + 1, :] = unicycle_step(states[..., k, :], controls[..., k, :])
-    return controls, states
+    ``(..., steps + 1, 4)``, ``state`` first; ``xp`` the array namespace (in ``jax.numpy`` a
+    ``lax.scan``, which compiles in a second where an unrolled loop takes a minute)."""
+    start = _floats(state, xp)
+    if xp is np:
+        states, controls = [start], []
+        for _ in range(steps):
+            controls.append(law(states[-1]))
+            states.append(unicycle_step(states[-1], controls[-1]))
+        controls = np.stack(controls, axis=-2) if steps else np.zeros(start.shape[:-1] + (0, 2))
+        return controls, np.stack(states, axis=-2)
+    import jax
+
+    def step(current: Any, _: Any) -> tuple[Any, tuple[Any, Any]]:
+        control = law(current)
+        after = unicycle_step(current, control, xp=xp)
+        return after, (control, after)
+
+    _, (controls, after) = jax.lax.scan(step, start, None, length=steps)  # (steps, ..., 2 | 4)
+    controls, after = xp.moveaxis(controls, 0, -2), xp.moveaxis(after, 0, -2)
+    return controls, xp.concatenate([start[..., None, :], after], axis=-2)
 
 
-def uturn_proposals(state: np.ndarray, steps: int, cruise_speeds: Sequence[float]) -> np.ndarray:
+def uturn_proposals(state: Any, steps: int, cruise_speeds: Sequence[float], xp: Any = np) -> Any:
     """Control sequences ``(1 + S, steps, 2)`` from ``state`` (4,): braking to a stop where it
     is (how the scripted controller waits), then the U-turn started now at each of the ``S``
     cruise speeds (m/s). The two manoeuvres a planner behind a certificate chooses between at
-    every step: wait for the gap, or take it."""
+    every step: wait for the gap, or take it. ``xp`` the array namespace: a planner jits it in
+    ``jax.numpy`` (:func:`jitted_uturn_proposals`), since it runs at every control step."""
     speeds = np.asarray(cruise_speeds, dtype=float).reshape(-1)
 
-    def wait_then_turns(states: np.ndarray) -> np.ndarray:  # row 0 waits, row i turns at speeds[i - 1]
-        return np.concatenate([brake_control(states[:1]), track_control(states[1:], speeds)])
+    def wait_then_turns(states: Any) -> Any:  # row 0 waits, row i turns at speeds[i - 1]
+        return xp.concatenate([brake_control(states[:1], xp), track_control(states[1:], speeds, xp)])
 
-    # One batched rollout for all of them: a planner computes them at every control step.
-    start = np.repeat(np.asarray(state, dtype=float).reshape(1, 4), 1 + len(speeds), axis=0)
-    return law_rollout(wait_then_turns, start, steps)[0]
+    # One batched rollout for all of them.
+    start = xp.broadcast_to(_floats(state, xp).reshape(1, 4), (1 + len(speeds), 4))
+    return law_rollout(wait_then_turns, start, steps, xp)[0]
+
+
+def _floats(array: Any, xp: Any) -> Any:
+    """``array`` as floats of ``xp``: float64 in numpy, JAX's default float (float32) in JAX."""
+    return np.asarray(array, dtype=float) if xp is np else xp.asarray(array, dtype=xp.result_type(float))
+
+
+def jitted_uturn_proposals(steps: int, cruise_speeds: Sequence[float]) -> Callable[[Any], Any]:
+    """:func:`uturn_proposals` for ``steps`` and ``cruise_speeds``, compiled in ``jax.numpy``
+    (JAX's default float, float32): ``state (4,) -> controls (1 + S, steps, 2)``."""
+    import jax
+    import jax.numpy as jnp
+
+    speeds = tuple(float(c) for c in cruise_speeds)
+    return jax.jit(lambda state: uturn_proposals(state, steps, speeds, jnp))

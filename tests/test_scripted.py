@@ -114,6 +114,20 @@ def test_an_episode_against_cooperative_hvs_waits_then_succeeds():
         env.close()
 
 
+def test_compiled_proposals_are_the_numpy_ones_in_float32():
+    """The planner's jitted proposals run the same law and step as the numpy ones (one
+    implementation over two array namespaces); only float32 rounding separates them."""
+    from planners.scripted import jitted_uturn_proposals, uturn_proposals
+
+    compiled = jitted_uturn_proposals(40, (0.5, 2.0))
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        ego = np.array([rng.uniform(-4, 4), rng.uniform(-1.2, 1.2), rng.uniform(-math.pi, math.pi), rng.uniform(0, 4)])
+        fast = np.asarray(compiled(ego))
+        assert fast.dtype == np.float32 and fast.shape == (3, 40, 2)
+        np.testing.assert_allclose(fast, uturn_proposals(ego, 40, (0.5, 2.0)), atol=1e-4)
+
+
 def test_proposals_are_braking_then_the_turn_at_each_cruise_speed():
     from planners.scripted import law_rollout, uturn_proposals
 
