@@ -58,7 +58,7 @@ def parse_planners(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from shield.cache import SETTINGS
+    from shield.cache import DEFAULT_GAME, SETTINGS
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planners", type=parse_planners, default="dualshield,mbd", help="comma-separated planner names")
@@ -71,9 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
-    parser.add_argument("--game", choices=SETTINGS, default="paper",
+    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME,
                         help="HJ games of the planners' value functions: the paper's relative 1 s game, or the "
-                        "lane-aware game solved to convergence (default paper)")
+                        "lane-aware game solved to convergence (default %(default)s)")
     parser.add_argument("--t-hj", type=positive_number, default=None,
                         help="horizon in s of the paper game (default: the paper's 1 s; the worst-case adversary "
                         "keeps 1 s, so every horizon meets the same HVs)")

@@ -14,15 +14,15 @@ from dualshield.cli import check_writable_directory, positive_number
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from shield.cache import SETTINGS
+    from shield.cache import DEFAULT_GAME, SETTINGS
     from shield.failure import FAILURE_SETS
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="grid preset (default: default)")
     parser.add_argument("--failure", choices=FAILURE_SETS, default="footprint", help="failure set (default: footprint)")
     parser.add_argument("--cache-dir", default=None, help="cache directory (default: $DUALSHIELD_CACHE_DIR or ~/.cache/dualshield)")
-    parser.add_argument("--game", choices=SETTINGS, default="paper",
-                        help="paper (relative EV-HV and post games over --t-hj) or lane (lane-aware, converged)")
+    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME,
+                        help="paper (relative EV-HV and post games over --t-hj) or lane (lane-aware, converged); default %(default)s")
     parser.add_argument("--t-hj", type=positive_number, default=None, help="paper game horizon in s (default: the paper's 1 s)")
     parser.add_argument("--force", action="store_true", help="recompute even if a valid file is cached")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

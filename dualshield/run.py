@@ -49,7 +49,7 @@ def parse_trial(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
-    from shield.cache import SETTINGS
+    from shield.cache import DEFAULT_GAME, SETTINGS
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planner", default="dualshield", choices=planner_names(), help="planner (default dualshield)")
@@ -66,8 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bench-seed", type=seed_int, default=0,
                         help="master seed of the benchmark for --trial (default 0)")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset (default default)")
-    parser.add_argument("--game", choices=SETTINGS, default="paper",
-                        help="HJ games of the planner's value functions: paper (relative, 1 s) or lane (converged)")
+    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME,
+                        help="HJ games of the planner's value functions: paper (relative, 1 s) or lane (converged); default %(default)s")
     parser.add_argument("--t-hj", type=positive_number, default=None,
                         help="horizon in s of the paper game (default: the paper's 1 s)")
     parser.add_argument("--samples", type=integer_at_least(2), default=None, help="override the sample count N_m (>= 2)")

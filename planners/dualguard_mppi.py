@@ -47,6 +47,7 @@ from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DEFAULT_N_RECORD, CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
+from shield.cache import DEFAULT_GAME
 from shield.constraints import constraint_terms, critical_constraint
 from shield.control import box_maximiser
 from shield.post_row import world_value_and_grad
@@ -448,7 +449,7 @@ def make_dualguard_mppi(
     weights: CostWeights = CostWeights(),
     safety: str = "distance",
     grid: str = "default",
-    game: str = "paper",
+    game: str = DEFAULT_GAME,
     t_hj: float | None = None,
     values_fn: WorldValuesFn | None = None,
     post_row: bool = False,

@@ -58,6 +58,12 @@ _REGISTRY: dict[str, PlannerEntry] = {
 }
 
 
+def _game(game: str | None) -> str:
+    from shield.cache import DEFAULT_GAME  # the shield only where a game is resolved
+
+    return DEFAULT_GAME if game is None else game
+
+
 def register(name: str, entry: PlannerEntry) -> None:
     """Add a planner under ``name``."""
     if not name or not isinstance(name, str):
@@ -172,7 +178,7 @@ def make_planner(
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
     if game is not None and entry.uses_value_functions and game not in entry.by_game:
-        options["game"] = game
+        options["game"] = game  # unnamed, each factory's own default is the default game
     if t_hj is not None and entry.uses_value_functions:
         options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:
@@ -181,8 +187,8 @@ def make_planner(
 
 
 def _factory(entry: PlannerEntry, game: str | None = None) -> Callable[..., Planner]:
-    """The entry's factory for ``game``, imported on first use."""
-    factory = entry.by_game.get(game, entry.factory)
+    """The entry's factory for ``game`` (``None``: :data:`shield.cache.DEFAULT_GAME`), imported on first use."""
+    factory = entry.by_game.get(_game(game), entry.factory) if entry.by_game else entry.factory
     if callable(factory):
         return factory
     module_name, _, attribute = factory.partition(":")

@@ -279,6 +279,9 @@ def discrete_info(result: Any, preset_name: str) -> dict[str, Any]:
 
 
 SETTINGS = ("paper", "lane")  # which pair of games load_value_functions solves
+# The game every entry point uses when none is named: the command line, make_planner,
+# load_value_functions, DualGuard-MPPI (issue 16 makes it "lane" once the lane game meets its acceptance).
+DEFAULT_GAME = "paper"
 
 
 def check_setting(game: str, t_hj: float | None) -> None:
@@ -296,7 +299,7 @@ def load_value_functions(
     cache_dir: str | os.PathLike | None = None,
     progress: bool = True,
     t_hj: float | None = None,
-    game: str = "paper",
+    game: str = DEFAULT_GAME,
     solver: str | None = None,
 ) -> SafetyValueFunctions:
     """Load both value functions of ``preset`` (a name or a :class:`GridPreset`) from the cache,
