@@ -1,7 +1,8 @@
 """How often does a certificate let the EV make its U-turn at all? An upper bound on success.
 
 Usage: ``python benchmarks/certified_turns.py [--certificate value|backup] [--game lane]
-[--grid default] [--seed 1] [--configs 5] [--trials 4] [--deltas 0,0.1,0.2,0.3]``.
+[--grid default] [--seed 1] [--configs 5] [--trials 4] [--only "c,t c,t"] [--deltas 0,0.1,0.2,0.3]
+[--wait-x start,1.5,1.0]``.
 
 For each trial of the benchmark's plan (``dualshield.trials.trial_plan``; master seed 1 by
 default, held out from Table I's 0), the EV brakes to a stop and waits while the HVs drive as
@@ -12,7 +13,9 @@ margin ``δ`` when some ``(t0, cruise speed)`` reaches the target state and hold
 episode ends while the HV values stay ``≥ δ`` all along, waiting included, and the post values
 ``≥ 0``. With ``--certificate backup`` (the lane DualShield's shield, :mod:`shield.backup`) it
 counts when the backup-verified shield, run step by step along the wait and the turn with the
-HVs as recorded, accepts every control (some library manoeuvre after it verified).
+HVs as recorded, accepts every control (some library manoeuvre after it verified); ``--wait-x``
+lets the EV first roll west to other waiting points (a turn from ``x ≥ 1`` crosses the centre
+line inside the opening), and a trial counts when the wait at any of them leaves a certified turn.
 
 A planner behind the shield cannot succeed more often than this on the same HVs unless it
 turns differently; one that succeeds less often leaves certified gaps unused. The check uses
@@ -31,22 +34,30 @@ import numpy as np
 CRUISE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 3.0)  # m/s after the turn: the goal's 0.5 and faster
 
 
-def waiting_run(seed: int, options: dict) -> tuple[np.ndarray, np.ndarray]:
-    """EV states ``(T+1, 4)`` while it brakes and waits, and the HV states ``(T+1, M, 4)``."""
-    from planners.scripted import UTurnFeedbackController
+def waiting_run(seed: int, options: dict, wait_x: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """EV states ``(T+1, 4)`` while it brakes and waits, the HV states ``(T+1, M, 4)`` and the
+    EV's controls ``(T, 2)``. ``wait_x`` (m): first roll west at the start speed and brake so
+    as to stop near it (the braking law stops ``v / SPEED_GAIN`` further on); ``None``: brake at once."""
+    from planners.scripted import SPEED_GAIN, UTurnFeedbackController
+
+    def control(ego: np.ndarray) -> np.ndarray:
+        if wait_x is not None and ego[0] - ego[3] / SPEED_GAIN > wait_x:
+            return np.array([0.0, 0.0])  # roll on, heading and speed held
+        return UTurnFeedbackController.brake(ego)
 
     env = gymnasium.make("uturn-v0")
     try:
         observation, _ = env.reset(seed=seed, options=options)
-        evs, hvs = [observation["ego"]], [observation["hvs"]]
+        evs, hvs, controls = [observation["ego"]], [observation["hvs"]], []
         terminated = truncated = False
         while not (terminated or truncated):
-            observation, _, terminated, truncated, _ = env.step(UTurnFeedbackController.brake(observation["ego"]))
+            controls.append(control(observation["ego"]))
+            observation, _, terminated, truncated, _ = env.step(controls[-1])
             evs.append(observation["ego"])
             hvs.append(observation["hvs"])
     finally:
         env.close()
-    return np.array(evs), np.array(hvs)
+    return np.array(evs), np.array(hvs), np.array(controls)
 
 
 def turn_from(state: np.ndarray, steps: int, cruise: float) -> np.ndarray:
@@ -85,9 +96,9 @@ def earliest_certified_start(vfs, evs: np.ndarray, hvs: np.ndarray, deltas: list
     return found
 
 
-def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray) -> int | None:
+def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray) -> int | None:
     """The first start step of a U-turn that the backup-verified shield accepts at every step of
-    the wait before it and of the turn (module docstring), or ``None``."""
+    the wait before it (the controls ``waits (T, 2)``) and of the turn (module docstring), or ``None``."""
     from highway_uturn.constants import POSTS_XY, SUCCESS_HOLD_STEPS
     from highway_uturn.task import in_target_state
     from planners.scripted import UTurnFeedbackController
@@ -106,9 +117,23 @@ def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray) -> int | None:
             if all(turning(states[k], hvs[t0 + k], POSTS_XY, controls[k]).source == "proposed"
                    for k in range(end - t0)):
                 return t0
-        if waiting(evs[t0], hvs[t0], POSTS_XY, UTurnFeedbackController.brake(evs[t0])).source != "proposed":
+        if waiting(evs[t0], hvs[t0], POSTS_XY, waits[t0]).source != "proposed":
             return None  # the wait itself is refused from here on
     return None
+
+
+def _trial_list(text: str) -> set[tuple[int, int]]:
+    try:
+        return {tuple(int(v) for v in item.split(",")) for item in text.split()}  # type: ignore[misc]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--only takes trials as 'c,t c,t ...', got {text!r}") from None
+
+
+def _wait_list(text: str) -> list[float | None]:
+    try:
+        return [None if item == "start" else float(item) for item in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--wait-x takes 'start' or x positions (m), comma-separated, got {text!r}") from None
 
 
 def main() -> None:
@@ -120,13 +145,19 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=1, help="master seed of the trial plan (Table I's is 0)")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=4)
+    parser.add_argument("--only", type=_trial_list, default=None, help="only these trials of the plan: 'c,t c,t ...'")
     parser.add_argument("--deltas", default="0,0.1,0.2,0.3", help="comma list of HV margins δ")
+    parser.add_argument("--wait-x", type=_wait_list, default=[None],
+                        help="where the EV waits (backup certificate): 'start' (brake at once) or x (m) it rolls "
+                             "west to first; comma list, a trial counts if any wait gives a certified turn")
     args = parser.parse_args()
     deltas = [float(d) for d in args.deltas.split(",")]
     if args.certificate == "backup":
         if args.game != "lane":
             parser.error("--certificate backup is the lane DualShield's shield: use it with --game lane")
         deltas = [0.0]  # the shield's own margin; --deltas does not apply
+    elif args.wait_x != [None]:
+        parser.error("--wait-x is for --certificate backup")
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.trials import trial_plan
@@ -137,17 +168,30 @@ def main() -> None:
     started = time.perf_counter()
     counts = {delta: 0 for delta in deltas}
     plan = trial_plan(["analysis"], args.configs, args.trials, args.seed)
+    if args.only is not None:
+        plan = [trial for trial in plan if (trial.config, trial.trial) in args.only]
+        if not plan:
+            parser.error(f"--only names no trial of the plan ({args.configs} configurations x {args.trials} trials)")
     for trial in plan:
-        evs, hvs = waiting_run(trial.seed, trial.reset_options(args.grid))
         if args.certificate == "backup":
-            found = {0.0: earliest_backup_start(evs, hvs)}
+            starts = []
+            for wait_x in args.wait_x:
+                evs, hvs, waits = waiting_run(trial.seed, trial.reset_options(args.grid), wait_x)
+                step = earliest_backup_start(evs, hvs, waits)
+                starts.append(f"wait at {'start' if wait_x is None else f'x = {wait_x:g}'}: "
+                              f"{'-' if step is None else f'{step * DT:.1f} s'}")
+                if step is not None:
+                    break  # the trial counts
+            found = {0.0: step}
+            text = "; ".join(starts)
         else:
+            evs, hvs, _ = waiting_run(trial.seed, trial.reset_options(args.grid))
             found = earliest_certified_start(vfs, evs, hvs, deltas)
+            text = ", ".join(f"δ {d:g}: {'-' if s is None else f'{s * DT:.1f} s'}" for d, s in found.items())
         for delta, step in found.items():
             counts[delta] += step is not None
-        label = (lambda d: "backup shield") if args.certificate == "backup" else (lambda d: f"δ {d:g}")
-        starts = ", ".join(f"{label(d)}: {'-' if s is None else f'{s * DT:.1f} s'}" for d, s in found.items())
-        print(f"trial {trial.config},{trial.trial}: earliest certified start {starts}", flush=True)
+        print(f"trial {trial.config},{trial.trial}: earliest certified start {text}", flush=True)
+    label = (lambda d: "backup shield") if args.certificate == "backup" else (lambda d: f"δ {d:g}")
     summary = ", ".join(f"{label(d)}: {counts[d]}/{len(plan)}" for d in deltas)
     print(f"certificate {args.certificate}, game {args.game}, grid {args.grid}, seed {args.seed}: trials with a certified U-turn {summary} "
           f"({time.perf_counter() - started:.0f} s)")
