@@ -280,8 +280,9 @@ def discrete_info(result: Any, preset_name: str) -> dict[str, Any]:
 
 SETTINGS = ("paper", "lane")  # which pair of games load_value_functions solves
 # The game every entry point uses when none is named: the command line, make_planner,
-# load_value_functions, DualGuard-MPPI (issue 16 makes it "lane" once the lane game meets its acceptance).
-DEFAULT_GAME = "paper"
+# load_value_functions, DualGuard-MPPI. The lane certificate holds for the whole episode; the
+# paper's myopic 1 s game stays one flag away (--game paper) to reproduce the paper's rows.
+DEFAULT_GAME = "lane"
 
 
 def check_setting(game: str, t_hj: float | None) -> None:

@@ -16,10 +16,10 @@ def shield_cache_dir(tmp_path_factory: pytest.TempPathFactory):
 
 @pytest.fixture(scope="session")
 def tiny_value_functions(shield_cache_dir):
-    """``SafetyValueFunctions`` of the ``tiny`` preset (footprint failure set), built once."""
+    """``SafetyValueFunctions`` of the ``tiny`` preset's paper games (footprint failure set), built once."""
     from shield import load_value_functions
 
-    return load_value_functions("tiny", "footprint", cache_dir=shield_cache_dir, progress=False)
+    return load_value_functions("tiny", "footprint", cache_dir=shield_cache_dir, progress=False, game="paper")
 
 
 @pytest.fixture(scope="session")
@@ -45,11 +45,11 @@ def tiny_post_row(shield_cache_dir):
 
 @pytest.fixture(scope="session")
 def default_value_functions():
-    """``SafetyValueFunctions`` of the ``default`` preset from the user cache (computed there
-    on first use: about 3 minutes), for the closed-loop shield tests."""
+    """``SafetyValueFunctions`` of the ``default`` preset's paper games from the user cache
+    (computed there on first use: about 3 minutes), for the closed-loop shield tests."""
     from shield import load_value_functions
 
-    return load_value_functions("default", "footprint", progress=False)
+    return load_value_functions("default", "footprint", progress=False, game="paper")
 
 
 @pytest.fixture(scope="session")

@@ -44,7 +44,7 @@ def _assert_same_episode(a: EpisodeLog, b: EpisodeLog) -> None:
 def test_a_seed_fixes_the_whole_episode(name, request):
     options = dict(SMALL_OPTIONS[name])
     if uses_value_functions(name):
-        options["value_functions"] = request.getfixturevalue("tiny_value_functions")
+        options.update(game="paper", value_functions=request.getfixturevalue("tiny_value_functions"))
     planner = make_planner(name, **options)
     first = run_episode(planner, SEED, SCENARIO)
     other = run_episode(planner, OTHER_SEED, SCENARIO)

@@ -87,7 +87,7 @@ def test_factory_rejects_unknown_option(tiny_value_functions):
 
 def test_registered_by_name(tiny_value_functions):
     assert "dualguard_mppi" in planner_names()
-    planner = make_planner("dualguard_mppi", value_functions=tiny_value_functions, **SMALL)
+    planner = make_planner("dualguard_mppi", game="paper", value_functions=tiny_value_functions, **SMALL)
     assert isinstance(planner, DualGuardMPPIPlanner) and planner.name == "dualguard_mppi"
 
 

@@ -38,7 +38,7 @@ def _copy_tiny(tiny_value_functions, directory: Path) -> dict[str, Path]:
 def _load_with_warnings(directory: Path):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        vfs = load_value_functions("tiny", "footprint", cache_dir=directory, progress=False)
+        vfs = load_value_functions("tiny", "footprint", cache_dir=directory, progress=False, game="paper")
     return vfs, [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
 
 
@@ -120,7 +120,7 @@ import jax.numpy as jnp
 from shield import load_value_functions, native
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    vfs = load_value_functions("tiny", "footprint", cache_dir=sys.argv[1], progress=False)
+    vfs = load_value_functions("tiny", "footprint", cache_dir=sys.argv[1], progress=False, game="paper")
     x = jnp.array([[1.0, 0.5, 0.3, 1.0, 1.5], [-0.7, 2.0, 4.0, 2.5, 0.5]])
     fast = vfs.hv.value(x)
 print(json.dumps({

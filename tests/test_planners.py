@@ -13,6 +13,7 @@ from highway_uturn.constants import DT, EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
 from planners.base import PlanRecord
 from planners.costs import CostWeights, make_cost
+from shield.cache import DEFAULT_GAME
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser
 from planners.diffusion_planner import DiffusionPlanner, PlannerOptions, make_dualshield, make_mbd, unicycle_rollout
 from planners.registry import PlannerEntry, make_planner, planner_names, register, uses_value_functions
@@ -84,7 +85,7 @@ def test_a_small_sample_count_composes_with_the_defaults(tiny_value_functions):
     # The defaults bounded by n_samples and n_denoise follow them.
     mbd = make_planner("mbd", n_samples=16, n_denoise=3)
     assert mbd.config.record_count == 16 and mbd.config.warm_steps == 3
-    dualshield = make_planner("dualshield", value_functions=tiny_value_functions, n_samples=16)
+    dualshield = make_planner("dualshield", game="paper", value_functions=tiny_value_functions, n_samples=16)
     assert dualshield.config.n_samples == 16 and dualshield.config.record_count == 16
     # Also over a config built with the defaults.
     assert make_mbd(config=DiffusionConfig(), n_samples=16).config.record_count == 16
@@ -253,7 +254,7 @@ def test_closed_loop_dualshield_completes_the_uturn_against_cooperative_hvs():
     grid's ±5 m, 0.42 m lattice is so conservative that the shield steers the EV away."""
     from shield import load_value_functions
 
-    planner = make_dualshield(load_value_functions("default", progress=False), config=DiffusionConfig(n_samples=500))
+    planner = make_dualshield(load_value_functions("default", progress=False, game="paper"), config=DiffusionConfig(n_samples=500))
     log = _closed_loop(planner, seed=0)
     metrics = log.metrics()
     assert not log.collision
@@ -297,7 +298,9 @@ def test_a_game_of_its_own_gets_its_own_factory_and_defaults(monkeypatch):
 
     assert registry.tunables("dualshield", "lane")["gamma"].default == diffusion_planner.LANE_WEIGHTS.gamma != CostWeights().gamma
     assert "decay" in registry.tunables("dualshield", "lane") and "sampled_shield" not in registry.tunables("dualshield", "lane")
-    assert registry.tunables("dualshield")["gamma"].default == CostWeights().gamma
+    assert registry.tunables("dualshield", "paper")["gamma"].default == CostWeights().gamma
+    # No game named: the default game's (shield.cache.DEFAULT_GAME).
+    assert registry.tunables("dualshield")["gamma"].default == registry.tunables("dualshield", DEFAULT_GAME)["gamma"].default
     assert registry.planner_arguments("dualshield", {"gamma": 30.0}, "lane") == {
         "weights": replace(diffusion_planner.LANE_WEIGHTS, gamma=30.0)}
     monkeypatch.setattr(diffusion_planner, "make_dualshield_lane", lambda **kw: ("lane", kw))
@@ -305,6 +308,7 @@ def test_a_game_of_its_own_gets_its_own_factory_and_defaults(monkeypatch):
     kind, kw = make_planner("dualshield", grid="tiny", game="lane", n_samples=8)
     assert kind == "lane" and kw == {"grid": "tiny", "n_samples": 8}  # no game: the factory fixes it
     assert make_planner("dualshield", game="paper") == ("paper", {"game": "paper"})
+    assert make_planner("dualshield") == (DEFAULT_GAME, {})  # no game named: the default game's factory
 
 
 def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_value_functions, monkeypatch):

@@ -71,8 +71,8 @@ _RULES_SCRIPT = textwrap.dedent(
     mbd.act(obs)  # compiles: lowering happens here, not only at build time
     from shield import load_value_functions
 
-    vfs = load_value_functions("tiny", "footprint", cache_dir=os.environ["THREEFRY_TEST_CACHE_DIR"], progress=False)
-    r.make_planner("dualshield", value_functions=vfs, n_samples=16)
+    vfs = load_value_functions("tiny", "footprint", cache_dir=os.environ["THREEFRY_TEST_CACHE_DIR"], progress=False, game="paper")
+    r.make_planner("dualshield", game="paper", value_functions=vfs, n_samples=16)
     after = rules()
     changed = sorted(name for name in set(before) | set(after) if before.get(name) is not after.get(name))
     print(json.dumps({"found": True, "changed": changed}))

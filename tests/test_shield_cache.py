@@ -181,7 +181,7 @@ def test_each_horizon_is_cached_on_its_own(tmp_path, monkeypatch):
 def test_cli_precompute_reports_paths(tiny_value_functions, shield_cache_dir, capsys):
     from dualshield.cli import main
 
-    assert main(["precompute", "--grid", "tiny", "--cache-dir", str(shield_cache_dir), "--no-progress"]) == 0
+    assert main(["precompute", "--grid", "tiny", "--game", "paper", "--cache-dir", str(shield_cache_dir), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert tiny_value_functions.hv.metadata["path"] in out and tiny_value_functions.post.metadata["path"] in out
 

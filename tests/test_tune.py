@@ -203,26 +203,30 @@ def test_every_planner_reaches_the_issues_knobs():
         "dualguard_mppi": {"gamma", "safety_threshold", "temperature", "noise_std", "threshold", "post_row"},
         "nmpc": {"hv_margin", "post_margin", "gamma_b", "gamma_opening", "gamma_edge"},
     }
-    for planner, knobs in named.items():
-        assert knobs <= set(tunable_parameters(planner)), planner
+    for planner, knobs in named.items():  # the paper's games: DualShield's CBVF-QP has k_alpha
+        assert knobs <= set(tunable_parameters(planner, "paper")), planner
+    # The default game's DualShield: its own settings and the backup shield's fallback, no QP rate.
+    lane = set(tunable_parameters("dualshield"))
+    assert {"gamma", "safety_threshold", "temperature", "gamma_opening", "gamma_edge", "backup_fallback"} <= lane
+    assert "k_alpha" not in lane
     # Derived, not listed: every plain field of the dataclasses each planner is made of.
     weights = _plain_fields(CostWeights)
     assert _plain_fields(DiffusionConfig) | weights <= set(tunable_parameters("mbd"))
-    assert _plain_fields(DiffusionConfig) | weights | {"k_alpha"} <= set(tunable_parameters("dualshield"))
+    assert _plain_fields(DiffusionConfig) | weights | {"k_alpha"} <= set(tunable_parameters("dualshield", "paper"))
     assert _plain_fields(MPPIConfig) | weights <= set(tunable_parameters("dualguard_mppi"))
     assert _plain_fields(NMPCConfig) | weights <= set(tunable_parameters("nmpc"))
     # The shared options are the caller's, not tunables.
     assert not {"grid", "game", "t_hj", "value_functions"} & set(tunable_parameters("dualshield"))
     types = tunable_parameters("dualguard_mppi")
     assert types["gamma"] is float and types["n_samples"] is int and types["noise_std"] == tuple[float, float]
-    assert tunable_parameters("dualshield")["k_alpha"] == (float | None)
+    assert tunable_parameters("dualshield", "paper")["k_alpha"] == (float | None)
     assert tunable_parameters("nmpc")["warm_multipliers"] is bool
 
 
 def test_parameters_reach_the_planners_dataclasses():
     values = parse_parameters("dualshield", {"gamma": "5", "safety_threshold": "0.2", "temperature": "0.3",
-                                             "k_alpha": "2", "guidance_posts": "2"})
-    arguments = planner_arguments("dualshield", values)
+                                             "k_alpha": "2", "guidance_posts": "2"}, "paper")
+    arguments = planner_arguments("dualshield", values, "paper")
     assert arguments["weights"] == dataclasses.replace(CostWeights(), gamma=5.0, safety_threshold=0.2)
     assert arguments["config"] == dataclasses.replace(DiffusionConfig(), temperature=0.3)
     assert arguments["k_alpha"] == 2.0 and arguments["options"].guidance_posts == 2
