@@ -291,7 +291,8 @@ def check_setting(game: str, t_hj: float | None) -> None:
     if game not in SETTINGS:
         raise ValueError(f"unknown game {game!r}; choose one of {SETTINGS}")
     if game == "lane" and t_hj is not None:
-        raise ValueError(f"the lane game is solved to convergence and has no horizon (t_hj, --t-hj); got {t_hj!r}")
+        raise ValueError(f"the lane game is solved to convergence and has no horizon (t_hj, --t-hj); got {t_hj!r} "
+                         "(the paper's game has one: game='paper', --game paper)")
 
 
 def load_value_functions(
