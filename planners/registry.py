@@ -178,7 +178,9 @@ def make_planner(
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
     if game is not None and entry.uses_value_functions and game not in entry.by_game:
-        options["game"] = game  # unnamed, each factory's own default is the default game
+        # Unnamed, a factory per game is picked for DEFAULT_GAME (_factory); any other keeps its
+        # own default (make_dualguard_mppi's is DEFAULT_GAME).
+        options["game"] = game
     if t_hj is not None and entry.uses_value_functions:
         options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:

@@ -113,7 +113,7 @@ def law_rollout(law: Callable[[Any], Any], state: Any, steps: int, xp: Any = np)
     """A feedback law ``states (..., 4) -> controls (..., 2)`` rolled out in the simulator's
     step from ``state (..., 4)`` for ``steps``: controls ``(..., steps, 2)`` and states
     ``(..., steps + 1, 4)``, ``state`` first; ``xp`` the array namespace (in ``jax.numpy`` a
-    ``lax.scan``, which compiles in a second where an unrolled loop takes a minute)."""
+    ``lax.scan``, which compiles the step once; an unrolled loop would compile it ``steps`` times)."""
     start = _floats(state, xp)
     if xp is np:
         states, controls = [start], []
