@@ -15,7 +15,7 @@ ENV_ID = "uturn-v0"
 def register_envs() -> None:
     """Register ``uturn-v0`` with gymnasium unless it is registered already."""
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="highway_uturn.env:UTurnEnv")
+        gymnasium.register(id=ENV_ID, entry_point="highway_uturn.env:make_env")
 
 
 register_envs()

@@ -11,6 +11,8 @@ approach from the west. See ``docs/environment.md`` for the full description; in
   ``unicycle_step`` (EV box for the EV, HV box for the HVs); collisions are checked on
   ``simulation_frequency / policy_frequency`` intermediate states of the same exact flow;
 - the episode terminates on an EV collision and is truncated after ``EPISODE_STEPS`` steps;
+- config: only the keys of ``default_config()`` (an unknown key is a ``ValueError``, stricter
+  than highway-env, which ignores them); ``render_mode`` is ``"rgb_array"`` or ``None``;
 - ``reset(seed=..., options=...)`` options: ``"hv_speeds"`` (M,), ``"hv_x"`` (M,),
   ``"hv_modes"`` (M,) strings, ``"hv_policies"`` (M,) of ``None`` or
   ``policy(hv_state, ev_state) -> (w_h, a_h)``, ``"ev_state"`` (4,), ``"config"`` (dict);
@@ -20,6 +22,7 @@ approach from the west. See ``docs/environment.md`` for the full description; in
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -54,6 +57,7 @@ from highway_uturn.task import completion_time, in_target_state, success_onset
 from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, half_extent, make_hv, plan_period
 
 OPTION_KEYS = ("hv_speeds", "hv_x", "hv_modes", "hv_policies", "ev_state", "config")
+REWARD_KEYS = ("progress_reward", "target_reward", "collision_reward", "off_road_reward")
 
 _KEEP = object()  # set_overlays: "leave this overlay as it is"
 
@@ -66,6 +70,7 @@ class UTurnEnv(AbstractEnv):
     hvs: list[HumanVehicle]
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+        check_render_mode(render_mode)
         self.hvs = []
         self._options: dict[str, Any] = {}
         self._renderer: UTurnRenderer | None = None
@@ -104,18 +109,22 @@ class UTurnEnv(AbstractEnv):
         )
         return config
 
+    def configure(self, config: Mapping[str, Any] | None) -> None:
+        """Update the config with ``config``; ``ValueError`` (and no change) for an unknown
+        key or a value out of its domain (see :func:`check_config`)."""
+        if config is not None and not isinstance(config, Mapping):
+            raise ValueError(f"config must be a dict, got {type(config).__name__}")
+        if config:
+            check_config({**self.config, **config}, self.default_config())
+        super().configure(dict(config) if config else None)
+
     @property
     def hv_count(self) -> int:
         return HV_COUNT
 
     @property
     def substeps(self) -> int:
-        sim, policy = self.config["simulation_frequency"], self.config["policy_frequency"]
-        if policy != round(1 / DT):
-            raise ValueError(f"policy_frequency must be {round(1 / DT)} Hz (DT = {DT} s), got {policy}")
-        if sim < policy or sim % policy:
-            raise ValueError(f"simulation_frequency ({sim}) must be a positive multiple of policy_frequency ({policy})")
-        return int(sim // policy)
+        return _substeps(self.config)
 
     def update_metadata(self, video_real_time_ratio: int = 1) -> None:
         # Stock highway-env writes into the class-level dict; keep ours per instance.
@@ -182,7 +191,7 @@ class UTurnEnv(AbstractEnv):
         return np.array(speeds, dtype=float), np.array(xs, dtype=float), modes, policies
 
     def _reset(self) -> None:
-        self.substeps  # validates the frequencies
+        check_config(self.config, self.default_config())  # also catches edits of env.config itself
         speeds, xs, modes, policies = self._draw_scenario()
         road = UTurnRoad(make_network(), np_random=self.np_random)
         ev_state = np.array(self._options.get("ev_state", EV_INITIAL_STATE), dtype=float)
@@ -365,6 +374,72 @@ class UTurnEnv(AbstractEnv):
         self._renderer = None
         self.viewer = None
         self.done = True
+
+
+# --- config checks -------------------------------------------------------------------------
+def check_render_mode(render_mode: Any) -> None:
+    """``ValueError`` unless ``render_mode`` is ``"rgb_array"`` or ``None``."""
+    if render_mode is not None and render_mode not in UTurnEnv.metadata["render_modes"]:
+        raise ValueError(
+            f"render_mode {render_mode!r} is not supported: uturn-v0 renders offscreen only, "
+            'render_mode="rgb_array" (or None)'
+        )
+
+
+def make_env(config: dict | None = None, render_mode: str | None = None, **kwargs: Any) -> UTurnEnv:
+    """``gymnasium.make``'s entry point for ``uturn-v0``.
+
+    A function, not the class: ``gymnasium.make`` reads a class's ``metadata`` and would wrap a
+    ``render_mode="human"`` env in ``HumanRendering`` instead of letting the env refuse it.
+    """
+    check_render_mode(render_mode)
+    return UTurnEnv(config=config, render_mode=render_mode, **kwargs)
+
+
+def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
+    """``ValueError`` for a key of ``config`` not in ``known`` or a value out of its domain.
+
+    Checked: ``episode_steps`` (an integer >= 1), the frequencies (``policy_frequency`` is
+    ``1 / DT``, ``simulation_frequency`` a multiple of it), the reward weights (finite), the
+    frame size (integers >= 1) and ``scaling`` (> 0). Nested dicts (``action``,
+    ``observation``) are not looked into.
+    """
+    unknown = sorted(set(config) - set(known), key=str)
+    if unknown:
+        raise ValueError(
+            f"unknown config key(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}"
+        )
+    _integer_at_least(config, "episode_steps", 1)
+    _substeps(config)
+    for key in REWARD_KEYS:
+        value = config[key]
+        if not _is_real(value) or not math.isfinite(value):
+            raise ValueError(f"config {key} must be a finite number, got {value!r}")
+    _integer_at_least(config, "screen_width", 1)
+    _integer_at_least(config, "screen_height", 1)
+    scaling = config["scaling"]
+    if not _is_real(scaling) or not (math.isfinite(scaling) and scaling > 0):
+        raise ValueError(f"config scaling must be a finite number > 0 (px per m), got {scaling!r}")
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _integer_at_least(config: Mapping[str, Any], key: str, low: int) -> None:
+    value = config[key]
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
+        raise ValueError(f"config {key} must be an integer >= {low}, got {value!r}")
+
+
+def _substeps(config: Mapping[str, Any]) -> int:
+    """Collision checks per control period; ``ValueError`` for frequencies that do not fit ``DT``."""
+    sim, policy = config["simulation_frequency"], config["policy_frequency"]
+    if not _is_real(policy) or policy != round(1 / DT):
+        raise ValueError(f"policy_frequency must be {round(1 / DT)} Hz (DT = {DT} s), got {policy!r}")
+    if not _is_real(sim) or sim < policy or sim % policy:
+        raise ValueError(f"simulation_frequency ({sim!r}) must be a positive multiple of policy_frequency ({policy})")
+    return int(sim // policy)
 
 
 # --- helpers -------------------------------------------------------------------------------

@@ -93,6 +93,65 @@ def test_check_env_passes_without_our_warnings(normalized):
     env.close()
 
 
+def test_an_unknown_config_key_is_a_one_line_error_naming_it_and_the_known_ones():
+    with pytest.raises(ValueError) as caught:
+        gymnasium.make("uturn-v0", config={"episode_stepz": 5})
+    message = str(caught.value)
+    assert "\n" not in message and "unknown config key(s) 'episode_stepz'" in message
+    assert "known: action, " in message and "episode_steps" in message and "simulation_frequency" in message
+
+
+def test_every_way_in_of_a_config_refuses_unknown_keys_and_changes_nothing(env):
+    with pytest.raises(ValueError, match="unknown config key.*'bogus'"):
+        env.configure({"bogus": 1, "episode_steps": 7})
+    assert "bogus" not in env.config and env.config["episode_steps"] == EPISODE_STEPS
+    with pytest.raises(ValueError, match="unknown config key.*'bogus'"):
+        env.reset(seed=0, options={"config": {"bogus": 1}})
+    env.config["bogus"] = 1  # edited in place: found at the next reset
+    with pytest.raises(ValueError, match="unknown config key.*'bogus'"):
+        env.reset(seed=0)
+    del env.config["bogus"]
+    env.configure({"episode_steps": 7, "action": {"type": "UnicycleAction", "normalized": True}})
+    env.reset(seed=0)
+    assert env.config["episode_steps"] == 7 and env.action_type.normalized
+
+
+@pytest.mark.parametrize(
+    "config, words",
+    [({"episode_steps": -5}, "episode_steps must be an integer >= 1, got -5"),
+     ({"episode_steps": 0}, "episode_steps must be an integer >= 1, got 0"),
+     ({"episode_steps": 2.5}, "episode_steps must be an integer"), ({"episode_steps": True}, "episode_steps"),
+     ({"collision_reward": math.nan}, "collision_reward must be a finite number"),
+     ({"screen_width": 0}, "screen_width must be an integer >= 1"), ({"scaling": -1.0}, "scaling must be"),
+     ({"simulation_frequency": 25}, "multiple of policy_frequency"), ({"policy_frequency": 5}, "policy_frequency")],
+)  # fmt: skip
+def test_config_values_out_of_their_domain_are_refused(env, config, words):
+    with pytest.raises(ValueError, match=words):
+        gymnasium.make("uturn-v0", config=config)
+    with pytest.raises(ValueError, match=words):
+        env.configure(config)
+    with pytest.raises(ValueError, match=words):
+        env.reset(seed=0, options={"config": config})
+
+
+def test_numpy_integers_are_integers_for_episode_steps():
+    env = make(episode_steps=np.int64(2))
+    env.reset(seed=0, options=FAR)
+    env.step([0.0, 0.0])
+    assert env.step([0.0, 0.0])[3]
+    env.close()
+
+
+@pytest.mark.parametrize("mode", ["human", "rgb_array_list", "ansi"])
+def test_render_modes_other_than_rgb_array_are_refused(mode):
+    with pytest.raises(ValueError, match=f"render_mode '{mode}' is not supported.*offscreen only.*rgb_array"):
+        gymnasium.make("uturn-v0", render_mode=mode)
+    from highway_uturn.env import UTurnEnv
+
+    with pytest.raises(ValueError, match="offscreen only"):
+        UTurnEnv(render_mode=mode)
+
+
 def test_spaces_and_first_observation(env):
     obs, info = env.reset(seed=3)
     assert env.action_space.low.tolist() == list(EV_CONTROL_BOX.low)
