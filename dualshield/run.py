@@ -1,9 +1,11 @@
-"""Drive one closed-loop episode of uturn-v0 with a planner and write a rendered GIF.
+"""Drive one closed-loop episode of uturn-v0 with a planner and write a rendered GIF or MP4.
 
 The default is the main job: DualShield (HJ-guided diffusion + CBVF-QP shield) on seed 0 with
 the ``default`` HJ grid, which is built and cached on first use (a few minutes, with a
-progress bar). The GIF shows the scene with the planned trajectory (white) and a subsample of
-the candidates (cyan) drawn over it; the episode's metrics are printed.
+progress bar). The video (``--out``: ``.gif``, or ``.mp4`` with imageio-ffmpeg or PyAV
+installed; another suffix or an unwritable path is refused before the episode runs) shows the
+scene with the planned trajectory (white) and a subsample of the candidates (cyan) drawn over
+it; the episode's metrics are printed.
 
 ``--trial C,T`` replays trial ``T`` of configuration ``C`` of ``dualshield bench`` (master seed
 ``--bench-seed``, the paper's HV behaviours): the same HV speeds, positions, behaviours and
@@ -16,7 +18,7 @@ import argparse
 import math
 from pathlib import Path
 
-from dualshield.cli import check_writable_directory, integer_at_least, positive_number, seed_int
+from dualshield.cli import integer_at_least, positive_number, seed_int
 from dualshield.trials import HV_MODE_CHOICES
 from highway_uturn.constants import HV_COUNT
 
@@ -49,7 +51,7 @@ def parse_trial(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
-    from shield.cache import DEFAULT_GAME, SETTINGS
+    from shield.games import DEFAULT_GAME, GAME_NAMES
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planner", default="dualshield", choices=planner_names(), help="planner (default dualshield)")
@@ -66,32 +68,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bench-seed", type=seed_int, default=0,
                         help="master seed of the benchmark for --trial (default 0)")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset (default default)")
-    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME,
+    parser.add_argument("--game", choices=GAME_NAMES, default=DEFAULT_GAME,
                         help="HJ games of the planner's value functions: paper (relative, 1 s) or lane (converged); default %(default)s")
     parser.add_argument("--t-hj", type=positive_number, default=None,
                         help="horizon in s of the paper game (default: the paper's 1 s)")
     parser.add_argument("--samples", type=integer_at_least(2), default=None, help="override the sample count N_m (>= 2)")
-    parser.add_argument("--out", default="uturn_run.gif", help="GIF to write (default uturn_run.gif)")
-    parser.add_argument("--fps", type=positive_number, default=10.0, help="GIF frame rate (default 10, real time)")
+    parser.add_argument("--out", default="uturn_run.gif",
+                        help="video to write, .gif or .mp4 (needs imageio-ffmpeg or av); default uturn_run.gif")
+    parser.add_argument("--fps", type=positive_number, default=10.0, help="video frame rate (default 10, real time)")
     parser.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     if args.trial is not None and (args.hv_modes is not None or args.seed is not None):
         raise ValueError("--trial fixes the seed and the HV behaviours; drop --seed/--hv-modes")
+    from dualshield.video import check_video_path
+
+    out = check_video_path(Path(args.out), "--out")  # before any episode work; writes nothing
     from shield.cache import check_setting
 
     check_setting(args.game, args.t_hj)
-    out = Path(args.out)
-    if out.is_dir():
-        raise ValueError(f"--out {out} is a directory; name a .gif file")
-    check_writable_directory(out.parent, "--out")
     import gymnasium
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.episode import run_episode
     from dualshield.trials import scenario_options
-    from dualshield.video import FrameRecorder, write_gif
+    from dualshield.video import FrameRecorder, write_video
     from planners.registry import make_planner
 
     if args.trial is not None:
@@ -105,7 +107,7 @@ def main(args: argparse.Namespace) -> int:
         log = run_episode(planner, seed=seed, options=options, env=env, on_step=recorder)
     finally:
         env.close()
-    path = write_gif(recorder.frames, out, fps=args.fps)
+    path = write_video(recorder.frames, out, fps=args.fps)
     metrics = log.metrics()
     steps = len(log.actions)
     outcome = f"collision with {log.collided_with}" if log.collision else ("success" if metrics.success else "no success")

@@ -1,12 +1,16 @@
-"""Frames of rendered episodes and their GIF files.
+"""Frames of rendered episodes and their video files (GIF, MP4).
 
 :class:`FrameRecorder` is an ``on_step`` callback of :func:`dualshield.episode.run_episode`:
 it draws each step's plan (nominal rollout, candidate rollouts) as overlays and keeps the
-rendered frame. :func:`write_gif` writes the frames with imageio.
+rendered frame. :func:`write_gif` writes the frames with imageio; :func:`write_video` writes
+the format a path's suffix names (``VIDEO_SUFFIXES``), and :func:`check_video_path` refuses,
+before any frame is drawn and without writing anything, a path it could not write.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -19,6 +23,8 @@ NOMINAL_COLOR = (255, 255, 255)
 CANDIDATE_COLOR = (0, 220, 255)
 CANDIDATE_ALPHA = 0.25
 MAX_CANDIDATES_DRAWN = 32
+VIDEO_SUFFIXES = (".gif", ".mp4")
+MP4_INSTALL_HINT = "pip install imageio-ffmpeg (or av)"
 
 
 def write_gif(frames: Sequence[np.ndarray], path: str | Path, fps: float = 10.0) -> Path:
@@ -27,6 +33,78 @@ def write_gif(frames: Sequence[np.ndarray], path: str | Path, fps: float = 10.0)
     Returns the path written. ``ValueError`` when there are no frames, their shapes differ,
     or ``fps`` is not positive.
     """
+    stack = _frame_stack(frames, fps)
+    import imageio.v3 as iio  # imported here: the env and the runner need not pay for it
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, stack, extension=".gif", duration=1000.0 / fps, loop=0)
+    return path
+
+
+def mp4_encoder() -> str | None:
+    """The imageio plugin that can encode MP4 here: ``"FFMPEG"`` (imageio-ffmpeg, preferred)
+    or ``"pyav"`` (PyAV); ``None`` when neither package is installed."""
+    if importlib.util.find_spec("imageio_ffmpeg") is not None:
+        return "FFMPEG"
+    if importlib.util.find_spec("av") is not None:
+        return "pyav"
+    return None
+
+
+def check_video_path(path: str | Path, flag: str = "--out") -> Path:
+    """``path`` if :func:`write_video` can write it; else ``ValueError`` saying why.
+
+    Refused: a suffix other than ``VIDEO_SUFFIXES`` (any case), ``.mp4`` without an encoder
+    (see :func:`mp4_encoder`), a directory, a missing or unwritable parent directory, an
+    existing file that cannot be overwritten. Nothing is created.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory; name a file ending in {' or '.join(VIDEO_SUFFIXES)}")
+    suffix = path.suffix.lower()
+    if suffix not in VIDEO_SUFFIXES:
+        given = path.suffix or "(no suffix)"
+        raise ValueError(f"{flag} {path}: unsupported format {given!r}; supported: {', '.join(VIDEO_SUFFIXES)}")
+    if suffix == ".mp4" and mp4_encoder() is None:
+        raise ValueError(f"{flag} {path}: writing .mp4 needs an ffmpeg encoder: {MP4_INSTALL_HINT}; or write a .gif")
+    parent = path.absolute().parent
+    if not parent.is_dir():
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise ValueError(f"{flag} {path} cannot be written: the directory {parent} {what}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path} cannot be written: no permission to write in {parent}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ValueError(f"{flag} {path} cannot be written: the file exists and is not writable")
+    return path
+
+
+def write_video(frames: Sequence[np.ndarray], path: str | Path, fps: float = 10.0) -> Path:
+    """Write ``frames`` in the format ``path``'s suffix names: ``.gif`` (:func:`write_gif`)
+    or ``.mp4`` (H.264 through imageio-ffmpeg or PyAV). Returns the path written.
+
+    ``ValueError`` for what :func:`check_video_path` refuses and for the frames
+    :func:`write_gif` refuses.
+    """
+    path = check_video_path(path, "video path")
+    if path.suffix.lower() == ".gif":
+        return write_gif(frames, path, fps=fps)
+    stack = _frame_stack(frames, fps)
+    import imageio.v3 as iio
+
+    plugin = mp4_encoder()
+    if plugin == "FFMPEG":
+        # macro_block_size=2: H.264 (yuv420p) needs even sides; 1040 × 200 needs no resizing.
+        iio.imwrite(path, stack, plugin="FFMPEG", extension=".mp4", fps=fps, macro_block_size=2)
+    else:
+        iio.imwrite(
+            path, stack, plugin="pyav", extension=".mp4", codec="h264", fps=float(fps), out_pixel_format="yuv420p"
+        )
+    return path
+
+
+def _frame_stack(frames: Sequence[np.ndarray], fps: float) -> np.ndarray:
+    """``frames`` as one ``(T, H, W, 3)`` uint8 array; ``ValueError`` for bad frames or fps."""
     if fps <= 0:
         raise ValueError(f"fps must be positive, got {fps}")
     if len(frames) == 0:
@@ -37,13 +115,7 @@ def write_gif(frames: Sequence[np.ndarray], path: str | Path, fps: float = 10.0)
     for index, frame in enumerate(frames):
         if np.shape(frame) != first.shape:
             raise ValueError(f"frame {index} has shape {np.shape(frame)}, frame 0 has {first.shape}")
-    import imageio.v3 as iio  # imported here: the env and the runner need not pay for it
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    stack = np.stack([np.asarray(frame, dtype=np.uint8) for frame in frames])
-    iio.imwrite(path, stack, extension=".gif", duration=1000.0 / fps, loop=0)
-    return path
+    return np.stack([np.asarray(frame, dtype=np.uint8) for frame in frames])
 
 
 class FrameRecorder:

@@ -74,6 +74,43 @@ def test_run_refuses_an_out_that_is_a_directory(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.fixture
+def no_episode(monkeypatch):
+    """``dualshield run`` with building a planner or running an episode an error: a refusal
+    that comes from here was not found before the episode work."""
+
+    def refused(*args, **kwargs):
+        raise AssertionError("episode work started")
+
+    monkeypatch.setattr("planners.registry.make_planner", refused)
+    monkeypatch.setattr("dualshield.episode.run_episode", refused)
+
+
+@pytest.mark.parametrize(
+    ("name", "says"),
+    [
+        ("episode.png", "unsupported format '.png'; supported: .gif, .mp4"),
+        ("episode", "unsupported format '(no suffix)'; supported: .gif, .mp4"),
+        ("missing/episode.gif", "cannot be written: the directory {tmp}/missing does not exist"),
+        ("blocker/episode.gif", "cannot be written: the directory {tmp}/blocker is not a directory"),
+    ],
+)
+def test_run_refuses_an_out_it_cannot_write_before_the_episode(tmp_path, capsys, no_episode, name, says):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("x")
+    assert main(["run", "--planner", "scripted", "--out", str(tmp_path / name)]) == 2
+    assert says.format(tmp=tmp_path) in one_line_error(capsys, "dualshield run")
+    assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == "x"
+
+
+def test_run_refuses_mp4_up_front_when_no_encoder_is_installed(tmp_path, capsys, no_episode, monkeypatch):
+    monkeypatch.setattr("dualshield.video.mp4_encoder", lambda: None)
+    assert main(["run", "--planner", "scripted", "--out", str(tmp_path / "episode.mp4")]) == 2
+    says = "writing .mp4 needs an ffmpeg encoder: pip install imageio-ffmpeg"
+    assert says in one_line_error(capsys, "dualshield run")
+    assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize(
     ("flags", "says"),
     [

@@ -1,4 +1,4 @@
-"""``dualshield run`` end to end: one episode written as a GIF."""
+"""``dualshield run`` end to end: one episode written as a GIF (or an MP4)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 
 from dualshield.cli import main
 from dualshield.run import parse_hv_modes, parse_trial
-from dualshield.video import write_gif
+from dualshield.video import check_video_path, mp4_encoder, write_gif, write_video
 
 
 def test_run_writes_a_gif_of_the_episode(tmp_path, capsys):
@@ -39,6 +39,37 @@ def test_write_gif_rejects_bad_frames(tmp_path):
         write_gif([np.zeros((4, 4, 3), np.uint8), np.zeros((4, 5, 3), np.uint8)], tmp_path / "a.gif")
     path = write_gif([np.zeros((4, 4, 3), np.uint8), np.full((4, 4, 3), 255, np.uint8)], tmp_path / "b.gif", fps=5)
     assert iio.imread(path, index=None).shape == (2, 4, 4, 3)
+
+
+def test_video_path_refuses_what_it_could_not_write_and_creates_nothing(tmp_path, monkeypatch):
+    assert check_video_path(tmp_path / "a.GIF") == tmp_path / "a.GIF"  # the suffix in any case
+    with pytest.raises(ValueError, match=r"--out .*x\.webm: unsupported format '\.webm'; supported: \.gif, \.mp4"):
+        check_video_path(tmp_path / "x.webm", "--out")
+    with pytest.raises(ValueError, match="is a directory"):
+        check_video_path(tmp_path)
+    with pytest.raises(ValueError, match="does not exist"):
+        write_video([np.zeros((4, 4, 3), np.uint8)], tmp_path / "missing" / "a.gif")
+    existing = tmp_path / "old.gif"
+    existing.write_bytes(b"old")
+    monkeypatch.setattr("dualshield.video.os.access", lambda path, mode: False)  # as root, chmod would not do
+    with pytest.raises(ValueError, match="no permission to write in"):
+        check_video_path(tmp_path / "new.gif")
+    monkeypatch.setattr("dualshield.video.os.access", lambda path, mode: path != existing)
+    with pytest.raises(ValueError, match="the file exists and is not writable"):
+        check_video_path(existing)
+    assert sorted(tmp_path.iterdir()) == [existing] and existing.read_bytes() == b"old"
+
+
+def test_write_video_writes_the_format_of_the_suffix(tmp_path):
+    frames = [np.full((200, 1040, 3), value, np.uint8) for value in (0, 120, 255)]
+    gif = write_video(frames, tmp_path / "a.gif", fps=5)
+    assert iio.imread(gif, index=None).shape == (3, 200, 1040, 3)
+    if mp4_encoder() is None:
+        pytest.skip("no MP4 encoder installed (pip install imageio-ffmpeg)")
+    mp4 = write_video(frames, tmp_path / "a.mp4", fps=5)
+    assert mp4.read_bytes()[4:8] == b"ftyp"  # an MP4 container
+    decoded = iio.imread(mp4, index=None, plugin="FFMPEG" if mp4_encoder() == "FFMPEG" else "pyav")
+    assert decoded.shape == (3, 200, 1040, 3)
 
 
 def test_run_with_a_diffusion_planner_prints_the_episode_metrics(tmp_path, capsys):
