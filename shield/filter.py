@@ -13,10 +13,13 @@ The constraint terms come from :func:`shield.constraints.constraint_terms` (one 
 and one host copy per control step), the QP from :class:`shield.qp.CBVFQP`.
 
 If the (box-clipped) nominal control already satisfies every constraint with ``ε = 0`` it is
-the QP's exact minimiser, and the solver is skipped (status ``"NOMINAL_FEASIBLE"``). If PIQP
-does not report solved, or anything is non-finite, the filter falls back to the bang-bang
-control that maximises the worst-case ``V̇`` of the most critical constraint
-(:func:`fallback_control`); it never raises and never returns NaN inside the control loop.
+the QP's exact minimiser, and the solver is skipped (status ``"NOMINAL_FEASIBLE"``). The QP
+is always feasible (ε is unbounded above): where PIQP does not report solved (its iteration
+limit), the exact small-QP solve of :mod:`shield.small_qp` answers (``polish == "exact"``,
+``status`` PIQP's). Only where that finds no minimiser either, or a value or gradient is
+non-finite, or anything raises, does the filter fall back to the bang-bang control that
+maximises the worst-case ``V̇`` of the most critical constraint (:func:`fallback_control`);
+it never raises and never returns NaN inside the control loop.
 Wrongly shaped or non-finite *inputs* raise ``ValueError`` at the API boundary.
 
 Units: states ``[px, py, θ, v]`` (m, m, rad, m/s), controls ``[w, a]`` (rad/s, m/s²),
@@ -126,7 +129,8 @@ class FilterResult:
             ``"NO_CONSTRAINTS"`` or ``"FALLBACK"`` when nothing was solved.
         iterations: PIQP iterations (0 when it was not called).
         polish: how PIQP's answer was made exact: ``"none"`` (no slack: accurate as is),
-            ``"kkt"``, ``"enumeration"`` (:mod:`shield.small_qp`) or ``""`` (PIQP not used).
+            ``"kkt"``, ``"enumeration"`` (:mod:`shield.small_qp`), ``"exact"`` (PIQP did not
+            solve; :mod:`shield.small_qp`'s exact solve answered) or ``""`` (no QP answer used).
         reason: why the fallback was used (``""`` when it was not).
         timings: :class:`FilterTimings`.
     """
@@ -221,12 +225,14 @@ class SafetyFilter:
             "Behind the lane certificate").
         n_posts: how many nearest posts get a constraint.
         c_eps: weight of ``ε²``.
-        max_iter: PIQP's iteration limit (beyond it: the fallback).
+        max_iter: PIQP's iteration limit (beyond it: the exact small-QP solve answers).
 
     Control bounds are the scenario's ``EV_CONTROL_BOX``; the disturbance bounds
-    ``HV_CONTROL_BOX``. The filter keeps one PIQP solver per constraint count and the posts'
-    device copy; that cache does not change results. One filter serves one control loop: it
-    is not meant to be called from several threads at once.
+    ``HV_CONTROL_BOX``. The filter keeps the QP's arrays per constraint count and the posts'
+    device copy; neither changes a result (PIQP is set up afresh for every solve, see
+    :mod:`shield.qp`), so a call's answer is a function of its inputs alone, whatever was
+    filtered before. :meth:`reset` drops them (a new episode). One filter serves one control
+    loop: it is not meant to be called from several threads at once.
     """
 
     hv_vf: Any
@@ -274,6 +280,12 @@ class SafetyFilter:
         if not (hasattr(vfs, "hv") and hasattr(vfs, "post")):
             raise ValueError("vfs must have the value functions .hv and .post")
         return cls(hv_vf=vfs.hv, post_vf=vfs.post, **options)
+
+    def reset(self) -> None:
+        """Start an episode from a fresh filter's state: drop the QP's arrays and the posts'
+        device copy (the shield protocol's ``reset``; no answer depends on them)."""
+        self._qp.reset()
+        self._posts_on_device.clear()
 
     def alpha(self, h: np.ndarray) -> np.ndarray:
         """The extended class-K function ``α(h) = k_α h + k_cubic h³`` (units of V per s)."""
@@ -353,9 +365,9 @@ class SafetyFilter:
         solution = self._qp.solve(rows, -offsets, u_nom)  # rows · u + ε ≥ −offsets
         timings = FilterTimings(query=t1 - t0, build=t2 - t1, solve=solution.solve_time_s,
                                 polish=solution.polish_time_s)
-        if not solution.solved:
+        if not solution.solved:  # PIQP and the exact solve both failed
             why = (f"PIQP status {solution.status}" if solution.status != "PIQP_SOLVED"
-                   else "non-finite solution")
+                   else "non-finite solution") + "; the exact solve found no minimiser"
             return self._fallback(t0, u_nom, constraints, why, timings, solution.status, solution.iterations)
         z = solution.z
         control = np.minimum(np.maximum(z[:2], _EV_LOW), _EV_HIGH)  # exact to ~1e-9 already; make the box exact

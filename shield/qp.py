@@ -2,6 +2,15 @@
 
 ``min ‖u − u_nom‖² + c_ε ε²`` s.t. ``rows · u + ε ≥ rhs``, ``u ∈ box``, ``ε ≥ 0``: the safety
 filter's QP (:mod:`shield.filter` builds ``rows`` and ``rhs`` from the constraint terms).
+
+The QP is always feasible (ε has no upper bound and the box is not empty), so an answer is
+never missing for want of feasibility: where PIQP stops unsolved (its iteration limit, a
+numerical failure) the exact small-QP solve of :mod:`shield.small_qp` answers instead.
+
+Each solve sets PIQP up afresh: a reused PIQP solver carries state from one solve to the next
+(measured with piqp 0.7: after other QPs, the same QP's answer differed in the last bits,
+~1e-15, in about 70 % of random instances; also with ``preconditioner_reuse_on_update`` off),
+which made an episode depend on the episodes before it. A fresh setup costs ≈ 7 µs a solve.
 """
 
 from __future__ import annotations
@@ -9,7 +18,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import piqp
@@ -23,11 +32,17 @@ DEFAULT_C_EPS = 1e8  # spec §4 / paper
 POLISH_ABOVE_SLACK = 1e-6
 
 
+# ``QPSolution.polish`` when PIQP did not converge and shield.small_qp's exact solve answered.
+POLISH_EXACT = "exact"
+
+
 @dataclass(frozen=True)
 class QPSolution:
     """The QP's answer: ``z = [w, a, ε]`` ``(3,)``, PIQP's status name and iteration count,
     and how the answer was made exact (``polish``: ``"none"`` when PIQP's own answer is
-    accurate, ``"kkt"``, ``"enumeration"``, or ``""`` when PIQP failed)."""
+    accurate, ``"kkt"`` or ``"enumeration"`` when PIQP's answer was polished, ``"exact"``
+    (:data:`POLISH_EXACT`) when PIQP did not solve and the exact small-QP solve answered,
+    ``""`` when nothing gave an answer)."""
 
     z: np.ndarray
     status: str
@@ -38,29 +53,45 @@ class QPSolution:
 
     @property
     def solved(self) -> bool:
-        return self.status == "PIQP_SOLVED" and bool(np.isfinite(self.z).all())
+        """Whether ``z`` is the QP's minimiser: PIQP solved it, or the exact solve did."""
+        return (self.status == "PIQP_SOLVED" or self.polish == POLISH_EXACT) and bool(np.isfinite(self.z).all())
+
+    @property
+    def rescued(self) -> bool:
+        """Whether PIQP did not solve and the exact small-QP solve gave ``z``."""
+        return self.polish == POLISH_EXACT
 
 
 @dataclass(frozen=True)
 class CBVFQP:
     """``min ‖u − u_nom‖² + c_ε ε²`` s.t. ``rows · u + ε ≥ rhs``, ``u ∈ box``, ``ε ≥ 0`` on PIQP.
 
-    The QP over ``z = [w, a, ε]`` is ``½ zᵀ diag(2, 2, 2c_ε) z − 2 u_nomᵀ u``. PIQP's dense
-    solver is set up once per constraint count ``K`` (``P`` and the bounds never change) and
-    afterwards only ``c``, ``G`` and ``h_l`` are updated.
+    The QP over ``z = [w, a, ε]`` is ``½ zᵀ diag(2, 2, 2c_ε) z − 2 u_nomᵀ u``. The arrays are
+    kept per constraint count ``K`` (``P`` and the bounds never change); PIQP's dense solver is
+    set up afresh for every solve, so that an answer is a function of the QP alone, not of the
+    QPs solved before it (module docstring).
 
     ``c_ε = 1e8`` defeats PIQP's relative stopping test when the QP needs slack (see
     :mod:`shield.small_qp`): when it reports solved with ``ε > POLISH_ABOVE_SLACK``, its
     answer is polished by solving the KKT system of the constraints that
     are active at it and checking the KKT conditions (exact to ~1e-9); if that check fails, an
-    exhaustive active-set enumeration gives the exact minimiser. PIQP not solving is reported
-    as such (the filter then falls back).
+    exhaustive active-set enumeration gives the exact minimiser. When PIQP does not report
+    solved (or its answer is not finite), the exact small-QP solve
+    (:func:`shield.small_qp.exact_minimiser`) answers: ``polish == "exact"``, ``status`` still
+    PIQP's; only if that finds no minimiser either (numerically impossible data) is the
+    solution unsolved (the filter then falls back).
     """
 
     c_eps: float = DEFAULT_C_EPS
     box: ControlBox = EV_CONTROL_BOX
     max_iter: int = 250  # PIQP's default; the QPs here take 10–60
+    # constraint count -> _Workspace: arrays only (every entry a call reads is written first),
+    # so the cache never changes an answer
     _solvers: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def reset(self) -> None:
+        """Drop the cached arrays (a fresh state; answers never depend on them anyway)."""
+        self._solvers.clear()
 
     def solve(self, rows: np.ndarray, rhs: np.ndarray, u_nom: np.ndarray) -> QPSolution:
         """Solve for constraint rows ``(K, 2)``, right-hand sides ``(K,)`` and ``u_nom (2,)``."""
@@ -68,13 +99,17 @@ class CBVFQP:
         rhs = np.ascontiguousarray(rhs, dtype=float)
         work = self._solvers.get(k)
         if work is None:
-            work = self._setup(k)
+            work = self._workspace(k)
         # PIQP copies what it is given: the workspace's arrays are reused call after call
         work.g[:, :2] = rows
         np.multiply(u_nom, -2.0, out=work.c[:2])
+        work.a[:k] = work.g
+        work.b[:k] = rhs
         t0 = time.perf_counter()
-        solver = work.solver
-        solver.update(c=work.c, G=work.g, h_l=rhs)
+        solver = piqp.DenseSolver()  # afresh: a reused solver's answers depend on its history
+        solver.settings.verbose = False
+        solver.settings.max_iter = self.max_iter
+        solver.setup(P=work.p, c=work.c, G=work.g, h_l=rhs, h_u=work.h_u, x_l=work.x_l, x_u=work.x_u)
         status_name = solver.solve().name
         result = solver.result
         z = np.array(result.x, dtype=float)
@@ -82,17 +117,23 @@ class CBVFQP:
         t1 = time.perf_counter()
         z_list = z.tolist()  # three numbers: Python's math is cheaper than numpy's here
         if status_name != "PIQP_SOLVED" or not all(map(math.isfinite, z_list)):
-            self._solvers.pop(k, None)  # start the next call from a fresh setup
-            return QPSolution(z, status_name, iterations, "", t1 - t0)
+            # Not for want of feasibility (module docstring): solve exactly instead, from
+            # PIQP's last iterate where it is finite, else from the clipped nominal.
+            if not all(map(math.isfinite, z_list)):
+                u = np.minimum(np.maximum(np.asarray(u_nom, dtype=float), work.x_l[:2]), work.x_u[:2])
+                z = np.array([u[0], u[1], max(0.0, float(np.max(rhs - rows @ u, initial=0.0)))])
+            found = exact_minimiser(work.h, work.c, work.a, work.b, z)
+            t2 = time.perf_counter()
+            if found is None:
+                return QPSolution(z, status_name, iterations, "", t1 - t0, t2 - t1)
+            return QPSolution(found[0], status_name, iterations, POLISH_EXACT, t1 - t0, t2 - t1)
         if z_list[2] <= POLISH_ABOVE_SLACK:
             # No real slack: every term is O(1) and PIQP's own tolerances hold (docs/shield_filter.md,
             # "Accuracy"); polishing would only cost time.
             return QPSolution(z, status_name, iterations, "none", t1 - t0)
-        # The same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b, bounds as rows (the lower bounds,
-        # then the finite upper ones: PIQP's order), and PIQP's own active-set guess:
-        # multiplier larger than slack. Each attribute of PIQP's result is a fresh array.
-        work.a[:k] = work.g
-        work.b[:k] = rhs
+        # The same QP as ½zᵀ diag(h) z + qᵀz s.t. A z ≥ b (work.a, work.b: bounds as rows, the
+        # lower bounds, then the finite upper ones: PIQP's order), and PIQP's own active-set
+        # guess: multiplier larger than slack. Each attribute of PIQP's result is a fresh array.
         dual = np.concatenate((result.z_l, result.z_bl, result.z_bu[:2]))
         slack = np.concatenate((result.s_l, result.s_bl, result.s_bu[:2]))
         hint = np.flatnonzero(dual > slack)
@@ -101,33 +142,32 @@ class CBVFQP:
             return QPSolution(z, status_name, iterations, "", t1 - t0, time.perf_counter() - t1)
         return QPSolution(found[0], status_name, iterations, found[1], t1 - t0, time.perf_counter() - t1)
 
-    def _setup(self, k: int) -> "_Workspace":
-        """PIQP's dense solver for ``k`` constraints (``P`` and the bounds never change) and
-        the arrays one call fills in."""
+    def _workspace(self, k: int) -> "_Workspace":
+        """The arrays of a QP with ``k`` constraints (``P`` and the bounds never change; ``g``'s
+        rows, ``c[:2]``, ``a[:k]`` and ``b[:k]`` are written by each call)."""
         low, high = self.box.low, self.box.high
         h = np.array([2.0, 2.0, 2.0 * self.c_eps])
         g = np.ones((k, 3), order="F")  # [rows | 1]: the slack's column
-        c = np.zeros(3)
-        solver = piqp.DenseSolver()
-        solver.settings.verbose = False
-        solver.settings.max_iter = self.max_iter
-        solver.setup(P=np.diag(h), c=c, G=g, h_l=np.zeros(k), h_u=np.full(k, np.inf),
-                     x_l=np.array([low[0], low[1], 0.0]), x_u=np.array([high[0], high[1], np.inf]))
-        work = _Workspace(solver, h, g, c, np.concatenate([g, _BOUND_ROWS]),
+        work = _Workspace(h, np.asfortranarray(np.diag(h)), g, np.zeros(3), np.full(k, np.inf),
+                          np.array([low[0], low[1], 0.0]), np.array([high[0], high[1], np.inf]),
+                          np.concatenate([g, _BOUND_ROWS]),
                           np.concatenate([np.zeros(k), (low[0], low[1], 0.0, -high[0], -high[1])]))
         self._solvers[k] = work
         return work
 
 
 class _Workspace(NamedTuple):
-    """One constraint count's PIQP solver and arrays: ``h`` the Hessian's diagonal, ``g`` the
-    constraint matrix ``[rows | 1]``, ``c`` the linear cost, ``a``/``b`` the polish's ``A z ≥ b``
-    (the bounds as the last rows)."""
+    """One constraint count's arrays: ``h`` the Hessian's diagonal (``p`` the Hessian), ``g``
+    the constraint matrix ``[rows | 1]``, ``c`` the linear cost, ``h_u``/``x_l``/``x_u`` PIQP's
+    other bounds, ``a``/``b`` the exact solves' ``A z ≥ b`` (the bounds as the last rows)."""
 
-    solver: Any
     h: np.ndarray
+    p: np.ndarray
     g: np.ndarray
     c: np.ndarray
+    h_u: np.ndarray
+    x_l: np.ndarray
+    x_u: np.ndarray
     a: np.ndarray
     b: np.ndarray
 

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from _shield_helpers import (
@@ -32,7 +32,9 @@ from shield.filter import (
     SafetyFilter,
     fallback_control,
 )
+import shield.qp as shield_qp
 from shield.control import box_minimum
+from shield.qp import POLISH_EXACT
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 HV_VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)
@@ -217,12 +219,67 @@ def test_fallback_when_all_broken_brakes():
     np.testing.assert_array_equal(result.control, [0.0, LOW[1]])
 
 
-def test_fallback_when_piqp_fails():
+# Found by test_property_random_states on another machine (PIQP stopped at its iteration
+# limit there; 39 iterations here): the EV slow, an HV beside it, another closing in.
+ITERATION_LIMIT_CASE = dict(ego=np.array([-1.648, -0.396, 0.0, 0.047]),
+                            hvs=np.array([[-1.648, -0.975, 1.94, 0.77], [-2.297, 0.070, -0.5, 2.49]]),
+                            u_nom=np.array([-1.0, 0.0]))
+
+
+@pytest.mark.parametrize("max_iter", [250, 5, 1])
+def test_iteration_limit_case_is_solved_exactly(shield, max_iter):
+    """The QP is always feasible: whether PIQP converges (default limit) or stops at its
+    iteration limit, the filter answers with the QP's exact minimiser, never the fallback."""
+    ego, hvs, u_nom = ITERATION_LIMIT_CASE["ego"], ITERATION_LIMIT_CASE["hvs"], ITERATION_LIMIT_CASE["u_nom"]
+    limited = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC,
+                                                value_margin=VALUE_MARGIN, max_iter=max_iter)
+    result = limited(ego, hvs, POSTS_XY, u_nom)
+    assert not result.fallback_used, result.reason
+    if result.status != "PIQP_SOLVED":
+        assert result.status == "PIQP_MAX_ITER_REACHED" and result.polish == POLISH_EXACT
+    if max_iter == 1:
+        assert result.polish == POLISH_EXACT  # the exact solve really answered
+    # feasible with the reported slack, and the exact minimiser (check_result: against
+    # tests/_shield_helpers.exact_qp, an independent enumeration)
+    check_result(result, limited, ego, hvs, POSTS_XY, u_nom)
+    cons = limited.constraints(ego, hvs, POSTS_XY)
+    assert np.all(cons.margins(result.control) + result.slack >= -1e-9)
+    assert result.slack > 1.0  # this state needs real slack: the case the ε term makes hard
+
+
+def test_answers_do_not_depend_on_earlier_calls_and_reset_restores_a_fresh_filter():
+    """A filter that has filtered other states (another episode) answers bit for bit as a
+    fresh one, before and after :meth:`SafetyFilter.reset` (which drops its caches)."""
+    rng = np.random.default_rng(2024)
+    cases = []
+    for _ in range(25):
+        ego = np.array([rng.uniform(-4, 4), rng.uniform(-1.2, 1.2), rng.uniform(-math.pi, math.pi), rng.uniform(0, 3)])
+        hvs = np.array([[ego[0] + rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-math.pi, math.pi),
+                         rng.uniform(0, 3)] for _ in range(2)])
+        cases.append((ego, hvs, rng.uniform(-2, 2, size=2)))
+    used = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC, value_margin=VALUE_MARGIN)
+    solved = 0
+    for reset in (False, True):
+        if reset:
+            used.reset()
+            assert not used._qp._solvers and not used._posts_on_device
+        for ego, hvs, u_nom in cases:
+            fresh = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC,
+                                                      value_margin=VALUE_MARGIN)(ego, hvs, POSTS_XY, u_nom)
+            again = used(ego, hvs, POSTS_XY, u_nom)
+            np.testing.assert_array_equal(again.control, fresh.control)
+            assert (again.slack, again.status, again.iterations) == (fresh.slack, fresh.status, fresh.iterations)
+            solved += again.iterations > 0
+    assert solved >= 10  # the QP was really exercised
+
+
+def test_fallback_when_piqp_and_the_exact_solve_fail(monkeypatch):
+    monkeypatch.setattr(shield_qp, "exact_minimiser", lambda *args, **kwargs: None)
     shield = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC, value_margin=VALUE_MARGIN, max_iter=1)
     ego = np.array([3.0, 1.0, -math.pi / 2, 2.0])
     result = shield(ego, np.zeros((0, 4)), POSTS_XY, np.array([0.0, 1.0]))
     assert result.fallback_used and result.status == "PIQP_MAX_ITER_REACHED"
-    assert "PIQP status" in result.reason
+    assert "PIQP status" in result.reason and "exact solve" in result.reason
     # the fallback maximises the critical constraint's worst-case V̇: no box control does better
     _, values, rows, offsets = expected_constraints(ego, np.zeros((0, 4)), POSTS_XY)
     order = [expected_constraints(ego, np.zeros((0, 4)), POSTS_XY)[0].index(n) for n in result.labels]
@@ -245,10 +302,14 @@ states = st.tuples(st.floats(-6, 6, **finite), st.floats(-1.5, 1.5, **finite),
                    st.floats(-math.pi, math.pi, **finite), st.floats(0, 4, **finite))
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# derandomize: the same examples on every run and machine, so that a failure found once is
+# found again (hypothesis's database is per machine)
+@settings(max_examples=60, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(ego=states,
        hv_offsets=st.lists(states, min_size=0, max_size=2),
        u_nom=st.tuples(st.floats(-2, 2, **finite), st.floats(-2, 2, **finite)))
+@example(ego=(-1.648, -0.396, 0.0, 0.047), hv_offsets=[(0.0, -0.975, 1.94, 0.77), (-1.947, 0.070, -0.5, 2.49)],
+         u_nom=(-1.0, 0.0))  # ITERATION_LIMIT_CASE (HV x = ego x + offset / 3)
 def test_property_random_states(shield, ego, hv_offsets, u_nom):
     ego, u_nom = np.array(ego), np.array(u_nom)
     # HVs placed near the EV so that constraints bind often

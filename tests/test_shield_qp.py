@@ -7,7 +7,8 @@ import pytest
 
 from _shield_helpers import best_margin, exact_qp
 from highway_uturn.constants import EV_CONTROL_BOX
-from shield.qp import CBVFQP, DEFAULT_C_EPS, POLISH_ABOVE_SLACK
+import shield.qp
+from shield.qp import CBVFQP, DEFAULT_C_EPS, POLISH_ABOVE_SLACK, POLISH_EXACT
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 
@@ -88,6 +89,21 @@ def test_solver_reused_and_resized():
         z = qp.solve(rows, rhs, u_nom).z
         np.testing.assert_allclose(z, exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS), atol=1e-7)
     assert sorted(qp._solvers) == [2, 3]
+    qp.reset()
+    assert not qp._solvers
+
+
+def test_answer_does_not_depend_on_earlier_solves():
+    """A reused PIQP solver answered the same QP differently (last bits) after other QPs; the
+    QP sets PIQP up afresh, so its answer is a function of the QP alone (bit for bit)."""
+    rng = np.random.default_rng(11)
+    instances = [_instance(rng, 3) for _ in range(60)]
+    reused = CBVFQP(DEFAULT_C_EPS)
+    for rows, rhs, u_nom in instances:
+        again = reused.solve(rows, rhs, u_nom)
+        fresh = CBVFQP(DEFAULT_C_EPS).solve(rows, rhs, u_nom)
+        np.testing.assert_array_equal(again.z, fresh.z)
+        assert (again.status, again.iterations, again.polish) == (fresh.status, fresh.iterations, fresh.polish)
 
 
 def test_polish_makes_a_slack_instance_exact():
@@ -101,10 +117,32 @@ def test_polish_makes_a_slack_instance_exact():
     np.testing.assert_allclose(polished.z, exact, atol=1e-9)
 
 
-def test_iteration_limit_reports_unsolved():
+def test_iteration_limit_gets_the_exact_answer():
+    """PIQP stopped by its iteration limit: the exact small-QP solve answers (the QP is always
+    feasible), PIQP's status is kept."""
     qp = CBVFQP(DEFAULT_C_EPS, max_iter=1)
     rows, rhs = np.array([[1.0, 1.0], [-1.0, 2.0]]), np.array([0.5, 3.0])
     solution = qp.solve(rows, rhs, np.zeros(2))
-    assert not solution.solved
     assert solution.status == "PIQP_MAX_ITER_REACHED"
-    assert 2 not in qp._solvers  # the next call starts afresh
+    assert solution.solved and solution.rescued and solution.polish == POLISH_EXACT
+    np.testing.assert_allclose(solution.z, exact_qp(np.zeros(2), rows, rhs, LOW, HIGH, DEFAULT_C_EPS), atol=1e-9)
+
+
+@pytest.mark.parametrize("k", [1, 3, 5])
+def test_iteration_limit_answers_match_exact_solver(k):
+    rng = np.random.default_rng(100 + k)
+    qp = CBVFQP(DEFAULT_C_EPS, max_iter=2)
+    for _ in range(40):
+        rows, rhs, u_nom = _instance(rng, k)
+        solution = qp.solve(rows, rhs, u_nom)
+        assert solution.solved, solution.status
+        z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
+        np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-7)
+        np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-8, rtol=1e-9)
+
+
+def test_unsolved_only_when_the_exact_solve_fails_too(monkeypatch):
+    monkeypatch.setattr(shield.qp, "exact_minimiser", lambda *args, **kwargs: None)
+    solution = CBVFQP(DEFAULT_C_EPS, max_iter=1).solve(np.array([[1.0, 1.0]]), np.array([0.5]), np.zeros(2))
+    assert not solution.solved and not solution.rescued
+    assert solution.status == "PIQP_MAX_ITER_REACHED"
