@@ -90,6 +90,11 @@ class NMPCPlanner:
         except TypeError as bad:
             raise ValueError(f"unknown NMPC option: {bad}") from None
         self.problem = NMPCProblem.build(self.config)
+        # The configuration as given: an episode with more HVs than its slots grows
+        # ``config``/``problem`` (_ensure_capacity); reset goes back to these, so that an
+        # episode never depends on the ones before it. Grown problems are kept (built once).
+        self._base_config = self.config
+        self._problems: dict[int, NMPCProblem] = {self.config.max_hvs: self.problem}
         self._warm: WarmStart | None = None
         self._fallback_controls = np.zeros((0, CONTROL_DIM))
         self._counts = {outcome: 0 for outcome in OUTCOMES}
@@ -99,8 +104,11 @@ class NMPCPlanner:
     # --- Planner protocol -------------------------------------------------------------
 
     def reset(self, observation: Mapping[str, np.ndarray], seed: int) -> None:
-        """Forget the previous episode (warm start, fallback plan, counters). No randomness."""
+        """Forget the previous episode (warm start, fallback plan, counters, HV slots grown
+        for it): the planner then acts as a fresh one would. No randomness."""
         _, hvs, _ = read_observation(observation)
+        self.config = self._base_config
+        self.problem = self._problems[self.config.max_hvs]
         self._ensure_capacity(len(hvs))
         self.seed = int(seed)
         self._warm = None
@@ -186,7 +194,9 @@ class NMPCPlanner:
         """Rebuild the NLP when an observation holds more HVs than it has slots for."""
         if hv_count > self.config.max_hvs:
             self.config = dataclasses.replace(self.config, max_hvs=hv_count)
-            self.problem = NMPCProblem.build(self.config)
+            if hv_count not in self._problems:
+                self._problems[hv_count] = NMPCProblem.build(self.config)
+            self.problem = self._problems[hv_count]
             self._warm = None  # multiplier layout changed
 
     def _aligned_guess(self, ego: np.ndarray) -> WarmStart:

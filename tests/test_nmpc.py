@@ -238,6 +238,17 @@ def test_more_hvs_than_slots_rebuilds():
     action, record = planner.act(_obs(hvs=hvs))
     assert record.info["outcome"] == "solved"
     assert np.all(np.abs(action) <= EV_CONTROL_BOX.high + 1e-9)
+    # reset means reset: the next episode, with one HV, runs on the configured slots again and
+    # acts bit for bit as a fresh planner; the grown problem is kept for the next such episode
+    grown = planner.problem
+    one = _obs(hvs=hvs[:1])
+    planner.reset(one, seed=1)
+    assert planner.config.max_hvs == 1 and planner.problem.layout.max_hvs == 1
+    fresh = NMPCPlanner(max_hvs=1, horizon=10, posts_per_step=2)
+    fresh.reset(one, seed=1)
+    np.testing.assert_array_equal(planner.act(one)[0], fresh.act(one)[0])
+    planner.reset(_obs(hvs=hvs), seed=2)
+    assert planner.problem is grown
 
 
 # --- closed loop -----------------------------------------------------------------------
