@@ -1,22 +1,25 @@
-"""Determinism end to end: a seed fixes a whole episode of every planner, and ``dualshield run
---trial C,T`` reproduces the benchmark's row of that trial."""
+"""Determinism end to end: a seed fixes an episode of every planner, whatever the planner did
+before (``reset`` means reset), and ``dualshield run --trial C,T`` reproduces the benchmark's
+row of that trial."""
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
+import gymnasium
 import numpy as np
 import pytest
 
+import highway_uturn  # noqa: F401  (registers uturn-v0)
 from dualshield import episode
 from dualshield.cli import main
-from dualshield.episode import EpisodeLog, run_episode
+from dualshield.episode import EpisodeLog
 from dualshield.results import ResultsFile
-from planners.registry import make_planner, uses_value_functions
+from planners.registry import make_planner, planner_names, uses_value_functions
 
-# Small settings per planner (a few seconds an episode once compiled); the HJ planners get
-# the tiny grid's value functions.
+# Small settings per planner (well under a second per closed loop once compiled); the HJ
+# planners get the tiny grid's value functions of the game. A planner registered without an
+# entry here runs with its defaults (slower, but checked).
 SMALL_OPTIONS: dict[str, dict[str, Any]] = {
     "scripted": {},
     "mbd": {"n_samples": 32, "n_denoise": 20, "n_warm": 3},
@@ -24,36 +27,60 @@ SMALL_OPTIONS: dict[str, dict[str, Any]] = {
     "dualshield": {"n_samples": 32, "n_denoise": 20, "n_warm": 3},
     "dualguard_mppi": {"n_samples": 32, "horizon": 25},
 }
-# A random HV: the environment's own draws are part of the episode too. Seed 0 runs the full
-# 100 steps with every planner above; seed 1 is another scenario.
+VALUE_FUNCTIONS = {"paper": "tiny_value_functions", "lane": "tiny_lane_value_functions"}
+# Every registered planner, those on the value functions once per HJ game.
+CASES = [(name, game) for name in planner_names()
+         for game in (tuple(VALUE_FUNCTIONS) if uses_value_functions(name) else (None,))]
+# A random HV: the environment's own draws are part of the episode too; seed 1 is another scenario.
 SCENARIO = {"hv_modes": ["cooperative", "random"]}
 SEED, OTHER_SEED = 0, 1
-# Wall times differ from run to run; everything else of a log must not.
-UNTIMED_FIELDS = [f.name for f in dataclasses.fields(EpisodeLog) if f.name not in ("planning_times", "records")]
+# Steps of each closed loop. Before the CBVF-QP set PIQP up afresh for every solve, the paper
+# game's DualShield reused after seed 1 left the fresh planner's seed-0 episode at its first
+# QP with slack, step 27 here (28 on an AMD EPYC), by ~1e-15: 30 steps reach it.
+STEPS = 30
 # The metrics of a trial that depend on the episode alone (not on the planner's speed).
 COMPARED_METRICS = ("success", "completion_time", "collision", "collided_with", "min_clearance_paper",
                     "min_clearance_footprint", "jerk", "steps")
 
 
-def _assert_same_episode(a: EpisodeLog, b: EpisodeLog) -> None:
-    for name in UNTIMED_FIELDS:
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+def _closed_loop(planner: Any, seed: int, steps: int = STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """The executed actions ``(T, 2)`` of ``steps`` closed-loop steps of ``uturn-v0`` from
+    ``seed`` (``T < steps`` if the episode ends first) and the first observation's HVs."""
+    env = gymnasium.make("uturn-v0")
+    try:
+        observation, _ = env.reset(seed=seed, options=dict(SCENARIO))
+        first_hvs = np.array(observation["hvs"], dtype=float)
+        planner.reset(observation, seed)
+        actions = []
+        for _ in range(steps):
+            action, _ = planner.act(observation)
+            actions.append(np.array(action, dtype=float))
+            observation, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        return np.array(actions).reshape(-1, 2), first_hvs
+    finally:
+        env.close()
 
 
-@pytest.mark.parametrize("name", list(SMALL_OPTIONS))
-def test_a_seed_fixes_the_whole_episode(name, request):
-    options = dict(SMALL_OPTIONS[name])
-    if uses_value_functions(name):
-        options.update(game="paper", value_functions=request.getfixturevalue("tiny_value_functions"))
-    planner = make_planner(name, **options)
-    first = run_episode(planner, SEED, SCENARIO)
-    other = run_episode(planner, OTHER_SEED, SCENARIO)
-    # The same planner object after another episode (as a benchmark worker reuses it) ...
-    _assert_same_episode(first, run_episode(planner, SEED, SCENARIO))
-    # ... and a fresh one (as `dualshield run` builds it) drive the same episode.
-    _assert_same_episode(first, run_episode(make_planner(name, **options), SEED, SCENARIO))
-    assert len(first.actions) == 100, "a short episode would check little"
-    assert not np.array_equal(first.actions, other.actions), "the seed must matter"
+@pytest.mark.parametrize("name, game", CASES, ids=[name if game is None else f"{name}-{game}" for name, game in CASES])
+def test_reset_means_reset(name, game, request):
+    """A planner reused after an episode of another seed (as a benchmark worker reuses it)
+    drives the same episode, bit for bit, as a fresh one (as ``dualshield run`` builds it)."""
+    options = dict(SMALL_OPTIONS.get(name, {}))
+    if game is not None:
+        options.update(game=game, value_functions=request.getfixturevalue(VALUE_FUNCTIONS[game]))
+    fresh, fresh_hvs = _closed_loop(make_planner(name, **options), SEED)
+    reused = make_planner(name, **options)
+    _, other_hvs = _closed_loop(reused, OTHER_SEED)
+    again, again_hvs = _closed_loop(reused, SEED)
+    assert not np.array_equal(other_hvs, fresh_hvs), "the other seed must be another scenario"
+    np.testing.assert_array_equal(again_hvs, fresh_hvs)
+    differ = [t for t in range(min(len(fresh), len(again))) if not np.array_equal(fresh[t], again[t])]
+    assert len(again) == len(fresh) and not differ, (
+        f"{name}: the reused planner's seed-{SEED} episode left the fresh one's at step "
+        f"{differ[0] if differ else min(len(fresh), len(again))}")
+    assert len(fresh) == STEPS, "a short episode would check little"
 
 
 @pytest.mark.slow
