@@ -79,11 +79,11 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     scenes = random_scenes(rng, args.states)
     for ego, hvs, u_nom in scenes[:20]:  # compile every shape, build the PIQP solvers
-        shield(ego, hvs, POSTS_XY, u_nom)
+        shield.filter(ego, hvs, POSTS_XY, u_nom)
 
     by_class: dict[str, list] = {}
     for scene in scenes:
-        by_class.setdefault(classify(shield(scene[0], scene[1], POSTS_XY, scene[2])), []).append(scene)
+        by_class.setdefault(classify(shield.filter(scene[0], scene[1], POSTS_XY, scene[2])), []).append(scene)
 
     print(f"preset {args.preset!r}, 2 HVs + 3 nearest posts, k_alpha={shield.k_alpha}, "
           f"{'synchronous' if args.sync else 'asynchronous (JAX default)'} CPU dispatch, "
@@ -130,7 +130,7 @@ def time_classes(shield: SafetyFilter, by_class: dict[str, list], repeats: int) 
         for ego, hvs, u_nom in group:
             for _ in range(repeats):
                 started = time.perf_counter()
-                result = shield(ego, hvs, POSTS_XY, u_nom)
+                result = shield.filter(ego, hvs, POSTS_XY, u_nom)
                 parts["total"].append(time.perf_counter() - started)
                 parts["query"].append(result.timings.query)
                 parts["build"].append(result.timings.build)
@@ -160,7 +160,7 @@ def idle_timing(shield: SafetyFilter, scenes: list, idle_s: float) -> None:
         return time.perf_counter() - started, (None if result is None else result.timings.query)
 
     calls = {
-        "shield, nominal class": [lambda scene=scene: shield(scene[0], scene[1], POSTS_XY, scene[2]) for scene in scenes],
+        "shield, nominal class": [lambda scene=scene: shield.filter(scene[0], scene[1], POSTS_XY, scene[2]) for scene in scenes],
         "pure-Python loop (the machine's share)": [_python_work] * len(scenes),
     }
     for label, group in calls.items():

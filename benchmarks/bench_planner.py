@@ -15,8 +15,8 @@ straight-line one of :func:`planners.enable_fast_noise`, with their ratio; the p
 then timed with fast noise enabled, as the ``dualshield`` command line runs them.
 
 ``dualshield_lane`` in ``--planners`` is DualShield on the lane certificate
-(:func:`planners.diffusion_planner.make_dualshield_lane`: the lane game's guidance, proposals
-and the backup-verified shield); with ``dualshield`` beside it, the two planners' warm steps
+(:data:`planners.dualshield.LANE`: the lane game's guidance, proposals and the backup-verified
+shield; ``dualshield`` is the :data:`planners.dualshield.PAPER` preset); with ``dualshield`` beside it, the two planners' warm steps
 are then timed again in alternating rounds and their ratio printed (issue 16: the lane
 DualShield's warm step against the paper's, one sitting).
 
@@ -38,15 +38,11 @@ from highway_uturn.constants import EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import unicycle_step
 from planners import enable_fast_noise
-from planners.costs import CostWeights, clearance_margins, hj_margins, performance_cost, safety_penalty
+from planners.costs import clearance_margins, hj_margins, performance_cost, safety_penalty
 from planners.diffusion import DiffusionConfig, normalised_weights
-from planners.diffusion_planner import (
-    DiffusionPlanner,
-    make_dualshield,
-    make_dualshield_lane,
-    make_mbd,
-    unicycle_rollout,
-)
+from planners.diffusion_planner import DiffusionPlanner, unicycle_rollout
+from planners.dualshield import make_dualshield
+from planners.mbd import make_mbd
 from timing import PLANNING_SCENE_HVS, time_compiled
 
 
@@ -214,11 +210,9 @@ def main() -> None:
     planners = {}
     for name in names:
         if name == "dualshield":
-            from shield import load_value_functions
-
-            planner = make_dualshield(load_value_functions(preset=args.grid), config=config, weights=CostWeights())
+            planner = make_dualshield(game="paper", grid=args.grid, n_samples=args.samples)
         elif name == "dualshield_lane":
-            planner = make_dualshield_lane(config=config, grid=args.grid)
+            planner = make_dualshield(game="lane", grid=args.grid, n_samples=args.samples)
         else:
             planner = make_mbd(config=config)
         planners[name] = planner

@@ -1,14 +1,11 @@
 """The backup shield, checked in closed loop (``dualshield.margin.check_backup``).
 
 Usage: ``python benchmarks/check_backup.py [--rollouts 14000] [--workers 2] [--seed 0]
-[--horizon 5] [--inner none|sampled] [--decay 1] [--grid default] [--chunk 250]
-[--journal PATH]``.
+[--horizon 5] [--grid default] [--chunk 250] [--journal PATH]``.
 
 States are drawn where the backup certificate holds (some manoeuvre of the library verified,
 :mod:`shield.backup`): one in-lane HV and the scenario's posts. From each, the shield runs for
-``--horizon`` s behind a random nominal (``--inner sampled``: behind the lane game's
-sampled-data HJ filter with ``--decay``, the post row as its post constraint, as DualShield
-would run it) against the lane game's HJ-optimal in-lane HV, at the simulator's 10 Hz. The
+``--horizon`` s behind a random nominal against the lane game's HJ-optimal in-lane HV, at the simulator's 10 Hz. The
 rollouts run in chunks, each with its own seed, journaled so that a rerun of a killed check
 resumes (:mod:`dualshield.montecarlo`); the script prints each chunk, the total and the
 violation-rate bound that zero unsafe rollouts give at confidence ``1 − 1e-6``.
@@ -31,15 +28,7 @@ def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
     from shield.backup import BackupShield
 
     vfs = load_value_functions(spec["grid"], game="lane", progress=False)
-    inner = None
-    if spec["inner"] == "sampled":
-        from shield.filter import SafetyFilter
-        from shield.post_row import load_post_row
-        from shield.sampled import SampledDataFilter
-
-        base = SafetyFilter.from_value_functions(vfs, post_value_margin=0.1)
-        inner = SampledDataFilter(base, decay=spec["decay"], post_row=load_post_row(spec["grid"], progress=False))
-    result = check_backup(BackupShield(inner), WorstCaseHVPolicy(vfs.hv), POSTS_XY, n, seed=seed,
+    result = check_backup(BackupShield(), WorstCaseHVPolicy(vfs.hv), POSTS_XY, n, seed=seed,
                           horizon_s=spec["horizon"])
     return dict(rollouts=result.rollouts, collisions=result.collisions, unsafe=result.unsafe, drawn=result.drawn,
                 min_clearance=result.min_clearance, worst=[np.round(w, 3).tolist() for w in result.worst])
@@ -48,18 +37,16 @@ def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", default="default")
-    parser.add_argument("--inner", default="none", choices=("none", "sampled"),
-                        help="what proposes the control: the random nominal itself, or the sampled HJ filter")
-    parser.add_argument("--decay", type=float, default=1.0, help="the inner sampled filter's decay")
-    add_check_arguments(parser, "check_results/backup_{inner}_seed{seed}.jsonl")
+    add_check_arguments(parser, "check_results/backup_seed{seed}.jsonl")
     args = parser.parse_args()
 
     from shield import load_value_functions
 
     load_value_functions(args.grid, game="lane")  # build once, before the workers
-    spec = dict(check="backup", grid=args.grid, inner=args.inner, decay=args.decay, horizon=args.horizon)
+    # inner and decay: the journal keys of the recorded runs (docs/results), which had those options
+    spec = dict(check="backup", grid=args.grid, inner="none", decay=1.0, horizon=args.horizon)
     total, bound, seconds = run_check(parser, _share, spec, args)
-    print(f"backup shield, inner {args.inner}: {total['collisions']} collisions and {total['unsafe']} unsafe rollouts "
+    print(f"backup shield: {total['collisions']} collisions and {total['unsafe']} unsafe rollouts "
           f"(dual-circle clearance < 0) in {total['rollouts']}, {total['drawn']} states drawn, min clearance "
           f"{total['min_clearance']:.3f} m from {total['worst']}, violation rate <= "
           f"{bound:.2e} at 1 - 1e-6 ({seconds:.0f} s; "

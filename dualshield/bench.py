@@ -58,7 +58,7 @@ def parse_planners(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from shield.cache import DEFAULT_GAME, SETTINGS
+    from shield.games import DEFAULT_GAME, GAME_NAMES
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planners", type=parse_planners, default="dualshield,mbd", help="comma-separated planner names")
@@ -71,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
-    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME,
+    parser.add_argument("--game", choices=GAME_NAMES, default=DEFAULT_GAME,
                         help="HJ games of the planners' value functions: the paper's relative 1 s game, or the "
                         "lane-aware game solved to convergence (default %(default)s)")
     parser.add_argument("--t-hj", type=positive_number, default=None,
@@ -264,8 +264,9 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
     if suite not in ADVERSARIES and not any(uses_value_functions(name) for name in planners):
         return None
     from shield import load_value_functions
+    from shield.games import DEFAULT_GAME
 
-    grid, game, t_hj = planner_options.get("grid", "default"), planner_options.get("game", "paper"), planner_options.get("t_hj")
+    grid, game, t_hj = planner_options.get("grid", "default"), planner_options.get("game", DEFAULT_GAME), planner_options.get("t_hj")
     if suite in ADVERSARIES:
         load_value_functions(preset=grid, game=ADVERSARIES[suite])  # the adversary's game
     vfs = load_value_functions(preset=grid, game=game, t_hj=t_hj)

@@ -21,13 +21,6 @@ Zero unsafe rollouts in ``n`` independent ones bound the violation rate ``p`` by
 ``1 − (1 − confidence)^(1/n)`` at that confidence (``n = 14 000``: ``p ≤ 1e-3`` at
 ``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
 
-:func:`check_post_margin` is the same check for the posts: the EV drawn near the post line
-(posts on both sides of the opening), kept where the certificate's post value (every post's
-value, or the post row's) is ``≥ δ_post``, no HV,
-the shield (any ``(ego, hvs, posts, u_nom) -> result``) behind the same random nominal, and a
-rollout *unsafe* when the dual-circle clearance to a post went below 0 (the post game's
-failure set).
-
 :func:`reckless_nominal` is the nominal of the other check of the shield on its own
 (``benchmarks/reckless_shield.py``): one that crashes without it.
 """
@@ -194,97 +187,6 @@ def check_margin(vfs: Any, delta: float, n: int, seed: int | tuple[int, ...] = 0
         if clearance < best:
             best, worst = clearance, (ego, hv)
     return MarginCheck(float(delta), n, collisions, unsafe, drawn, best, worst)
-
-
-@dataclass(frozen=True)
-class PostMarginCheck:
-    """The outcome of :func:`check_post_margin`: ``rollouts`` from states with every post value
-    ``≥ delta``, ``unsafe`` those whose dual-circle clearance to a post went below 0, ``drawn``
-    states drawn to find them, the smallest clearance (m) and the start ``worst (4,)`` that
-    reached it."""
-
-    delta: float
-    rollouts: int
-    unsafe: int
-    drawn: int
-    min_clearance: float
-    worst: np.ndarray
-
-    def violation_bound(self, confidence: float = 1 - 1e-6) -> float:
-        """As :meth:`MarginCheck.violation_bound`."""
-        return violation_bound(self.unsafe, self.rollouts, confidence)
-
-
-def per_post_value(post_vf: Any, posts: np.ndarray) -> Any:
-    """``value(egos (n, 4)) -> (n,)``: the smallest of the single-post values over ``posts (P, 2)``
-    (the post game read post by post)."""
-    from shield.relative import post_relative_state
-
-    posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
-
-    def value(egos: np.ndarray) -> np.ndarray:
-        values = post_vf.value(post_relative_state(np.asarray(egos, np.float32)[:, None, :], posts[None]))
-        return np.asarray(values).min(axis=1)
-
-    return value
-
-
-def sample_post_states(value: Any, posts: np.ndarray, n: int, delta: float, rng: np.random.Generator,
-                       batch: int = 4096) -> tuple[np.ndarray, int]:
-    """``n`` EV states ``(n, 4)`` near ``posts (P, 2)`` with ``value(egos) ≥ δ`` (the
-    certificate's own post value: :func:`per_post_value`, or a post row's ``value``), and how
-    many were drawn: ``x`` within :data:`POST_X_MARGIN` of the posts, ``y`` on the road, any
-    heading and speed."""
-    posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
-    x_lo, x_hi = posts[:, 0].min() - POST_X_MARGIN, posts[:, 0].max() + POST_X_MARGIN
-    egos, drawn = [], 0
-    while sum(len(e) for e in egos) < n:
-        ego = np.column_stack([
-            rng.uniform(x_lo, x_hi, batch), rng.uniform(Y_MIN, Y_MAX, batch),
-            rng.uniform(-math.pi, math.pi, batch), rng.uniform(SPEED_MIN, SPEED_MAX, batch),
-        ])
-        egos.append(ego[np.asarray(value(ego)) >= delta])
-        drawn += batch
-    return np.concatenate(egos)[:n], drawn
-
-
-def post_rollout(shield: Any, ego: np.ndarray, posts: np.ndarray, steps: int, rng: np.random.Generator,
-                 substeps: int = 4) -> float:
-    """One closed-loop rollout among ``posts (P, 2)`` with no HV; the smallest dual-circle
-    clearance (m) to any post, checked ``substeps`` times a step."""
-    no_hvs = np.zeros((0, 4))
-    clearance = float(post_clearance_footprint(ego[None], posts).min())
-    nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
-    for k in range(steps):
-        if k % NOMINAL_HOLD_STEPS == 0:
-            nominal = rng.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
-        u = shield(ego, no_hvs, posts, nominal).control
-        for j in range(1, substeps + 1):
-            ego_t = held_control_flow(ego, u, DT * j / substeps, box=EV_CONTROL_BOX)
-            clearance = min(clearance, float(post_clearance_footprint(ego_t[None], posts).min()))
-        ego = ego_t
-    return clearance
-
-
-def check_post_margin(shield: Any, value: Any, posts: np.ndarray, delta: float, n: int, seed: int | tuple[int, ...] = 0,
-                      horizon_s: float = 5.0) -> PostMarginCheck:
-    """Run ``n`` rollouts of ``horizon_s`` of ``shield`` among ``posts`` from sampled states with
-    ``value(egos) ≥ δ`` (module docstring); ``value`` is the shield's post certificate
-    (:func:`per_post_value`, or :meth:`shield.post_row.PostRow.value`)."""
-    _check_request(delta, n)
-    posts = np.asarray(posts, dtype=float).reshape(-1, 2)
-    if len(posts) == 0:
-        raise ValueError("the post check needs at least one post")
-    rng = np.random.default_rng(seed)
-    egos, drawn = sample_post_states(value, posts, n, delta, rng)
-    steps = int(round(horizon_s / DT))
-    unsafe, best, worst = 0, math.inf, egos[0]
-    for ego in egos:
-        clearance = post_rollout(shield, ego, posts, steps, rng)
-        unsafe += clearance < 0.0
-        if clearance < best:
-            best, worst = clearance, ego
-    return PostMarginCheck(float(delta), n, unsafe, drawn, best, worst)
 
 
 def sample_certified_states(certified: Any, posts: np.ndarray, n: int, rng: np.random.Generator,

@@ -2,7 +2,7 @@
 
 ``dualshield precompute --grid {tiny,default,paper} [--game paper|lane]`` solves (or validates,
 when already cached) both value functions of the game — EV–HV (relative or lane-aware) and
-EV–post; for the lane game also the post row (:mod:`shield.post_row`) — and prints where the
+EV–post — and prints where the
 files are.
 """
 
@@ -14,14 +14,14 @@ from dualshield.cli import check_writable_directory, positive_number
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from shield.cache import DEFAULT_GAME, SETTINGS
     from shield.failure import FAILURE_SETS
+    from shield.games import DEFAULT_GAME, GAME_NAMES
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="grid preset (default: default)")
     parser.add_argument("--failure", choices=FAILURE_SETS, default="footprint", help="failure set (default: footprint)")
     parser.add_argument("--cache-dir", default=None, help="cache directory (default: $DUALSHIELD_CACHE_DIR or ~/.cache/dualshield)")
-    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME,
+    parser.add_argument("--game", choices=GAME_NAMES, default=DEFAULT_GAME,
                         help="paper (relative EV-HV and post games over --t-hj) or lane (lane-aware, converged); default %(default)s")
     parser.add_argument("--t-hj", type=positive_number, default=None, help="paper game horizon in s (default: the paper's 1 s)")
     parser.add_argument("--force", action="store_true", help="recompute even if a valid file is cached")
@@ -31,26 +31,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from shield.cache import check_setting, load_or_compute
+    from shield.games import GAMES
     from shield.paths import cache_directory
-    from shield.precompute import DEFAULT_SOLVERS
 
     check_setting(args.game, args.t_hj)
     check_writable_directory(cache_directory(args.cache_dir), "--cache-dir")
-    converged = args.game == "lane"
-    for game in (("lane", "post") if converged else ("hv", "post")):
+    game = GAMES[args.game]
+    for problem, solver in ((game.hv, game.solver), ("post", "hj")):
         vf = load_or_compute(
-            game, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force,
-            t_hj=args.t_hj, converged=converged, solver=DEFAULT_SOLVERS[args.game] if game != "post" else "hj",
+            problem, args.grid, args.failure, cache_dir=args.cache_dir, progress=not args.no_progress,
+            force=args.force, t_hj=args.t_hj, converged=game.converged, solver=solver,
         )
         meta = vf.metadata
         horizon = (f"converged after {meta['converged_after_s']:g} s (max |dV| {meta['residual']:.2g})"
                    if meta["t_hj"] is None else f"T_hj {meta['t_hj']:g} s")
-        print(f"{game}: {meta['path']}  (grid {tuple(vf.shape)}, {meta['accuracy']}, {horizon}, "
+        print(f"{problem}: {meta['path']}  (grid {tuple(vf.shape)}, {meta['accuracy']}, {horizon}, "
               f"computed in {meta['compute_seconds']} s)")
-    if converged:  # the lane DualShield's shield checks the posts by the row's value
-        from shield.post_row import load_post_row
-
-        meta = load_post_row(args.grid, cache_dir=args.cache_dir, progress=not args.no_progress, force=args.force).vf.metadata
-        print(f"post row: {meta['path']}  (grid {tuple(meta['grid']['shape'])}, converged after "
-              f"{meta['converged_after_s']:g} s (max |dV| {meta['residual']:.2g}), computed in {meta['compute_seconds']} s)")
     return 0

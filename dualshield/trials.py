@@ -79,9 +79,10 @@ def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[
 
 
 @functools.lru_cache(maxsize=None)
-def worst_case_policy(grid: str = "default", game: str = "paper") -> Any:
-    """The HJ-optimal adversary of ``game`` (``"paper"``: its 1 s relative game; ``"lane"``) on
-    the value functions of ``grid`` (built and cached on first use).
+def worst_case_policy(grid: str, game: str) -> Any:
+    """The HJ-optimal adversary of ``game`` (:data:`ADVERSARIES` names each mode's: ``"paper"``,
+    its 1 s relative game; ``"lane"``) on the value functions of ``grid`` (built and cached on
+    first use).
 
     Memoised per process: a benchmark worker loads the grid once, not once per trial.
     """

@@ -119,7 +119,7 @@ def _seeds(master_seed: int, configs: int, trials: int) -> set[int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
-    from shield.cache import DEFAULT_GAME, SETTINGS
+    from shield.games import DEFAULT_GAME, GAME_NAMES
     from shield.grids import PRESET_NAMES
 
     parser.add_argument("--planner", choices=planner_names(), default="dualshield", help="planner to tune")
@@ -134,7 +134,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help=f"results directory (default {DEFAULT_OUT}/<planner>)")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
-    parser.add_argument("--game", choices=SETTINGS, default=DEFAULT_GAME, help="HJ games of the planner's value functions (default %(default)s)")
+    parser.add_argument("--game", choices=GAME_NAMES, default=DEFAULT_GAME, help="HJ games of the planner's value functions (default %(default)s)")
     parser.add_argument("--t-hj", type=positive_number, default=None, help="horizon in s of the paper game (default 1 s)")
     parser.add_argument("--list", action="store_true", help="list the planner's tunable parameters and exit")
     parser.add_argument("--table-only", action="store_true", help="redraw the table from --out and exit")

@@ -51,10 +51,6 @@ class CostWeights:
             turn at once. Behind a sound certificate the EV must wait for its gap, and the
             paper's cost would let it wait rolling past the opening, or turned north, where the
             heading error is half that of facing west but the U-turn is a half turn farther.
-        opening_stop_decel: with ``d > 0`` (m/s²) ``J_wait`` charges where the EV would come to
-            rest braking at ``d``, ``p_x + cos θ v² / (2 d)``, instead of ``p_x``: a plan is
-            charged for speeding toward ``x_open`` before it is too late to stop there. ``0``:
-            ``p_x`` itself.
         gamma, lambda_s, safety_threshold: safety penalty ``λ_s Σ γ max(s_0 − s, 0)`` (HJ value
             or clearance ``s``, threshold ``s_0``).
     """
@@ -72,7 +68,6 @@ class CostWeights:
     gamma_opening: float = 0.0
     opening_x: float = OPENING_X_MIN + 1.0
     gamma_edge: float = 0.0
-    opening_stop_decel: float = 0.0
     gamma: float = 10.0
     lambda_s: float = 1.0
     safety_threshold: float = 0.0
@@ -81,18 +76,10 @@ class CostWeights:
         if len(self.q_diag) != 4 or len(self.goal) != 4:
             raise ValueError("q_diag and goal must have 4 entries ([px, py, θ, v])")
         if min(self.q_diag) < 0 or min(self.w_goal, self.w_reg, self.gamma, self.lambda_s, self.gamma_opening,
-                                       self.gamma_edge, self.opening_stop_decel) < 0:
+                                       self.gamma_edge) < 0:
             raise ValueError("cost weights must be non-negative")
         if not self.y_min < self.y_max:
             raise ValueError(f"need y_min < y_max, got {self.y_min}, {self.y_max}")
-
-
-def opening_reference_x(px: Any, theta: Any, v: Any, weights: CostWeights, xp: Any = jnp) -> Any:
-    """The ``x`` that ``J_wait`` holds against ``x_open``: ``p_x``, or with ``opening_stop_decel``
-    the stopping point ``p_x + cos θ v² / (2 d)`` (``xp``: ``jax.numpy``, numpy or casadi)."""
-    if not weights.opening_stop_decel:
-        return px
-    return px + xp.cos(theta) * v**2 / (2.0 * weights.opening_stop_decel)
 
 
 def goal_cost(states: Array, weights: CostWeights) -> Array:
@@ -136,7 +123,7 @@ def performance_cost(controls: Array, states: Array, weights: CostWeights) -> Ar
     boundary = weights.gamma_b * (jnp.maximum(0.0, py - weights.y_max) ** 2 + jnp.maximum(0.0, weights.y_min - py) ** 2)
     spin = weights.gamma_spin * omega**2 * jnp.exp(-weights.c_v * v**2)
     wait = jnp.maximum(0.0, py) * (
-        weights.gamma_opening * jnp.maximum(0.0, weights.opening_x - opening_reference_x(px, theta, v, weights))
+        weights.gamma_opening * jnp.maximum(0.0, weights.opening_x - px)
         + weights.gamma_edge * jnp.maximum(0.0, jnp.sin(theta))
     )
     return jnp.sum(weights.w_goal * goal + weights.w_reg * (rule + boundary + spin + wait), axis=-1)

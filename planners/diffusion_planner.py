@@ -1,19 +1,17 @@
-"""Receding-horizon model-based diffusion (Alg. 1): DualShield and the MBD baseline.
+"""Receding-horizon model-based diffusion (Alg. 1), the planner DualShield and MBD share.
 
 One class, :class:`DiffusionPlanner`, parameterised by its safety term and an optional
 shield. The first plan denoises ``N_d`` steps from ``N(0, I)``; every later plan warm-starts
 from the previous nominal sequence shifted one step and noised to level ``N_ws``. The first
-nominal control goes through the shield (DualShield) or straight to the environment (MBD).
-
-- :func:`make_dualshield`: HJ-guided cost + CBVF-QP shield on the first control.
-- :func:`make_mbd`: distance-penalty cost, no shield.
+nominal control goes through the shield (DualShield, :mod:`planners.dualshield`) or straight to
+the environment (MBD, :mod:`planners.mbd`).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields, replace
-from typing import Any, Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -25,8 +23,7 @@ from highway_uturn.kinematics import clip_control, effective_acceleration, speed
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, to_normalised, warm_start
-from planners.lookahead import FALLBACKS, choose_proposal
-from shield.games import LANE_VALUE_MARGIN
+from shield.base import Shield
 
 
 def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
@@ -66,45 +63,21 @@ class PlannerOptions:
         guidance_posts: how many posts, nearest to the EV now, a cost that queries posts one
             by one considers (MBD's clearance penalty; DualShield with a custom ``values_fn``).
             Ours: the horizon covers a few metres; farther posts cannot be reached.
-        shield_posts: how many nearest posts the shield constrains (paper: 3); passed to
-            the default filter of :func:`make_dualshield`.
         post_field_spacing, post_field_headings: lattice of the world-frame post field that
-            DualShield's HJ guidance queries for all posts at once (:mod:`shield.post_field`;
-            ours, docs/value_functions.md "Post field"): position spacing (m) and heading nodes.
+            the HJ guidance queries for all posts at once (:mod:`shield.post_field`).
         proposal_speeds: cruise speeds (m/s) of the scripted U-turns started now that every
             denoising step costs as fixed candidates, with braking to a stop
-            (:func:`planners.scripted.uturn_proposals`); ``()`` none (the paper's). Ours: behind
-            a sound certificate the EV must wait and then take a gap within a step or two, and
-            a sampler around a turn-now or wait-now guess finds neither reliably.
-        lookahead_steps: with a backup-verified shield, propose the nominal's first control
-            only if the shield accepts its first ``lookahead_steps`` controls as one sequence
-            (a library manoeuvre after them verified against every in-lane HV motion from
-            now), else the first such U-turn of the proposals, else the wait
-            (:mod:`planners.lookahead`); ``0`` off. Ours, behind the backup shield: a turn it
-            refuses half-way makes the EV roll on while it waits.
-        lookahead_fallback: what the look-ahead proposes when neither the nominal nor a
-            proposal turn is committed: ``"wait"`` (braking to a stop) or ``"nominal"`` (the
-            nominal, checked by the shield step by step as without the look-ahead).
+            (:func:`planners.scripted.uturn_proposals`); ``()`` none.
     """
 
     guidance_posts: int = 4
-    shield_posts: int = 3
     post_field_spacing: float = 0.2
     post_field_headings: int = 32
     proposal_speeds: tuple[float, ...] = ()
-    lookahead_steps: int = 0
-    lookahead_fallback: str = "wait"
 
     def __post_init__(self) -> None:
-        if self.guidance_posts < 0 or self.shield_posts < 0:
-            raise ValueError("post counts must be >= 0")
-        if self.lookahead_steps < 0:
-            raise ValueError(f"lookahead_steps must be >= 0, got {self.lookahead_steps}")
-        if self.lookahead_fallback not in FALLBACKS:
-            raise ValueError(f"lookahead_fallback must be one of {FALLBACKS}, got {self.lookahead_fallback!r}")
-        if self.lookahead_steps and not self.proposal_speeds:
-            raise ValueError("lookahead_steps needs proposal_speeds: without the turns and the wait to fall "
-                             "back on, the look-ahead has nothing to choose")
+        if self.guidance_posts < 0:
+            raise ValueError(f"guidance_posts must be >= 0, got {self.guidance_posts}")
         speeds = tuple(float(c) for c in self.proposal_speeds)
         if not all(SPEED_MIN < c <= SPEED_MAX for c in speeds):
             raise ValueError(f"proposal_speeds must lie in ({SPEED_MIN}, {SPEED_MAX}] m/s, got {self.proposal_speeds}")
@@ -125,8 +98,8 @@ class DiffusionPlanner:
         weights: cost weights.
         safety: safety term of the cost: ``"hj"``, ``"distance"`` or ``"none"``.
         value_functions: the HJ value functions (required for ``safety="hj"``).
-        shield: ``shield(ego, hvs, posts, u_nom) -> FilterResult`` with ``.control``, or ``None``.
-        options: post counts.
+        shield: a :class:`shield.base.Shield` on the first control, or ``None``.
+        options: :class:`PlannerOptions`.
         values_fn: batched world-value query. By default the HJ term fixes each HV's speed
             once per step (``shield.value_function.fix_hv_speeds``: the constant-velocity HVs
             keep it over the horizon) and queries the 4D sections
@@ -143,7 +116,7 @@ class DiffusionPlanner:
         weights: CostWeights = CostWeights(),
         safety: str = "hj",
         value_functions: Any = None,
-        shield: Callable[..., Any] | None = None,
+        shield: Shield | None = None,
         options: PlannerOptions = PlannerOptions(),
         values_fn: WorldValuesFn | None = None,
     ) -> None:
@@ -156,9 +129,6 @@ class DiffusionPlanner:
         self.value_functions = value_functions
         self.shield = shield
         self.options = options
-        if options.lookahead_steps and not hasattr(shield, "accepts"):
-            raise ValueError("options.lookahead_steps needs a backup-verified shield (shield.backup.BackupShield), "
-                             f"got {type(shield).__name__}")
         self._fix_speeds = safety == "hj" and values_fn is None
         if self._fix_speeds:
             from shield.value_function import fixed_speed_world_values
@@ -180,7 +150,7 @@ class DiffusionPlanner:
         read_observation(observation)
         self._key = jax.random.PRNGKey(int(seed))
         self._z_prev = None
-        if hasattr(self.shield, "reset"):  # a shield that keeps a manoeuvre between steps
+        if self.shield is not None:
             self.shield.reset()
 
     def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
@@ -266,28 +236,21 @@ class DiffusionPlanner:
         t_plan = time.perf_counter()
 
         nominal = np.asarray(result.controls, dtype=float)
-        diagnostics = None
-        action, proposed_by = nominal[0].copy(), "nominal"
+        shielded = None
+        action = nominal[0].copy()
         if self.shield is not None:
-            if self.options.lookahead_steps:
-                action, proposed_by = choose_proposal(self.shield, ego, hvs, posts, nominal,
-                                                      None if proposals is None else np.asarray(proposals, float),
-                                                      self.options.lookahead_steps,
-                                                      self.options.lookahead_fallback)
-            # All posts: the filter picks its nearest ones itself and labels them by row.
-            diagnostics = self.shield(ego, hvs, posts, action)
-            action = np.asarray(diagnostics.control, dtype=float).copy()
+            shielded = self.shield(ego, hvs, posts, action)  # all posts: a shield picks the ones it needs
+            action = np.asarray(shielded.control, dtype=float).copy()
         t_end = time.perf_counter()
         record = PlanRecord(
             nominal_controls=nominal,
             nominal_states=np.asarray(result.states, dtype=float),
             candidate_states=np.asarray(result.candidate_states, dtype=float),
             executed_control=action.copy(),
-            shield=diagnostics,
+            shield=shielded,
             timings={"diffusion": t_plan - t_start, "shield": t_end - t_plan, "total": t_end - t_start},
             info={
                 "denoising_steps": n_steps,
-                "proposed_by": proposed_by,
                 "nominal_cost": float(result.cost),
                 "nominal_safety_margin": float(result.safety),
                 "step_cost": np.asarray(result.step_cost)[:n_steps],
@@ -295,171 +258,3 @@ class DiffusionPlanner:
             },
         )
         return action, record
-
-
-def _config_with(config: DiffusionConfig | None, overrides: Mapping[str, Any]) -> DiffusionConfig:
-    """``config`` (default: ``DiffusionConfig()``) with ``overrides``; an unknown name raises ``ValueError``."""
-    config = config or DiffusionConfig()
-    unknown = sorted(set(overrides) - {f.name for f in fields(DiffusionConfig)})
-    if unknown:
-        raise ValueError(f"unknown diffusion option(s) {unknown}")
-    return replace(config, **overrides) if overrides else config
-
-
-def make_dualshield(
-    value_functions: Any = None,
-    shield: Callable[..., Any] | None = None,
-    *,
-    config: DiffusionConfig | None = None,
-    weights: CostWeights = CostWeights(),
-    options: PlannerOptions = PlannerOptions(),
-    grid: str = "default",
-    game: str = "paper",
-    t_hj: float | None = None,
-    solver: str | None = None,
-    k_alpha: float | None = None,
-    value_margin: float | None = None,
-    post_value_margin: float | None = None,
-    sampled_shield: bool = False,
-    decay: float | None = None,
-    post_decay: float | None = None,
-    post_row: Any = None,
-    backup: bool = False,
-    backup_fallback: str = "nearest_stop",
-    values_fn: WorldValuesFn | None = None,
-    **config_overrides: Any,
-) -> DiffusionPlanner:
-    """DualShield: HJ-guided diffusion + CBVF-QP shield on the first control.
-
-    ``value_functions`` default to ``shield.load_value_functions(preset=grid, game=game,
-    t_hj=t_hj, solver=solver)`` (built and cached on first use; ``game`` ``"paper"`` or
-    ``"lane"``, ``t_hj=None`` the paper's 1 s horizon, ``solver=None`` the game's default);
-    ``shield`` defaults to ``SafetyFilter.from_value_functions(value_functions,
-    n_posts=options.shield_posts)`` with ``k_alpha``, ``value_margin`` and ``post_value_margin``
-    where given, wrapped in :class:`shield.sampled.SampledDataFilter` (with ``decay``, ``post_decay`` and
-    ``post_row``, a :class:`shield.post_row.PostRow` for the posts' certificate) if
-    ``sampled_shield`` (the lane game only), and that in :class:`shield.backup.BackupShield` if
-    ``backup`` (the control executed only with a verified manoeuvre after it; ``backup_fallback``
-    its :attr:`shield.backup.BackupShield.fallback`).
-    ``config_overrides`` (e.g. ``n_samples=200``)
-    replace fields of ``config``; an unknown name raises ``ValueError``. On the lane game
-    :func:`make_dualshield_lane` holds the settings that work behind its certificate.
-    """
-    if value_functions is None:
-        from shield import load_value_functions
-
-        value_functions = load_value_functions(preset=grid, game=game, t_hj=t_hj, solver=solver)
-    if shield is None:
-        from shield.filter import SafetyFilter
-
-        given = {"k_alpha": k_alpha, "value_margin": value_margin, "post_value_margin": post_value_margin}
-        kwargs = {name: value for name, value in given.items() if value is not None}
-        shield = SafetyFilter.from_value_functions(value_functions, n_posts=options.shield_posts, **kwargs)
-        if sampled_shield:
-            from shield.sampled import SampledDataFilter
-
-            shield = SampledDataFilter(shield, decay=decay, post_decay=post_decay, post_row=post_row)
-        if backup:
-            from shield.backup import BackupShield
-
-            shield = BackupShield(shield, fallback=backup_fallback)
-    return DiffusionPlanner(
-        "dualshield",
-        _config_with(config, config_overrides),
-        weights,
-        safety="hj",
-        value_functions=value_functions,
-        shield=shield,
-        options=options,
-        values_fn=values_fn,
-    )
-
-
-# MBD's clearance penalty charges γ max(d_safe − l, 0) with d_safe = 0.3 m (ours; the paper's
-# form is d_safe = 0, which charges only penetration, so a plan grazing an HV at 1 cm costs
-# nothing): chosen by `dualshield tune` on held-out master seeds 1 and 2 (docs/results.md, "Tuning").
-MBD_WEIGHTS = CostWeights(safety_threshold=0.3)
-
-
-def make_mbd(
-    *,
-    config: DiffusionConfig | None = None,
-    weights: CostWeights = MBD_WEIGHTS,
-    options: PlannerOptions = PlannerOptions(),
-    **config_overrides: Any,
-) -> DiffusionPlanner:
-    """The paper's MBD baseline: the same diffusion and warm start, distance penalty, no shield;
-    its penalty keeps a safety distance (:data:`MBD_WEIGHTS`).
-
-    ``config_overrides`` replace fields of ``config`` as in :func:`make_dualshield`.
-    """
-    return DiffusionPlanner(
-        "mbd", _config_with(config, config_overrides), weights, safety="distance", options=options
-    )
-
-
-# DualShield behind the lane certificate (ours; docs/planners.md, "Behind the lane certificate"):
-# guidance that charges values below the shield's margin δ (``s_0 = δ``) at a weight that
-# outweighs the goal term; J_wait against rolling west past the opening while waiting; and the
-# two manoeuvres of a certified U-turn, waiting and turning now, as proposals.
-LANE_WEIGHTS = CostWeights(gamma=100.0, safety_threshold=LANE_VALUE_MARGIN, gamma_opening=50.0, gamma_edge=50.0)
-LANE_OPTIONS = PlannerOptions(proposal_speeds=(0.5, 1.0, 2.0, 3.0))
-LANE_POST_VALUE_MARGIN = 0.1  # m; see docs/planners.md
-# The sampled-data shield lets h = V − δ fall by at most this share per hold: at 1 (down to δ in
-# one hold) the EV rides the margin, where the interpolant's off-node error shows most often
-# (docs/value_functions.md, "The certificate DualShield uses").
-LANE_DECAY = 0.2
-
-
-def make_dualshield_lane(
-    value_functions: Any = None,
-    shield: Callable[..., Any] | None = None,
-    *,
-    config: DiffusionConfig | None = None,
-    weights: CostWeights = LANE_WEIGHTS,
-    options: PlannerOptions = LANE_OPTIONS,
-    grid: str = "default",
-    solver: str | None = None,
-    value_margin: float | None = None,
-    post_value_margin: float = LANE_POST_VALUE_MARGIN,
-    decay: float = LANE_DECAY,
-    post_decay: float | None = None,
-    post_row: bool = True,
-    backup: bool = True,
-    backup_fallback: str = "nearest_stop",
-    value_filter: bool = False,
-    values_fn: WorldValuesFn | None = None,
-    **config_overrides: Any,
-) -> DiffusionPlanner:
-    """DualShield on the lane game (``dualshield ... --game lane``): :func:`make_dualshield` with
-    the lane certificate's value functions (``solver=None``: the game's default, the one-hold
-    programme) in the guidance, the cost and proposals of :data:`LANE_WEIGHTS` and
-    :data:`LANE_OPTIONS`, and the backup-verified shield (:class:`shield.backup.BackupShield`)
-    on the executed control: the lattice values guide, a verified manoeuvre certifies
-    (docs/shield_filter.md, "The backup-verified shield"); ``backup_fallback`` is its
-    :attr:`shield.backup.BackupShield.fallback`.
-
-    ``value_filter=True`` puts the sampled-data filter on the value functions
-    (:class:`shield.sampled.SampledDataFilter`, with ``decay``, the share of ``V − δ`` one hold
-    may lose, and ``post_decay``) before the backup shield (or alone, ``backup=False``);
-    ``post_row``: that filter checks the posts by the row's value function
-    (:func:`shield.post_row.load_post_row` on ``grid``'s lattice, built and cached on first
-    use) instead of post by post."""
-    if not value_filter:
-        if not backup:
-            raise ValueError("value_filter=False leaves no shield: it needs backup=True")
-        if shield is None:
-            from shield.backup import BackupShield
-
-            shield = BackupShield(fallback=backup_fallback)
-    row = None
-    if post_row and shield is None and value_filter:
-        from shield.post_row import load_post_row
-
-        row = load_post_row(grid)
-    return make_dualshield(
-        value_functions, shield, config=config, weights=weights, options=options, grid=grid, game="lane",
-        solver=solver, value_margin=value_margin, post_value_margin=post_value_margin, sampled_shield=True,
-        decay=decay, post_decay=post_decay, post_row=row, backup=backup, backup_fallback=backup_fallback,
-        values_fn=values_fn, **config_overrides,
-    )

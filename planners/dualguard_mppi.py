@@ -47,10 +47,9 @@ from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DEFAULT_N_RECORD, CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
-from shield.cache import DEFAULT_GAME
+from shield.games import DEFAULT_GAME
 from shield.constraints import constraint_terms, critical_constraint
 from shield.control import box_maximiser
-from shield.post_row import world_value_and_grad
 
 
 @dataclass(frozen=True)
@@ -122,28 +121,16 @@ class MPPIConfig:
 # --- the HJ guard --------------------------------------------------------------------------
 
 
-def guard_constraint(
-    vfs: Any, ego: Array, hvs: Array, posts: Array, n_posts: int | None = None, post_row: Any = None
-) -> tuple[Array, Array]:
+def guard_constraint(vfs: Any, ego: Array, hvs: Array, posts: Array, n_posts: int | None = None) -> tuple[Array, Array]:
     """The most critical constraint at EV states ``ego (..., 4)``: ``(V_min (...), L_GA V (..., 2))``.
 
     ``V_min`` is the minimum HJ value over every HV of ``hvs (M, 4)`` and the posts of
     ``posts (P, 2)`` — all of them, or with ``n_posts`` (static) the ``n_posts`` nearest to
     each state (:func:`shield.constraints.constraint_terms`); ``L_GA V`` is that constraint's
-    sensitivity to ``[w, a]``. With ``post_row`` (the post row's value function,
-    :attr:`shield.post_row.PostRow.vf`, solved for these ``posts``) the posts are one
-    constraint, the row's, instead of one per post. With no HV and no post: ``(+inf, 0)``.
+    sensitivity to ``[w, a]``. With no HV and no post: ``(+inf, 0)``.
     """
-    if post_row is None:
-        terms = constraint_terms(vfs.hv, vfs.post, ego, hvs, posts, n_posts)
-        values, lga = terms.values, terms.lga
-    else:
-        terms = constraint_terms(vfs.hv, vfs.post, ego, hvs, posts, 0)
-        v_row, dv_row = world_value_and_grad(post_row, ego)
-        # The unicycle's controls drive θ and v alone: L_GA V = (∂V/∂θ, ∂V/∂v).
-        values = jnp.concatenate([terms.values, v_row[..., None]], axis=-1)
-        lga = jnp.concatenate([terms.lga, dv_row[..., None, 2:4]], axis=-2)
-    v_min, lga, _ = critical_constraint(values, lga)
+    terms = constraint_terms(vfs.hv, vfs.post, ego, hvs, posts, n_posts)
+    v_min, lga, _ = critical_constraint(terms.values, terms.lga)
     return v_min, lga
 
 
@@ -181,14 +168,12 @@ def guarded_rollouts(
     dt: float = DT,
     box: ControlBox = EV_CONTROL_BOX,
     n_posts: int | None = None,
-    post_row: Any = None,
 ) -> GuardedRollouts:
     """Roll ``sampled (K, N, 2)`` physical controls out from ``x0 (4,)`` under the HJ guard.
 
     ``hv_states (N, M, 4)`` are the HVs at the times ``0, dt, …, (N−1) dt`` the controls
     start from; ``posts (P, 2)``, of which the ``n_posts`` nearest to each rollout state
-    count (all with ``None``), or the post row's value function ``post_row`` for all of them
-    (:func:`guard_constraint`). One ``lax.scan`` over time; every step queries all
+    count (all with ``None``) (:func:`guard_constraint`). One ``lax.scan`` over time; every step queries all
     ``K × (M + n_posts)`` values at once.
     """
     sampled = jnp.clip(sampled, jnp.asarray(box.low, sampled.dtype), jnp.asarray(box.high, sampled.dtype))
@@ -196,7 +181,7 @@ def guarded_rollouts(
 
     def step(state: Array, inputs: tuple[Array, Array]):
         u_sampled, hvs_t = inputs  # (K, 2), (M, 4)
-        v_min, lga = guard_constraint(vfs, state, hvs_t, posts, n_posts, post_row)
+        v_min, lga = guard_constraint(vfs, state, hvs_t, posts, n_posts)
         unsafe = v_min < threshold
         u = jnp.where(unsafe[:, None], safe_control(lga, u_sampled, box), u_sampled)
         nxt = unicycle_step(state, u, dt, box, xp=jnp)
@@ -259,7 +244,6 @@ def _mppi_step_impl(
     hvs: Array,
     posts: Array,
     vfs: Any,
-    post_row: Any,
     key: Array,
     n_iterations: Array,
 ) -> MPPIStep:
@@ -283,7 +267,6 @@ def _mppi_step_impl(
         z = jnp.clip(jnp.concatenate([z_bar[None], z_bar[None] + eps], axis=0), -1.0, 1.0)
         roll = guarded_rollouts(
             vfs, x0, to_physical(z, box), hv_states, posts, config.threshold, config.dt, box, config.n_posts,
-            post_row,
         )
         total = cost(roll.controls, roll.states, scene).total
         weights = normalised_weights(total, config.temperature, config.std_floor)
@@ -296,7 +279,7 @@ def _mppi_step_impl(
 
     controls = to_physical(z_new, box)
     states = unicycle_rollout(x0, controls)
-    v_now, lga_now = guard_constraint(vfs, x0, hvs, posts, config.n_posts, post_row)
+    v_now, lga_now = guard_constraint(vfs, x0, hvs, posts, config.n_posts)
     active = v_now < config.threshold
     executed = jnp.where(active, safe_control(lga_now, controls[0], box), controls[0])
     return MPPIStep(
@@ -317,21 +300,20 @@ def _mppi_step_impl(
 def make_mppi_step(
     config: MPPIConfig, cost: CostFn, safety: str = "none"
 ) -> Callable[..., MPPIStep]:
-    """A jitted ``step(z_mean (N,2), x0 (4,), hvs (M,4), posts (P,2), vfs, key, n_iterations, post_row=None)``.
+    """A jitted ``step(z_mean (N,2), x0 (4,), hvs (M,4), posts (P,2), vfs, key, n_iterations)``.
 
     ``z_mean`` is the current mean in normalised space (already shifted for a warm start);
     ``n_iterations`` is traced, so cold and warm steps share one compilation (one per
     ``(M, P)``). ``vfs`` is a :class:`shield.value_function.SafetyValueFunctions` (an
     argument, so new value functions do not recompile). ``safety`` says whether ``cost``
-    reads the value functions from the scene (``"hj"``). ``post_row``: the post row's value
-    function for the guard (:func:`guard_constraint`), or ``None``. Cached on its arguments.
+    reads the value functions from the scene (``"hj"``). Cached on its arguments.
     """
     impl = functools.partial(_mppi_step_impl, config, cost, safety)
 
     @jax.jit
-    def step(z_mean, x0, hvs, posts, vfs, key, n_iterations, post_row=None) -> MPPIStep:
+    def step(z_mean, x0, hvs, posts, vfs, key, n_iterations) -> MPPIStep:
         n = jnp.maximum(jnp.asarray(n_iterations, jnp.int32), 1)
-        return impl(jnp.asarray(z_mean), jnp.asarray(x0), jnp.asarray(hvs), jnp.asarray(posts), vfs, post_row, key, n)
+        return impl(jnp.asarray(z_mean), jnp.asarray(x0), jnp.asarray(hvs), jnp.asarray(posts), vfs, key, n)
 
     return step
 
@@ -352,10 +334,6 @@ class DualGuardMPPIPlanner:
             the guard and the filter, as in the reference), ``"none"`` (``J_perf`` only) or
             ``"hj"`` (DualShield's HJ guidance; an ablation).
         values_fn: batched world-value query for ``safety="hj"`` (tests pass stand-ins).
-        post_row: :class:`shield.post_row.PostRow`, or ``None``: the guard and the switch read
-            the posts as one obstacle by the row's value function instead of post by post
-            (the per-post values certify no row, docs/value_functions.md); for observed posts
-            other than the row's they fall back on the posts one by one, with a warning.
 
     After :meth:`act`, :attr:`last_step` holds the device-side :class:`MPPIStep` (all
     rollouts, for diagnostics and tests) and :attr:`last_posts` the posts it considered.
@@ -370,7 +348,6 @@ class DualGuardMPPIPlanner:
         weights: CostWeights = CostWeights(),
         safety: str = "distance",
         values_fn: WorldValuesFn | None = None,
-        post_row: Any = None,
     ) -> None:
         if not (hasattr(value_functions, "hv") and hasattr(value_functions, "post")):
             raise ValueError("value_functions must have the value functions .hv and .post")
@@ -378,8 +355,6 @@ class DualGuardMPPIPlanner:
         self.config = config
         self.weights = weights
         self.safety = safety
-        self.post_row = post_row
-        self._row_warned = False
         self._step = make_mppi_step(config, make_cost(weights, safety, values_fn), safety)
         self._key: Array | None = None
         self._z_prev: Array | None = None
@@ -405,12 +380,7 @@ class DualGuardMPPIPlanner:
             z_mean, n_iter = jnp.zeros((self.config.horizon, 2)), self.config.n_iterations_cold
         else:
             z_mean, n_iter = warm_start_shift(self._z_prev), self.config.n_iterations
-        row = None
-        if self.post_row is not None:
-            usable = self.post_row.usable_for(posts, warn=not self._row_warned)
-            self._row_warned = self._row_warned or not usable
-            row = self.post_row.vf if usable else None
-        out = self._step(z_mean, ego, hvs, posts, self.value_functions, key, n_iter, row)
+        out = self._step(z_mean, ego, hvs, posts, self.value_functions, key, n_iter)
         out = jax.block_until_ready(out)
         self._z_prev = out.z
         self.last_step = out
@@ -452,13 +422,10 @@ def make_dualguard_mppi(
     game: str = DEFAULT_GAME,
     t_hj: float | None = None,
     values_fn: WorldValuesFn | None = None,
-    post_row: bool = False,
     **config_overrides: Any,
 ) -> DualGuardMPPIPlanner:
     """DualGuard-MPPI; ``value_functions`` default to ``load_value_functions(preset=grid,
     game=game, t_hj=t_hj)`` (``game`` ``"paper"`` or ``"lane"``; ``t_hj=None``: the paper's 1 s horizon).
-    ``post_row``: the guard reads the posts by the post row's value function
-    (:func:`shield.post_row.load_post_row` on ``grid``'s lattice, built and cached on first use).
 
     ``config_overrides`` (e.g. ``n_samples=200``, ``threshold=0.1``) replace fields of
     ``config``; an unknown name raises ``ValueError``.
@@ -473,9 +440,4 @@ def make_dualguard_mppi(
         from shield import load_value_functions
 
         value_functions = load_value_functions(preset=grid, game=game, t_hj=t_hj)
-    row = None
-    if post_row:
-        from shield.post_row import load_post_row
-
-        row = load_post_row(grid)
-    return DualGuardMPPIPlanner(value_functions, config, weights, safety, values_fn, row)
+    return DualGuardMPPIPlanner(value_functions, config, weights, safety, values_fn)

@@ -85,7 +85,7 @@ from highway_uturn.constants import (
 )
 from highway_uturn.geometry import circle_centres
 from highway_uturn.kinematics import flow_displacement
-from planners.costs import CostWeights, opening_reference_x
+from planners.costs import CostWeights
 
 STATE_DIM = 4
 CONTROL_DIM = 2
@@ -215,7 +215,7 @@ def state_cost(state: Any, config: NMPCConfig, xp: Any = np) -> Any:
     wait = 0.0
     if w.gamma_opening or w.gamma_edge:
         wait = smooth_max0(py, eps, xp) * (
-            w.gamma_opening * smooth_max0(w.opening_x - opening_reference_x(px, theta, v, w, xp), eps, xp)
+            w.gamma_opening * smooth_max0(w.opening_x - px, eps, xp)
             + w.gamma_edge * smooth_max0(xp.sin(theta), eps, xp)
         )
     return w.w_goal * goal + w.w_reg * (rule + boundary + wait)

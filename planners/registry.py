@@ -12,10 +12,12 @@ Every other option goes to the factory as is (an unknown one raises ``ValueError
 Factories are ``"module:function"`` paths imported on first use, so building one planner
 does not load the others' dependencies (CasADi, the value functions).
 
-A planner's *tunable parameters* (:func:`tunable_parameters`) are read off its factory: the
-fields of the config dataclasses it takes (``DiffusionConfig``, ``MPPIConfig``,
-``NMPCConfig``, ``CostWeights``, ...) and its plain keywords (DualShield's ``k_alpha``), by the
-rules and names of :mod:`planners.tunables`; the shared options above are not among them.
+A planner's *tunable parameters* (:func:`tunable_parameters`) are, for a planner with presets
+(DualShield: one :class:`planners.dualshield.DualShieldSettings` per game), the fields of the
+game's preset; for the others they are read off the factory: the fields of the config
+dataclasses it takes (``DiffusionConfig``, ``MPPIConfig``, ``NMPCConfig``, ``CostWeights``, ...)
+and its plain keywords, by the rules and names of :mod:`planners.tunables`; the shared options
+above are not among them.
 ``make_planner(name, params={"gamma": 5.0})`` builds the planner with those values and every
 other at its default; :func:`parse_parameters` reads them from text (``dualshield tune``).
 """
@@ -23,11 +25,11 @@ other at its default; :func:`parse_parameters` reads them from text (``dualshiel
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Mapping
 
 from planners.base import Planner
-from planners.tunables import Tunable, factory_arguments, tunables_of
+from planners.tunables import Tunable, factory_arguments, settings_tunables, tunables_of
 
 SHARED_OPTIONS = ("grid", "game", "t_hj", "n_samples")  # passed by make_planner where they apply
 
@@ -36,32 +38,27 @@ SHARED_OPTIONS = ("grid", "game", "t_hj", "n_samples")  # passed by make_planner
 class PlannerEntry:
     """How to build a planner and which shared options apply to it.
 
-    ``by_game``: a factory per HJ game where the planner's settings depend on the game (the
-    factory then fixes the game itself and is not passed ``game``); other games use ``factory``.
+    ``presets``: for a planner whose settings are one preset per HJ game, ``"module:function"``
+    (or the function) ``game -> settings``; its factory takes ``game`` and the settings' fields
+    by name (:func:`planners.dualshield.make_dualshield`).
     """
 
     factory: str | Callable[..., Planner]
     uses_value_functions: bool = False
     samples: bool = False
-    by_game: Mapping[str, str | Callable[..., Planner]] = field(default_factory=dict)
+    presets: str | Callable[[str | None], Any] | None = None
 
 
 _REGISTRY: dict[str, PlannerEntry] = {
-    "dualshield": PlannerEntry("planners.diffusion_planner:make_dualshield", uses_value_functions=True, samples=True,
-                               by_game={"lane": "planners.diffusion_planner:make_dualshield_lane"}),
-    "mbd": PlannerEntry("planners.diffusion_planner:make_mbd", samples=True),
+    "dualshield": PlannerEntry("planners.dualshield:make_dualshield", uses_value_functions=True, samples=True,
+                               presets="planners.dualshield:preset"),
+    "mbd": PlannerEntry("planners.mbd:make_mbd", samples=True),
     "dualguard_mppi": PlannerEntry(
         "planners.dualguard_mppi:make_dualguard_mppi", uses_value_functions=True, samples=True
     ),
     "nmpc": PlannerEntry("planners.nmpc:make_nmpc"),
     "scripted": PlannerEntry("planners.scripted:UTurnFeedbackController"),
 }
-
-
-def _game(game: str | None) -> str:
-    from shield.cache import DEFAULT_GAME  # the shield only where a game is resolved
-
-    return DEFAULT_GAME if game is None else game
 
 
 def register(name: str, entry: PlannerEntry) -> None:
@@ -92,10 +89,14 @@ def uses_value_functions(name: str) -> bool:
 
 
 def tunables(name: str, game: str | None = None) -> dict[str, Tunable]:
-    """The tunable parameters of planner ``name`` (built for HJ ``game``, default the paper's)
-    by name, sorted (:mod:`planners.tunables`), with the defaults of the factory that game uses."""
+    """The tunable parameters of planner ``name`` (built for HJ ``game``; ``None``: the default
+    game) by name, sorted (:mod:`planners.tunables`), with the defaults that game's planner has."""
     check_planner_names([name])
-    found = tunables_of(_factory(_REGISTRY[name], game), skip=SHARED_OPTIONS)
+    entry = _REGISTRY[name]
+    if entry.presets is not None:
+        found = settings_tunables(_imported(entry.presets)(game), skip=("game",))
+    else:
+        found = tunables_of(_imported(entry.factory), skip=SHARED_OPTIONS)
     return dict(sorted(found.items()))
 
 
@@ -145,6 +146,8 @@ def planner_arguments(name: str, params: Mapping[str, Any], game: str | None = N
     unknown = [key for key in params if key not in known]
     if unknown:
         raise ValueError(f"unknown parameter(s) {', '.join(map(repr, unknown))} of planner {name!r}; {describe_tunables(name, game)}")
+    if _REGISTRY[name].presets is not None:
+        return dict(params)  # the factory takes the preset's settings by name
     return factory_arguments(known, params)
 
 
@@ -177,21 +180,18 @@ def make_planner(
         options.update(arguments)
     if grid is not None and entry.uses_value_functions:
         options["grid"] = grid
-    if game is not None and entry.uses_value_functions and game not in entry.by_game:
-        # Unnamed, a factory per game is picked for DEFAULT_GAME (_factory); any other keeps its
-        # own default (make_dualguard_mppi's is DEFAULT_GAME).
+    if game is not None and entry.uses_value_functions:
         options["game"] = game
     if t_hj is not None and entry.uses_value_functions:
         options["t_hj"] = t_hj
     if n_samples is not None and entry.samples:
         options["n_samples"] = n_samples
-    return _factory(entry, game)(**options)
+    return _imported(entry.factory)(**options)
 
 
-def _factory(entry: PlannerEntry, game: str | None = None) -> Callable[..., Planner]:
-    """The entry's factory for ``game`` (``None``: :data:`shield.cache.DEFAULT_GAME`), imported on first use."""
-    factory = entry.by_game.get(_game(game), entry.factory) if entry.by_game else entry.factory
-    if callable(factory):
-        return factory
-    module_name, _, attribute = factory.partition(":")
+def _imported(target: str | Callable[..., Any]) -> Callable[..., Any]:
+    """``target`` itself, or the function a ``"module:function"`` path names, imported on first use."""
+    if callable(target):
+        return target
+    module_name, _, attribute = target.partition(":")
     return getattr(importlib.import_module(module_name), attribute)

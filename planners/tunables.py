@@ -117,10 +117,40 @@ def tunables_of(factory: Callable[..., Any], skip: Collection[str] = ()) -> dict
         hint = hints.get(parameter.name)
         default = None if parameter.default is parameter.empty else parameter.default
         found.extend(_leaves((parameter.name,), hint, default))
-    counts: dict[str, int] = {}
-    for tunable in found:
-        counts[tunable.path[-1]] = counts.get(tunable.path[-1], 0) + 1
-    return {(t.path[-1] if counts[t.path[-1]] == 1 else t.dotted): t for t in found}
+    return _named(found)
+
+
+def settings_tunables(settings: Any, skip: Collection[str] = ()) -> dict[str, Tunable]:
+    """The tunable parameters of a settings dataclass instance (a preset, e.g.
+    :data:`planners.dualshield.LANE`) by name, named as :func:`tunables_of` names them, each
+    path starting at a field of ``settings``; a field whose value is a dataclass is a group,
+    read by the class of that value (so a field typed ``A | B`` yields the fields of the one
+    the preset holds); the ``skip`` fields are not tunable."""
+    found: list[Tunable] = []
+    hints = typing.get_type_hints(type(settings))
+    for item in dataclasses.fields(settings):
+        if item.name in skip:
+            continue
+        found.extend(_leaves((item.name,), hints[item.name], getattr(settings, item.name), settings))
+    return _named(found)
+
+
+def with_settings(settings: Any, changes: Mapping[str, Any], what: str, skip: Collection[str] = ()) -> Any:
+    """``settings`` with ``changes`` (by the names of :func:`settings_tunables`, or their dotted
+    paths) applied, through ``dataclasses.replace`` so that each dataclass checks its values.
+
+    Raises:
+        ValueError: one line naming what is not a setting of ``what`` and listing those it has.
+    """
+    known = settings_tunables(settings, skip)
+    aliases = {tunable.dotted: name for name, tunable in known.items()}
+    by_path: dict[tuple[str, ...], Any] = {}
+    for given, value in changes.items():
+        name = given if given in known else aliases.get(given)
+        if name is None:
+            raise ValueError(f"{given!r} is not a setting of {what}; its settings: {', '.join(known)}")
+        by_path[known[name].path] = value
+    return _replaced(settings, (), by_path)
 
 
 def factory_arguments(tunables: Mapping[str, Tunable], values: Mapping[str, Any]) -> dict[str, Any]:
@@ -142,9 +172,19 @@ def factory_arguments(tunables: Mapping[str, Tunable], values: Mapping[str, Any]
 # --- internals -----------------------------------------------------------------------------
 
 
+def _named(found: list[Tunable]) -> dict[str, Tunable]:
+    """``found`` by field name where it is unique, else by dotted path (module docstring)."""
+    counts: dict[str, int] = {}
+    for tunable in found:
+        counts[tunable.path[-1]] = counts.get(tunable.path[-1], 0) + 1
+    return {(t.path[-1] if counts[t.path[-1]] == 1 else t.dotted): t for t in found}
+
+
 def _leaves(path: tuple[str, ...], hint: Any, default: Any, group: Any = None) -> list[Tunable]:
     """The tunables below factory keyword or field ``path`` of type ``hint`` and value ``default``."""
     inner, _ = _without_none(hint)
+    if dataclasses.is_dataclass(default) and not inspect.isclass(default):
+        inner = type(default)  # a preset's own choice among the types a field admits
     if inspect.isclass(inner) and dataclasses.is_dataclass(inner):
         instance = default if isinstance(default, inner) else inner()
         group = instance if group is None else group

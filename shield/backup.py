@@ -2,7 +2,7 @@
 proven to keep the EV clear of every in-lane HV and every post until the EV stands still
 outside every lane band, where no in-lane HV can reach it.
 
-Why: the lattice value functions (:mod:`shield.discrete`, :mod:`shield.post_row`) are
+Why: the lattice value functions (:mod:`shield.discrete`) are
 optimistic by up to a few decimetres near their boundary, at the nodes as well as between
 them (the semi-Lagrangian programme interpolates at every hold, and the error adds up along an
 escape: docs/value_functions.md), so no margin makes ``V ≥ δ`` a proof. The check here reads no
@@ -18,7 +18,7 @@ held controls, :class:`BackupLibrary`) is *verified* when
 - it ends at rest with both circles ``margin`` clear of every HV's whole band (beyond the end the
   EV holds still, which no in-lane HV can disturb).
 
-The shield (:class:`BackupShield`) executes the control its inner shield proposes when some
+The shield (:class:`BackupShield`) executes the proposed (nominal) control when some
 library manoeuvre after it is verified, and stores that manoeuvre; else the verified library
 manoeuvre from now that comes to rest nearest to where the EV is (one that runs on only when no
 braking one is verified); else it follows the stored one, whose remainder stays verified (an
@@ -35,7 +35,7 @@ Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``, posts ``(P, 2)``; m,
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Any
 
@@ -56,6 +56,7 @@ from highway_uturn.constants import (
 )
 from highway_uturn.geometry import circle_centres
 from highway_uturn.kinematics import held_control_flow
+from shield.base import ShieldResult, intervened
 from shield.lane import DEFAULT_BAND, LaneBand, lane_sign
 
 MARGIN = 0.05  # m: the dual circles miss the rectangles' corners by up to 2 cm per vehicle
@@ -296,42 +297,19 @@ def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
     return per_state(egos, hvs)
 
 
-FALLBACKS = ("nearest_stop", "library_order")
-
-
-@dataclass(frozen=True)
-class BackupResult:
-    """The executed ``control (2,)``, the inner shield's result ``inner`` (or ``None``), where the
-    control came from (``source``: ``"proposed"``, the inner's control with a verified manoeuvre
-    after it; ``"backup"``, a verified library manoeuvre from now (:attr:`BackupShield.fallback`);
-    ``"plan"``, the stored manoeuvre; ``"unverified"``, none verified: the stored manoeuvre
-    still, else the proposal), whether it is ``verified`` and its ``slack`` (m)."""
-
-    control: np.ndarray
-    inner: Any
-    source: str
-    verified: bool
-    slack: float
-
-
 @dataclass
 class BackupShield:
-    """Wraps a shield ``inner`` (``(ego, hvs, posts, u_nom) -> result`` with ``.control``; ``None``:
-    the nominal itself is proposed); called the same way, it returns a :class:`BackupResult`.
-    Holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start.
+    """The backup-verified shield (module docstring), a :class:`shield.base.Shield`.
 
-    ``fallback``: which verified library manoeuvre from now replaces a refused proposal.
-    ``"nearest_stop"`` (default): the braking one that brings the EV to rest nearest to where it
-    is, else the running one that ends nearest. ``"library_order"``: the first in the library's
-    order (braking first). Both are verified; they differ in where a refused EV waits. In the
-    library's order a long lead-in at full throttle often comes first once braking straight away
-    no longer verifies, and the EV rolls on past the opening while it waits (docs/results.md)."""
+    It holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start.
+    A refused proposal is replaced by the verified braking manoeuvre from now that brings the
+    EV to rest nearest to where it is, else the running one that ends nearest
+    (:meth:`fallback_manoeuvre`): the EV waits where it stands instead of rolling on.
+    """
 
-    inner: Any = None
     library: BackupLibrary = field(default_factory=BackupLibrary.default)
     margin: float = MARGIN
     substeps: int = SUBSTEPS
-    fallback: str = "nearest_stop"
     _plan: np.ndarray | None = field(default=None, init=False, repr=False)
     _last: int | None = field(default=None, init=False, repr=False)
 
@@ -340,8 +318,6 @@ class BackupShield:
             raise ValueError(f"margin must be a finite number >= 0, got {self.margin!r}")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps!r}")
-        if self.fallback not in FALLBACKS:
-            raise ValueError(f"fallback must be one of {FALLBACKS}, got {self.fallback!r}")
 
     def reset(self) -> None:
         """Forget the stored manoeuvre (a new episode)."""
@@ -381,25 +357,15 @@ class BackupShield:
         found, slack, _ = self._first_verified(ego, hvs, posts, control, hint)
         return found, slack
 
-    def stops_after(self, ego: Any, hvs: Any, posts: Any, control: Any) -> bool:
-        """Whether, after ``control`` (as in :meth:`accepts`), the EV can still brake to rest
-        where every in-lane HV motion leaves it clear: some library manoeuvre that ends braking
-        (:attr:`BackupLibrary.stops`) is verified after it."""
-        return self._first_verified(ego, hvs, posts, control, None, self.library.controls[self.library.stops])[0] \
-            is not None
-
-    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None,
-                        library: np.ndarray | None = None) -> tuple[int | None, float, np.ndarray | None]:
-        """:meth:`accepts` over ``library`` (default: the shield's; ``hint`` indexes it), plus
-        the verified sequence ``(m + K − 1, 2)`` (the controls, then the manoeuvre less its last
-        hold), ``None`` when none is."""
+    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None
+                        ) -> tuple[int | None, float, np.ndarray | None]:
+        """:meth:`accepts`, plus the verified sequence ``(m + K − 1, 2)`` (the controls, then the
+        manoeuvre less its last hold), ``None`` when none is."""
         controls = np.asarray(control, np.float32)
         if controls.shape[-1:] != (2,) or controls.ndim > 2:
             raise ValueError(f"control must have shape (2,) or (m, 2) of [w, a], got {controls.shape}")
         controls = controls.reshape(-1, 2)
-        library = self.library.controls if library is None else library
-        if not len(library):
-            return None, -math.inf, None
+        library = self.library.controls
         if hint is not None:  # most steps: the manoeuvre that worked last time still does
             after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)
             slack = float(self.slack(ego, hvs, posts, after)[0])
@@ -414,13 +380,12 @@ class BackupShield:
 
     def fallback_manoeuvre(self, ego: Any, verified: np.ndarray, ends: np.ndarray) -> int:
         """The library index that replaces a refused proposal among the ``verified (M,)`` ones
-        (at least one), by :attr:`fallback`; ``ends (M, 4)``: where each library manoeuvre
-        leaves the EV from ``ego`` (:meth:`slack_and_ends`)."""
+        (at least one): the braking one that comes to rest nearest to ``ego``, else the running
+        one that ends nearest; ``ends (M, 4)``: where each library manoeuvre leaves the EV from
+        ``ego`` (:meth:`slack_and_ends`)."""
         verified = np.asarray(verified, dtype=bool)
         if not verified.any():
             raise ValueError("no verified manoeuvre to choose from")
-        if self.fallback == "library_order":
-            return int(np.argmax(verified))
         stopping = verified & self.library.stops
         candidates = np.flatnonzero(stopping if stopping.any() else verified)
         ends = np.asarray(ends)[candidates]
@@ -432,30 +397,30 @@ class BackupShield:
         :meth:`reset` or a step without one)."""
         return self._last
 
-    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> BackupResult:
-        inner = self.inner(ego, hvs, posts, u_nom) if self.inner is not None else None
-        proposed = np.clip(np.asarray(inner.control if inner is not None else u_nom, dtype=np.float32),
-                           EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> ShieldResult:
+        nominal = np.asarray(u_nom, dtype=float).reshape(2)
+        proposed = np.clip(nominal.astype(np.float32), EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
         library = self.library.controls
         found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last)
         if found is not None:
-            return self._follow(after, inner, "proposed", slack, found)
+            return self._follow(nominal, after, "proposed", slack, found)
         slack, ends = self.slack_and_ends(ego, hvs, posts, library)
         if slack.max() >= 0:
             chosen = self.fallback_manoeuvre(ego, slack >= 0, ends)
-            return self._follow(library[chosen], inner, "backup", float(slack[chosen]), chosen)
+            return self._follow(nominal, library[chosen], "backup", float(slack[chosen]), chosen)
         if self._plan is not None:
             plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
-            if plan_slack >= 0:
-                return self._follow(self._plan, inner, "plan", plan_slack, None)
             # Only an HV that left its band (the model) can have broken the stored manoeuvre:
             # it still clears the posts, and the proposal may not.
-            result = self._follow(self._plan, inner, "unverified", plan_slack, None)
-            return BackupResult(result.control, inner, "unverified", False, plan_slack)
+            holds = plan_slack >= 0
+            result = self._follow(nominal, self._plan, "plan" if holds else "unverified", plan_slack, None)
+            return result if holds else replace(result, certified=False)
         self._last = None
-        return BackupResult(proposed.astype(float), inner, "unverified", False, float(slack.max()))
+        control = proposed.astype(float)
+        return ShieldResult(control, nominal, intervened(control, nominal), False, float(slack.max()), "unverified")
 
-    def _follow(self, sequence: np.ndarray, inner: Any, source: str, slack: float, manoeuvre: int | None) -> BackupResult:
+    def _follow(self, nominal: np.ndarray, sequence: np.ndarray, source: str, slack: float,
+                manoeuvre: int | None) -> ShieldResult:
         """Execute the first control of ``sequence`` and store the rest, continued as
         :func:`verify` continues it (straight on, braking or at full throttle as it ended);
         ``manoeuvre``: the library index behind it, tried first at the next step."""
@@ -463,4 +428,6 @@ class BackupShield:
         tail = np.array([0.0, box.a_max if sequence[-1, 1] > 0 else box.a_min], dtype=np.float32)
         self._plan = np.concatenate([sequence[1:], tail[None]], axis=0)
         self._last = manoeuvre
-        return BackupResult(np.asarray(sequence[0], dtype=float), inner, source, True, slack)
+        control = np.asarray(sequence[0], dtype=float)
+        return ShieldResult(control, nominal, intervened(control, nominal), True, slack, source)
+

@@ -31,6 +31,7 @@ import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
 from shield.failure import FAILURE_SETS
+from shield.games import DEFAULT_GAME, GAMES, check_game
 from shield.grids import GameGrid, GridPreset
 from shield.lane import DEFAULT_BAND
 from shield.paths import cache_directory
@@ -278,20 +279,12 @@ def discrete_info(result: Any, preset_name: str) -> dict[str, Any]:
     return info
 
 
-SETTINGS = ("paper", "lane")  # which pair of games load_value_functions solves
-# The game every entry point uses when none is named: the command line, make_planner,
-# load_value_functions, DualGuard-MPPI. The lane certificate holds for the whole episode; the
-# paper's myopic 1 s game stays one flag away (--game paper) to reproduce the paper's rows.
-DEFAULT_GAME = "lane"
-
-
 def check_setting(game: str, t_hj: float | None) -> None:
-    """``ValueError`` unless ``game`` is one of :data:`SETTINGS` and ``t_hj`` (the paper game's
-    horizon) is not given for the lane game, which has none."""
-    if game not in SETTINGS:
-        raise ValueError(f"unknown game {game!r}; choose one of {SETTINGS}")
-    if game == "lane" and t_hj is not None:
-        raise ValueError(f"the lane game is solved to convergence and has no horizon (t_hj, --t-hj); got {t_hj!r} "
+    """``ValueError`` unless ``game`` is one of :data:`shield.games.GAMES` and ``t_hj`` (the paper
+    game's horizon) is not given for a converged game, which has none."""
+    check_game(game)
+    if GAMES[game].converged and t_hj is not None:
+        raise ValueError(f"the {game} game is solved to convergence and has no horizon (t_hj, --t-hj); got {t_hj!r} "
                          "(the paper's game has one: game='paper', --game paper)")
 
 
@@ -314,18 +307,14 @@ def load_value_functions(
         cache_dir: cache directory (default: :func:`shield.paths.cache_directory`).
         progress: show the solver's progress bars.
         t_hj: the paper games' horizon in s (default: the paper's 1 s); not for ``"lane"``.
-        game: ``"paper"`` (the relative EV–HV game and the post game over ``t_hj``) or
-            ``"lane"`` (the lane-aware EV–HV game and the post game, both converged).
+        game: a game of :data:`shield.games.GAMES` (``"paper"``, ``"lane"``).
         solver: how the EV–HV game is solved: ``"hj"`` (hj-reachability) or, for ``"lane"``,
             ``"discrete"`` (:mod:`shield.discrete`); ``None``: the game's default
-            (:data:`shield.precompute.DEFAULT_SOLVERS`: ``"discrete"`` for the lane game). The
-            post game is always hj's.
+            (:attr:`shield.games.Game.solver`). The post game is always hj's.
     """
-    from shield.precompute import DEFAULT_SOLVERS
-
     check_setting(game, t_hj)
-    solver = DEFAULT_SOLVERS[game] if solver is None else solver
-    hv, converged = ("lane", True) if game == "lane" else ("hv", False)
+    solver = GAMES[game].solver if solver is None else solver
+    hv, converged = GAMES[game].hv, GAMES[game].converged
     check_solver(hv, solver, None if converged else t_hj)
     options = dict(cache_dir=cache_dir, progress=progress, t_hj=t_hj, converged=converged)
     return SafetyValueFunctions(

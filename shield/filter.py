@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX
+from shield.base import ShieldResult, intervened
 from shield.constraints import constraint_terms, critical_constraint
 from shield.control import box_maximiser
 from shield.games import hv_game
@@ -293,7 +294,17 @@ class SafetyFilter:
 
     # -- the control-loop entry point ------------------------------------------------------
 
-    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> FilterResult:
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> ShieldResult:
+        """:meth:`filter` as a :class:`shield.base.Shield`: the QP's record is the result's
+        ``details``; the control is certified when every constraint holds without slack, by
+        the smallest margin (V/s; +inf with no constraint)."""
+        result = self.filter(ego, hvs, posts, u_nom)
+        slack = float(result.margins.min()) if result.margins.size else math.inf
+        source = "fallback" if result.fallback_used else ("qp" if result.modified else "nominal")
+        return ShieldResult(result.control, result.nominal, intervened(result.control, result.nominal),
+                            not result.fallback_used and slack >= 0, slack, source, result)
+
+    def filter(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> FilterResult:
         """Safe control for ``ego (4,)``, ``hvs (M, 4)``, ``posts (P, 2)`` and ``u_nom (2,)``.
 
         Raises ValueError for wrongly shaped or non-finite inputs; never raises afterwards.

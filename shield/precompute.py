@@ -39,10 +39,6 @@ GAMES = ("hv", "post", "lane")
 # How a game is solved: "hj" (hj-reachability, continuous time: a horizon's tube or converged)
 # or "discrete" (the lane game only: the one-hold dynamic programme of shield.discrete).
 SOLVERS = ("hj", "discrete")
-# The lane game's certificate is the one-hold programme's solution: sound at every lattice node
-# for the sampled-data shield, where the hj solution's first-order dissipation is optimistic
-# (docs/value_functions.md). The paper's games are hj's, as the paper solves them.
-DEFAULT_SOLVERS = {"paper": "hj", "lane": "discrete"}
 # Convergence (t_hj=None): the largest change of V (m) over a window of game time (s).
 CONVERGENCE_TOL = 2e-3
 CONVERGENCE_WINDOW_S = 0.5

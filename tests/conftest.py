@@ -32,14 +32,6 @@ def tiny_lane_value_functions(shield_cache_dir):
     return load_value_functions("tiny", cache_dir=shield_cache_dir, progress=False, game="lane", solver="hj")
 
 
-@pytest.fixture(scope="session")
-def tiny_post_row(shield_cache_dir):
-    """The post row (:class:`shield.post_row.PostRow`) on the ``tiny`` lattice, built once."""
-    from shield.post_row import load_post_row
-
-    return load_post_row("tiny", cache_dir=shield_cache_dir, progress=False)
-
-
 # --- shield: safety filter (closed loop) ---------------------------------------------
 
 

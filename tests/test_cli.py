@@ -165,11 +165,11 @@ def test_the_installed_command_prints_one_line_and_exits_2(tmp_path):
     assert list(Path(tmp_path).iterdir()) == []
 
 
-def test_precompute_of_the_lane_game_builds_its_three_files(shield_cache_dir, capsys):
-    """``precompute --game lane`` builds (or validates) the lane game, the post game and the post
-    row, and says where each went."""
+def test_precompute_of_the_lane_game_builds_its_two_files(shield_cache_dir, capsys):
+    """``precompute --game lane`` builds (or validates) the lane game and the post game, and says
+    where each went."""
     args = ["precompute", "--grid", "tiny", "--game", "lane", "--no-progress", "--cache-dir", str(shield_cache_dir)]
     assert main(args) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert [line.split(":")[0] for line in lines] == ["lane", "post", "post row"]
+    assert [line.split(":")[0] for line in lines] == ["lane", "post"]
     assert all(Path(line.split(": ", 1)[1].split()[0]).is_file() for line in lines)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import jax.numpy as jnp
 import numpy as np
@@ -153,25 +152,6 @@ def test_wait_cost_charges_rolling_past_the_opening_and_turning_north_in_the_wes
     assert cost(1.5, 0.75, math.pi / 2) == pytest.approx(2.0 * 0.75, rel=1e-5)  # facing north
     assert cost(1.5, 0.75, -math.pi / 2) == 0.0  # facing south, into the U-turn
     assert cost(1.5, -0.75, math.pi / 2) == 0.0  # north in the target lane: the rule is the westbound lane's
-
-
-def test_wait_cost_can_charge_the_stopping_point_instead_of_the_position():
-    weights = CostWeights(w_goal=0.0, gamma_turn=0.0, gamma_opening=4.0, opening_x=1.0, opening_stop_decel=1.0)
-    controls = jnp.zeros((1, 1, 2))
-
-    def cost(px, theta, v, w=weights):
-        states = jnp.asarray([[[0.0, 0.0, math.pi, 1.0], [px, 0.75, theta, v]]])
-        return float(performance_cost(controls, states, w)[0])
-
-    # 1.2 m east of the line, westbound at 1 m/s: it stops 0.5 m on, still east of it.
-    assert cost(1.7, math.pi, 1.0) == pytest.approx(0.0, abs=1e-6)
-    # At 2 m/s it stops 2 m on, at x = -0.8, 1.8 m past the line; the position alone is not charged.
-    assert cost(1.2, math.pi, 2.0) == pytest.approx(4.0 * 0.75 * 1.8, rel=1e-5)
-    assert cost(1.2, math.pi, 2.0, replace(weights, opening_stop_decel=0.0)) == pytest.approx(0.0, abs=1e-6)
-    # Turned south the braking runs along the opening, not toward the line.
-    assert cost(1.2, -math.pi / 2, 2.0) == pytest.approx(0.0, abs=1e-5)
-    with pytest.raises(ValueError, match="non-negative"):
-        CostWeights(opening_stop_decel=-1.0)
 
 
 def test_constant_velocity_prediction():

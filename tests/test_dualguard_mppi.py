@@ -7,7 +7,6 @@ so that the few compilations dominate (one per HV count and configuration).
 from __future__ import annotations
 
 import itertools
-import warnings
 
 import gymnasium
 import jax
@@ -303,54 +302,3 @@ def test_closed_loop_episode_runs_to_its_end(tiny_value_functions):
         assert info["hv_modes"] == ("oblivious", "adversarial")
     finally:
         env.close()
-
-
-# --- the post row in the guard --------------------------------------------------------------
-
-
-def test_guard_reads_the_posts_as_one_row(tiny_value_functions, tiny_post_row):
-    """With the post row the posts are one constraint: ``V_min`` is the minimum of the HVs'
-    values and the row's, and where the row is critical ``L_GA V`` is its ``(∂V/∂θ, ∂V/∂v)``."""
-    vfs = tiny_value_functions
-    ego = jnp.asarray(_ego_samples(300, 3), jnp.float32)
-    hvs, posts = jnp.asarray(HVS_NEAR, jnp.float32), jnp.asarray(POSTS_XY, jnp.float32)
-    v_min, lga = jax.jit(guard_constraint, static_argnums=4)(vfs, ego, hvs, posts, 4, tiny_post_row.vf)
-    v_hv = np.asarray(world_values(vfs, ego, hvs, posts[:0]).min)
-    v_row = np.asarray(tiny_post_row.value(ego))
-    np.testing.assert_allclose(np.asarray(v_min), np.minimum(v_hv, v_row), atol=1e-5)
-    row_critical = v_row < v_hv
-    assert row_critical.sum() > 10  # the samples reach the row
-    # Finite differences of the row's value along θ and v, where the row is critical.
-    step = 1e-3
-    for axis, column in ((2, 0), (3, 1)):
-        shift = jnp.zeros(4).at[axis].set(step)
-        slope = (np.asarray(tiny_post_row.value(ego + shift)) - np.asarray(tiny_post_row.value(ego - shift))) / (2 * step)
-        np.testing.assert_allclose(np.asarray(lga)[row_critical, column], slope[row_critical], atol=0.05)
-
-
-def test_planner_with_the_post_row_uses_it_and_falls_back_for_other_posts(tiny_value_functions, tiny_post_row):
-    planner = DualGuardMPPIPlanner(tiny_value_functions, MPPIConfig(**SMALL), post_row=tiny_post_row)
-    start = np.asarray(EV_INITIAL_STATE, float)
-    planner.reset(_obs(start, HVS_NEAR), 0)
-    action, record = planner.act(_obs(start, HVS_NEAR))
-    assert np.all(np.isfinite(action))
-    v_row = float(tiny_post_row.value(jnp.asarray(start, jnp.float32)))
-    v_hv = float(world_values(tiny_value_functions, jnp.asarray(start), jnp.asarray(HVS_NEAR), jnp.zeros((0, 2))).min)
-    assert record.info["value_now"] == pytest.approx(min(v_row, v_hv), abs=1e-5)
-    moved = np.asarray(POSTS_XY) + [0.5, 0.0]
-    planner.reset(_obs(start, HVS_NEAR, moved), 0)
-    with pytest.warns(RuntimeWarning, match="not the post row's"):
-        planner.act(_obs(start, HVS_NEAR, moved))
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        planner.act(_obs(start, HVS_NEAR, moved))  # once per planner
-
-
-def test_factory_loads_the_post_row_of_its_grid(tiny_value_functions, tiny_post_row, monkeypatch):
-    from shield import post_row
-
-    asked = []
-    monkeypatch.setattr(post_row, "load_post_row", lambda grid: asked.append(grid) or tiny_post_row)
-    assert make_dualguard_mppi(tiny_value_functions, grid="tiny", post_row=True, **SMALL).post_row is tiny_post_row
-    assert make_dualguard_mppi(tiny_value_functions, grid="tiny", **SMALL).post_row is None
-    assert asked == ["tiny"]

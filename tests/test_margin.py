@@ -9,13 +9,8 @@ import pytest
 
 from dualshield.margin import (
     MarginCheck,
-    PostMarginCheck,
     check_margin,
-    check_post_margin,
-    per_post_value,
-    post_rollout,
     rollout,
-    sample_post_states,
     sample_states,
 )
 from highway_uturn.constants import LOWER_LANE_Y, POSTS_XY
@@ -67,36 +62,3 @@ def test_rollouts_detect_a_collision_and_the_shield_avoids_it(tiny_lane_value_fu
     with pytest.raises(ValueError, match="delta"):
         check_margin(tiny_lane_value_functions, -1.0, 10)
 
-
-def test_post_samples_respect_the_margin(tiny_lane_value_functions):
-    from shield.relative import post_relative_state
-
-    post_vf = tiny_lane_value_functions.post
-    egos, drawn = sample_post_states(per_post_value(post_vf, POSTS_XY), POSTS_XY, 200, 0.2, np.random.default_rng(0))
-    assert egos.shape == (200, 4) and drawn >= 200
-    values = np.asarray(post_vf.value(post_relative_state(egos[:, None, :].astype(np.float32),
-                                                          POSTS_XY[None].astype(np.float32))))
-    assert values.min() >= 0.2
-    assert PostMarginCheck(0.1, 100, 1, 200, -0.1, np.zeros(4)).violation_bound() == math.inf
-
-
-def test_post_rollouts_detect_a_hit_and_the_shield_avoids_it(tiny_lane_value_functions):
-    """Full throttle at a post 2 m ahead: without a shield the check's rollout reports the hit;
-    the shield keeps the same start clear, and the whole check runs and counts."""
-    from shield.filter import SafetyFilter
-
-    post = POSTS_XY[0]
-    ego = np.array([post[0] - 2.0, post[1], 0.0, 1.0])
-
-    class _Throttle(_Blind):
-        def __call__(self, ego, hvs, posts, u_nom):
-            return super().__call__(ego, hvs, posts, np.array([0.0, 1.0]))
-
-    assert post_rollout(_Throttle(), ego, POSTS_XY, 20, np.random.default_rng(0)) < 0
-    shield = SafetyFilter.from_value_functions(tiny_lane_value_functions, post_value_margin=0.2)
-    value = per_post_value(tiny_lane_value_functions.post, POSTS_XY)
-    result = check_post_margin(shield, value, POSTS_XY, 0.2, 10, seed=1, horizon_s=2.0)
-    assert result.rollouts == 10 and result.drawn >= 10 and result.unsafe <= 10
-    assert (result.unsafe > 0) == (result.min_clearance < 0)
-    with pytest.raises(ValueError, match="post"):
-        check_post_margin(shield, value, np.zeros((0, 2)), 0.2, 10)

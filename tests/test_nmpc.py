@@ -80,7 +80,7 @@ def test_smooth_max_bounds_max_from_above_within_half_eps():
 def _wait_planner():
     from planners.costs import CostWeights
 
-    return NMPCPlanner(weights=CostWeights(gamma_opening=4.0, gamma_edge=2.0, opening_stop_decel=1.0))
+    return NMPCPlanner(weights=CostWeights(gamma_opening=4.0, gamma_edge=2.0))
 
 
 @pytest.mark.parametrize("which", ["defaults", "wait terms"])

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -13,14 +13,22 @@ from highway_uturn.constants import DT, EV_INITIAL_STATE, POSTS_XY
 from highway_uturn.kinematics import unicycle_step
 from planners.base import PlanRecord
 from planners.costs import CostWeights, make_cost
-from shield.cache import DEFAULT_GAME
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser
-from planners.diffusion_planner import DiffusionPlanner, PlannerOptions, make_dualshield, make_mbd, unicycle_rollout
+from planners.diffusion_planner import DiffusionPlanner, PlannerOptions, unicycle_rollout
+from planners.dualshield import LANE, PAPER, PRESETS, DualShieldSettings, make_dualshield
+from planners.mbd import make_mbd
 from planners.registry import PlannerEntry, make_planner, planner_names, register, uses_value_functions
+from shield.base import ShieldResult
+from shield.games import DEFAULT_GAME
 
 # Small settings shared by the tests (one compilation per cost kind).
 SMALL = DiffusionConfig(n_samples=128, n_denoise=30, n_warm=3, n_record=6)
 HVS = np.array([[-4.0, -0.75, 0.0, 1.0], [-9.0, -0.75, 0.0, 1.5]])
+
+
+def dualshield(value_functions, shield=None, game="paper", diffusion=SMALL, **changes):
+    """DualShield on ``game``'s preset with the small diffusion settings."""
+    return make_dualshield(value_functions, shield, settings=replace(PRESETS[game], diffusion=diffusion), **changes)
 
 
 def observation(ego=EV_INITIAL_STATE, hvs=HVS):
@@ -48,7 +56,7 @@ def test_unicycle_rollout_is_the_simulator_step():
 
 
 def test_mbd_scene_holds_the_nearest_posts_nearest_first():
-    planner = make_mbd(config=SMALL, options=PlannerOptions(guidance_posts=3))
+    planner = make_mbd(config=SMALL, guidance_posts=3)
     got = np.asarray(planner.scene(np.array([2.0, 0.7, 0.0, 0.0]), HVS, POSTS_XY).posts)
     np.testing.assert_allclose(got[0], [3.0, 0.0])
     assert got.shape == (3, 2) and {tuple(p) for p in got[1:]} == {(0.0, 0.0), (4.0, 0.0)}
@@ -147,26 +155,25 @@ def test_bad_observation_raises():
         DiffusionPlanner("x", SMALL, safety="hj", value_functions=None)
 
 
-@dataclass(frozen=True)
-class _FakeResult:
-    control: np.ndarray
-
-
 class _RecordingShield:
-    """Stand-in for shield.filter.SafetyFilter: brakes, and remembers its inputs."""
+    """A stand-in :class:`shield.base.Shield`: brakes, and remembers its inputs and resets."""
 
     def __init__(self):
-        self.calls = []
+        self.calls, self.resets = [], 0
+
+    def reset(self):
+        self.resets += 1
 
     def __call__(self, ego, hvs, posts, u_nom):
         self.calls.append((ego, hvs, posts, u_nom))
-        return _FakeResult(np.array([0.0, -1.0]))
+        return ShieldResult(np.array([0.0, -1.0]), np.asarray(u_nom), True, True, 0.0, "stand-in")
 
 
 def test_dualshield_executes_the_shields_control(tiny_value_functions):
     shield = _RecordingShield()
-    planner = make_dualshield(tiny_value_functions, shield, config=SMALL)
+    planner = dualshield(tiny_value_functions, shield)
     planner.reset(observation(), 0)
+    assert shield.resets == 1
     action, record = planner.act(observation())
     np.testing.assert_array_equal(action, [0.0, -1.0])
     assert record.shield is not None and len(shield.calls) == 1
@@ -176,9 +183,10 @@ def test_dualshield_executes_the_shields_control(tiny_value_functions):
 
 
 def test_dualshield_with_the_real_filter(tiny_value_functions):
-    planner = make_dualshield(tiny_value_functions, config=SMALL)
+    planner = dualshield(tiny_value_functions)
     planner.reset(observation(), 0)
     action, record = planner.act(observation())
+    assert isinstance(record.shield, ShieldResult) and record.shield.source in ("nominal", "qp", "fallback")
     np.testing.assert_allclose(action, record.shield.control)
     assert np.all(np.isfinite(action))
 
@@ -191,7 +199,7 @@ def test_dualshield_guidance_reads_all_posts_from_one_field(tiny_value_functions
     builds = []
     build = shield.post_field.build_post_field
     monkeypatch.setattr(shield.post_field, "build_post_field", lambda *a, **k: builds.append(a[1]) or build(*a, **k))
-    planner = make_dualshield(tiny_value_functions, _RecordingShield(), config=SMALL)
+    planner = dualshield(tiny_value_functions, _RecordingShield())
     ego = np.array(EV_INITIAL_STATE)
     scene = planner.scene(ego, HVS, POSTS_XY)
     assert scene.posts.shape == (0, 2) and len(scene.value_functions.post_field.metadata["posts"]) == len(POSTS_XY)
@@ -217,7 +225,7 @@ def test_hj_guidance_lowers_the_share_of_candidates_entering_unsafe_states(tiny_
     the denoising candidates enter V < 0, and the nominal plan enters it far deeper."""
     config = DiffusionConfig(n_samples=256, n_denoise=30)
     hvs = np.array([[0.0, -0.75, 0.0, 0.8]])
-    planner = make_dualshield(tiny_value_functions, _RecordingShield(), config=config)
+    planner = dualshield(tiny_value_functions, _RecordingShield(), diffusion=config)
     scene = planner.scene(np.array(EV_INITIAL_STATE), hvs, POSTS_XY)
     x0 = jnp.asarray(EV_INITIAL_STATE, jnp.float32)
     shares, nominal = {}, {}
@@ -254,7 +262,7 @@ def test_closed_loop_dualshield_completes_the_uturn_against_cooperative_hvs():
     grid's ±5 m, 0.42 m lattice is so conservative that the shield steers the EV away."""
     from shield import load_value_functions
 
-    planner = make_dualshield(load_value_functions("default", progress=False, game="paper"), config=DiffusionConfig(n_samples=500))
+    planner = make_dualshield(load_value_functions("default", progress=False, game="paper"), game="paper", n_samples=500)
     log = _closed_loop(planner, seed=0)
     metrics = log.metrics()
     assert not log.collision
@@ -290,37 +298,50 @@ def test_shared_options_reach_only_the_planners_they_apply_to(monkeypatch):
     assert make_planner("probe_plain", grid="tiny", t_hj=2.0, n_samples=8, other=1) == {"other": 1}
 
 
-def test_a_game_of_its_own_gets_its_own_factory_and_defaults(monkeypatch):
-    """DualShield on the lane game is built by its own factory (which fixes the game), and
-    its tunable parameters carry that factory's defaults: a swept parameter leaves the others
-    at the lane settings, not at the paper's."""
-    from planners import diffusion_planner, registry
+def test_each_game_has_its_preset_and_its_settings_only(tiny_value_functions, monkeypatch):
+    """The game picks DualShield's preset; its tunable parameters carry that preset's values, a
+    swept parameter leaves the others at the preset's; a setting the preset does not have is
+    refused with a message naming those it has."""
+    from planners import dualshield as module
+    from planners import registry
 
-    assert registry.tunables("dualshield", "lane")["gamma"].default == diffusion_planner.LANE_WEIGHTS.gamma != CostWeights().gamma
-    assert "decay" in registry.tunables("dualshield", "lane") and "sampled_shield" not in registry.tunables("dualshield", "lane")
-    assert registry.tunables("dualshield", "paper")["gamma"].default == CostWeights().gamma
-    # No game named: the default game's (shield.cache.DEFAULT_GAME).
+    assert registry.tunables("dualshield", "lane")["gamma"].default == LANE.weights.gamma != CostWeights().gamma
+    assert registry.tunables("dualshield", "paper")["gamma"].default == PAPER.weights.gamma == CostWeights().gamma
     assert registry.tunables("dualshield")["gamma"].default == registry.tunables("dualshield", DEFAULT_GAME)["gamma"].default
-    assert registry.planner_arguments("dualshield", {"gamma": 30.0}, "lane") == {
-        "weights": replace(diffusion_planner.LANE_WEIGHTS, gamma=30.0)}
-    monkeypatch.setattr(diffusion_planner, "make_dualshield_lane", lambda **kw: ("lane", kw))
-    monkeypatch.setattr(diffusion_planner, "make_dualshield", lambda **kw: ("paper", kw))
-    kind, kw = make_planner("dualshield", grid="tiny", game="lane", n_samples=8)
-    assert kind == "lane" and kw == {"grid": "tiny", "n_samples": 8}  # no game: the factory fixes it
-    assert make_planner("dualshield", game="paper") == ("paper", {"game": "paper"})
-    assert make_planner("dualshield") == (DEFAULT_GAME, {})  # no game named: the default game's factory
+    lane, paper = set(registry.tunables("dualshield", "lane")), set(registry.tunables("dualshield", "paper"))
+    assert {"margin", "substeps"} <= lane - paper and {"k_alpha", "value_margin", "n_posts"} <= paper - lane
+    assert "game" not in lane | paper
+    assert LANE.with_(gamma=30.0).weights == replace(LANE.weights, gamma=30.0)
+    assert LANE.with_(**{"weights.gamma": 30.0}) == LANE.with_(gamma=30.0)
+    with pytest.raises(ValueError, match=r"'value_margin' is not a setting of DualShield's 'lane' preset; its settings: .*margin"):
+        make_planner("dualshield", game="lane", value_margin=0.3)
+    with pytest.raises(ValueError, match="'value_margin' is not a setting"):
+        make_planner("dualshield", value_margin=0.3)  # the default game's preset
+    with pytest.raises(ValueError, match="substeps must be >= 1"):
+        dualshield(tiny_value_functions, game="lane", substeps=0)
+    with pytest.raises(ValueError, match="unknown game"):
+        DualShieldSettings("nope")
+    with pytest.raises(ValueError, match="game 'paper' given with settings of game 'lane'"):
+        make_dualshield(tiny_value_functions, game="paper", settings=LANE)
+    planner = dualshield(tiny_value_functions, value_margin=0.3, k_alpha=2.0)
+    assert planner.shield.value_margin == 0.3 and planner.shield.k_alpha == 2.0
+    built = []
+    monkeypatch.setattr(module, "make_dualshield", lambda **kw: built.append(kw))
+    make_planner("dualshield", grid="tiny", game="lane", n_samples=8, params={"gamma": 3.0})
+    assert built == [{"grid": "tiny", "game": "lane", "n_samples": 8, "gamma": 3.0}]
 
 
-def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_value_functions, monkeypatch):
+def test_the_lane_dualshield_costs_its_proposals_and_certifies_by_a_backup_manoeuvre(tiny_lane_value_functions,
+                                                                                     monkeypatch):
     """The proposals (braking, the U-turn now at each cruise speed) reach every denoising step
-    as anchors, decoded back to the scripted sequences; the executed control is the sampled
-    filter's."""
+    as anchors, decoded back to the scripted sequences; the executed control is the backup
+    shield's, certified; the planner resets the shield's stored manoeuvre with every episode."""
     from planners.diffusion import to_physical
     from planners.scripted import uturn_proposals
-    from shield.sampled import SampledResult
+    from shield.backup import BackupShield
 
-    options = PlannerOptions(proposal_speeds=(1.0, 2.0))
-    planner = make_dualshield(tiny_lane_value_functions, config=SMALL, options=options, sampled_shield=True, decay=1.0)
+    planner = dualshield(tiny_lane_value_functions, game="lane", proposal_speeds=(1.0, 2.0))
+    assert isinstance(planner.shield, BackupShield)
     ego = np.asarray(EV_INITIAL_STATE, dtype=float)
     anchors = planner.anchors(ego)
     assert anchors.shape == (3, SMALL.horizon, 2)
@@ -332,81 +353,11 @@ def test_dualshield_behind_the_sampled_filter_costs_its_proposals(tiny_lane_valu
     planner.reset(observation(), 0)
     action, record = planner.act(observation())
     assert len(seen) == 1 and seen[0].shape == (3, SMALL.horizon, 2)
-    assert isinstance(record.shield, SampledResult)
-    np.testing.assert_allclose(action, record.shield.control)
-    assert make_dualshield(tiny_lane_value_functions, config=SMALL).anchors(ego) is None
-    with pytest.raises(ValueError, match="proposal_speeds"):
-        PlannerOptions(proposal_speeds=(5.0,))
-    with pytest.raises(ValueError, match="lookahead_steps needs proposal_speeds"):
-        PlannerOptions(lookahead_steps=5)
-    with pytest.raises(ValueError, match="lookahead_fallback must be one of"):
-        PlannerOptions(lookahead_fallback="brake")
-
-
-def test_the_lane_dualshield_checks_the_posts_by_the_row(tiny_lane_value_functions, tiny_post_row, monkeypatch):
-    """``make_dualshield_lane`` hands the post row of its grid to the sampled filter (and does not
-    build one for a shield of the caller's, or with ``post_row=False``)."""
-    from planners import diffusion_planner
-    from shield import post_row
-
-    row = tiny_post_row
-    asked = []
-    monkeypatch.setattr(post_row, "load_post_row", lambda grid: asked.append(grid) or row)
-    filtered = dict(grid="tiny", config=SMALL, value_filter=True, backup=False)
-    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, **filtered)
-    assert planner.shield.post_row is row and asked == ["tiny"]
-    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, **filtered,
-                                                  post_row=False).shield.post_row is None
-    own = planner.shield
-    assert diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, own, **filtered).shield is own
-    assert asked == ["tiny"]
-
-
-def test_the_lane_dualshield_certifies_its_control_by_a_backup_manoeuvre(tiny_lane_value_functions, monkeypatch):
-    """By default the lane DualShield's nominal goes straight to the backup-verified shield (no
-    post row is built); with ``value_filter`` the sampled filter proposes to it; the planner
-    resets the shield's stored manoeuvre with every episode; no shield at all is refused."""
-    from planners import diffusion_planner
-    from shield import post_row
-    from shield.backup import BackupResult, BackupShield
-    from shield.sampled import SampledDataFilter
-
-    monkeypatch.setattr(post_row, "load_post_row", lambda grid: pytest.fail("no post row is needed"))
-    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL)
-    assert isinstance(planner.shield, BackupShield) and planner.shield.inner is None
-    planner.reset(observation(), 0)
-    action, record = planner.act(observation())
-    assert isinstance(record.shield, BackupResult) and record.shield.verified
+    assert isinstance(record.shield, ShieldResult) and record.shield.certified
     np.testing.assert_allclose(action, record.shield.control)
     assert planner.shield._plan is not None
     planner.reset(observation(), 1)
     assert planner.shield._plan is None
-    both = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL,
-                                                  value_filter=True, post_row=False)
-    assert isinstance(both.shield, BackupShield) and isinstance(both.shield.inner, SampledDataFilter)
-    with pytest.raises(ValueError, match="backup=True"):
-        diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL, backup=False)
-
-
-@pytest.mark.parametrize("hv", [[-1.0, -0.75, 0.0, 3.0], [-9.0, -0.75, 0.0, 0.5]])  # fast and near; slow and far
-def test_the_lane_dualshield_proposes_its_nominal_only_when_committed(tiny_lane_value_functions, hv):
-    """With the look-ahead the planner proposes its nominal only when the shield accepts the
-    nominal's first ``k`` controls as one sequence, else a committed turn or the wait."""
-    from planners import diffusion_planner
-    from planners.lookahead import committed
-    from shield.backup import BackupShield
-
-    steps = 10
-    options = PlannerOptions(proposal_speeds=(1.0, 3.0), lookahead_steps=steps)
-    planner = diffusion_planner.make_dualshield_lane(tiny_lane_value_functions, grid="tiny", config=SMALL,
-                                                     options=options)
-    hvs = np.array([hv])
-    planner.reset(observation(hvs=hvs), 0)
-    proposer = BackupShield()  # a fresh shield: the planner's own has moved on after the step
-    for _ in range(3):
-        ego = observation(hvs=hvs)["ego"]
-        action, record = planner.act(observation(hvs=hvs))
-        source = record.info["proposed_by"]
-        assert source in ("nominal", "turn", "wait")
-        assert committed(proposer, ego, hvs, POSTS_XY, record.nominal_controls[:steps]) == (source == "nominal")
-
+    assert dualshield(tiny_lane_value_functions).anchors(ego) is None  # the paper's: no proposals
+    with pytest.raises(ValueError, match="proposal_speeds"):
+        PlannerOptions(proposal_speeds=(5.0,))

@@ -49,8 +49,6 @@ def test_the_library_and_bad_input():
         BackupShield(margin=-0.1)
     with pytest.raises(ValueError, match="substeps"):
         BackupShield(substeps=0)
-    with pytest.raises(ValueError, match="fallback must be one of"):
-        BackupShield(fallback="first")
     with pytest.raises(ValueError, match="no verified manoeuvre"):
         BackupShield().fallback_manoeuvre(np.zeros(4), np.zeros(len(BackupLibrary.default().controls), bool),
                                           np.zeros((len(BackupLibrary.default().controls), 4)))
@@ -236,13 +234,13 @@ def test_the_shield_lets_safe_proposals_through_and_keeps_its_manoeuvre():
     ego = np.array([2.0, 0.7, math.pi, 0.5])
     hvs = np.array([[-2.0, LOWER_LANE_Y, 0.0, 2.0]])
     result = shield(ego, hvs, POSTS_XY, np.array([0.0, 0.0]))
-    assert result.source == "proposed" and result.verified and result.slack >= 0
+    assert result.source == "proposed" and result.certified and result.slack >= 0
     np.testing.assert_allclose(result.control, [0.0, 0.0])
     reckless = np.array([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max])  # turn into the HV's lane, full throttle
     sources = []
     for _ in range(30):
         result = shield(ego, hvs, POSTS_XY, reckless)
-        assert result.verified
+        assert result.certified
         sources.append(result.source)
         ego = unicycle_step(ego, result.control)
         hvs = np.array([unicycle_step(hvs[0], np.array([0.0, 1.0]), box=HV_CONTROL_BOX)])
@@ -253,27 +251,26 @@ def test_the_shield_lets_safe_proposals_through_and_keeps_its_manoeuvre():
     coasting = BackupShield(library=BackupLibrary(np.zeros((1, SMALL_LIBRARY.holds, 2))))
     coasting._plan = shield._plan.copy()
     result = coasting(ego, hvs, POSTS_XY, reckless)
-    assert result.source == "plan" and result.verified
+    assert result.source == "plan" and result.certified
     np.testing.assert_allclose(result.control, shield._plan[0])
     coasting.reset()
     result = coasting(ego, hvs, POSTS_XY, reckless)
-    assert result.source == "unverified" and not result.verified
+    assert result.source == "unverified" and not result.certified
     np.testing.assert_allclose(result.control, reckless)
     shield.reset()
     assert shield._plan is None and shield._last is None
 
 
-def test_the_shield_wraps_an_inner_shield():
-    calls = []
-
-    class Inner:
-        def __call__(self, ego, hvs, posts, u_nom):
-            calls.append(u_nom)
-            return type("R", (), {"control": np.array([0.0, -1.0])})()
-
-    shield = BackupShield(Inner(), library=SMALL_LIBRARY)
-    result = shield(np.array([5.0, 0.75, math.pi, 0.5]), np.zeros((0, 4)), POSTS_XY, np.array([1.0, 1.0]))
-    assert len(calls) == 1 and result.source == "proposed"
+def test_the_result_says_whether_the_shield_intervened():
+    """A proposal that goes through is not an intervention; one outside the box, clipped, is."""
+    shield = BackupShield(library=SMALL_LIBRARY)
+    ego, no_hvs = np.array([5.0, 0.75, math.pi, 0.5]), np.zeros((0, 4))
+    result = shield(ego, no_hvs, POSTS_XY, np.array([0.0, -1.0]))
+    assert result.source == "proposed" and not result.intervened and result.certified
+    np.testing.assert_array_equal(result.nominal, [0.0, -1.0])
+    shield.reset()
+    result = shield(ego, no_hvs, POSTS_XY, np.array([0.0, -5.0]))
+    assert result.source == "proposed" and result.intervened
     np.testing.assert_allclose(result.control, [0.0, -1.0])
 
 
@@ -297,10 +294,10 @@ def test_a_refused_ev_comes_to_rest_nearest_to_where_it_is():
     stopping = verified & library.stops
     chosen = shield.fallback_manoeuvre(ego, verified, ends)
     assert stopping[chosen] and distance[chosen] == distance[stopping].min()
-    first = BackupShield(fallback="library_order").fallback_manoeuvre(ego, verified, ends)
-    assert first == int(np.argmax(verified)) and distance[first] > distance[chosen] + 0.5
+    first = int(np.argmax(verified))  # the first verified in the library's order rolls on
+    assert distance[first] > distance[chosen] + 0.5
     result = shield(ego, hvs, POSTS_XY, np.array([EV_CONTROL_BOX.w_max, EV_CONTROL_BOX.a_max]))
-    assert result.source == "backup" and result.verified
+    assert result.source == "backup" and result.certified
     np.testing.assert_allclose(result.control, library.controls[chosen, 0])
     running = verified & ~library.stops
     assert running.any()

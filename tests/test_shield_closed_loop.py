@@ -60,8 +60,8 @@ def run_episode(vfs, ev_state, nominal, hv_x, hv_speeds, behaviour, steps, shiel
             if shield is not None:
                 result = shield(obs["ego"], obs["hvs"], obs["posts"], control)
                 control = result.control
-                log["modified"] += result.modified
-                log["fallback"] += result.fallback_used
+                log["modified"] += result.intervened
+                log["fallback"] += result.source == "fallback"
             obs, _, terminated, truncated, info = env.step(control)
             log["min_hv"] = min(log["min_hv"], float(np.min(info["clearance_hv_footprint"])))
             log["min_post"] = min(log["min_post"], float(np.min(info["clearance_post_footprint"])))

@@ -107,7 +107,7 @@ def test_constraint_assembly_matches_numpy(shield):
     ego = np.array([1.2, 0.4, 2.5, 1.1])
     hvs = np.array([[0.3, -0.7, 0.1, 1.5], [-2.0, -0.8, -0.2, 0.9]])
     u_nom = np.array([0.9, 1.0])
-    result = shield(ego, hvs, POSTS_XY, u_nom)
+    result = shield.filter(ego, hvs, POSTS_XY, u_nom)
     assert result.kinds == ("hv", "hv", "post", "post", "post")
     check_result(result, shield, ego, hvs, POSTS_XY, u_nom)
     # the disturbance term is really exercised: the HV stand-in depends on φ_r and v_h
@@ -128,7 +128,7 @@ def test_nominal_unchanged_when_constraints_hold_with_margin(shield):
     hvs = np.array([[8.0, -0.75, 0.0, 1.0], [5.0, -0.75, 0.0, 1.5]])
     for u_nom in ([0.0, 0.0], [0.5, -1.0], [-1.0, 1.0], [0.01, 0.3]):
         u_nom = np.array(u_nom)
-        result = shield(ego, hvs, POSTS_XY, u_nom)
+        result = shield.filter(ego, hvs, POSTS_XY, u_nom)
         assert result.status == STATUS_NOMINAL
         np.testing.assert_array_equal(result.control, u_nom)
         assert not result.modified and result.slack == 0.0 and not result.active.any()
@@ -137,7 +137,7 @@ def test_nominal_unchanged_when_constraints_hold_with_margin(shield):
 
 def test_nominal_outside_box_is_projected(shield):
     ego = np.array([-15.0, 0.75, math.pi, 1.0])
-    result = shield(ego, np.zeros((0, 4)), POSTS_XY, np.array([3.0, -5.0]))
+    result = shield.filter(ego, np.zeros((0, 4)), POSTS_XY, np.array([3.0, -5.0]))
     np.testing.assert_array_equal(result.control, [HIGH[0], LOW[1]])
     assert result.modified
 
@@ -146,7 +146,7 @@ def test_filter_modifies_unsafe_nominal(shield):
     # heading straight at a post at full throttle, close: the filter must brake or turn
     ego = np.array([3.0, 1.0, -math.pi / 2, 2.0])
     u_nom = np.array([0.0, 1.0])
-    result = shield(ego, np.zeros((0, 4)), POSTS_XY, u_nom)
+    result = shield.filter(ego, np.zeros((0, 4)), POSTS_XY, u_nom)
     assert result.modified and result.status == "PIQP_SOLVED" and result.iterations > 0
     check_result(result, shield, ego, np.zeros((0, 4)), POSTS_XY, u_nom)
     assert result.active.any()
@@ -157,18 +157,18 @@ def test_infeasible_gives_slack(shield):
     ego = np.array([0.0, 0.0, 0.0, 3.0])
     hvs = np.array([[0.35, 0.0, math.pi, 3.0]])
     u_nom = np.array([0.0, 1.0])
-    result = shield(ego, hvs, POSTS_XY, u_nom)
+    result = shield.filter(ego, hvs, POSTS_XY, u_nom)
     check_result(result, shield, ego, hvs, POSTS_XY, u_nom)
     assert result.slack > 1e-3 and result.modified
 
 
 def test_no_constraints_and_few_posts(shield):
-    result = shield(np.zeros(4), np.zeros((0, 4)), np.zeros((0, 2)), np.array([0.2, 0.1]))
+    result = shield.filter(np.zeros(4), np.zeros((0, 4)), np.zeros((0, 2)), np.array([0.2, 0.1]))
     assert result.status == "NO_CONSTRAINTS" and result.labels == ()
     np.testing.assert_array_equal(result.control, [0.2, 0.1])
     ego = np.array([0.0, 0.5, 0.0, 1.0])
     posts = np.array([[1.0, 0.0], [-3.0, 0.0]])
-    result = shield(ego, np.zeros((0, 4)), posts, np.array([0.2, 0.1]))
+    result = shield.filter(ego, np.zeros((0, 4)), posts, np.array([0.2, 0.1]))
     assert set(result.labels) == {"post0", "post1"}
 
 
@@ -204,7 +204,7 @@ def test_fallback_on_nan_value_function():
     shield = SafetyFilter.from_value_functions(Pair(NaNValue(5), POST_VF))
     ego = np.array([3.0, 1.0, -math.pi / 2, 2.0])
     hvs = np.array([[3.0, -0.7, 0.0, 1.0]])
-    result = shield(ego, hvs, POSTS_XY, np.array([0.0, 1.0]))
+    result = shield.filter(ego, hvs, POSTS_XY, np.array([0.0, 1.0]))
     assert result.fallback_used and "non-finite" in result.reason
     assert np.all(np.isfinite(result.control)) and np.all(np.isfinite(result.values) | (result.values == -np.inf))
     # the most critical usable constraint is a post; bang-bang on its Lie derivative
@@ -214,7 +214,7 @@ def test_fallback_on_nan_value_function():
 
 def test_fallback_when_all_broken_brakes():
     shield = SafetyFilter.from_value_functions(Pair(NaNValue(5), NaNValue(3)))
-    result = shield(np.array([0.0, 0.5, 0.0, 1.0]), np.zeros((1, 4)), POSTS_XY, np.array([0.3, 1.0]))
+    result = shield.filter(np.array([0.0, 0.5, 0.0, 1.0]), np.zeros((1, 4)), POSTS_XY, np.array([0.3, 1.0]))
     assert result.fallback_used and "brake" in result.reason
     np.testing.assert_array_equal(result.control, [0.0, LOW[1]])
 
@@ -233,7 +233,7 @@ def test_iteration_limit_case_is_solved_exactly(shield, max_iter):
     ego, hvs, u_nom = ITERATION_LIMIT_CASE["ego"], ITERATION_LIMIT_CASE["hvs"], ITERATION_LIMIT_CASE["u_nom"]
     limited = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC,
                                                 value_margin=VALUE_MARGIN, max_iter=max_iter)
-    result = limited(ego, hvs, POSTS_XY, u_nom)
+    result = limited.filter(ego, hvs, POSTS_XY, u_nom)
     assert not result.fallback_used, result.reason
     if result.status != "PIQP_SOLVED":
         assert result.status == "PIQP_MAX_ITER_REACHED" and result.polish == POLISH_EXACT
@@ -265,8 +265,8 @@ def test_answers_do_not_depend_on_earlier_calls_and_reset_restores_a_fresh_filte
             assert not used._qp._solvers and not used._posts_on_device
         for ego, hvs, u_nom in cases:
             fresh = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC,
-                                                      value_margin=VALUE_MARGIN)(ego, hvs, POSTS_XY, u_nom)
-            again = used(ego, hvs, POSTS_XY, u_nom)
+                                                      value_margin=VALUE_MARGIN).filter(ego, hvs, POSTS_XY, u_nom)
+            again = used.filter(ego, hvs, POSTS_XY, u_nom)
             np.testing.assert_array_equal(again.control, fresh.control)
             assert (again.slack, again.status, again.iterations) == (fresh.slack, fresh.status, fresh.iterations)
             solved += again.iterations > 0
@@ -277,7 +277,7 @@ def test_fallback_when_piqp_and_the_exact_solve_fail(monkeypatch):
     monkeypatch.setattr(shield_qp, "exact_minimiser", lambda *args, **kwargs: None)
     shield = SafetyFilter.from_value_functions(Pair(HV_VF, POST_VF), k_alpha=K_ALPHA, k_cubic=K_CUBIC, value_margin=VALUE_MARGIN, max_iter=1)
     ego = np.array([3.0, 1.0, -math.pi / 2, 2.0])
-    result = shield(ego, np.zeros((0, 4)), POSTS_XY, np.array([0.0, 1.0]))
+    result = shield.filter(ego, np.zeros((0, 4)), POSTS_XY, np.array([0.0, 1.0]))
     assert result.fallback_used and result.status == "PIQP_MAX_ITER_REACHED"
     assert "PIQP status" in result.reason and "exact solve" in result.reason
     # the fallback maximises the critical constraint's worst-case V̇: no box control does better
@@ -318,7 +318,7 @@ def test_property_random_states(shield, ego, hv_offsets, u_nom):
     # the float64 reference may pick opposite ones there (hypothesis found ego 1e-15 m off a post).
     centres = np.concatenate([POSTS_XY, hvs[:, :2]])
     assume(np.min(np.linalg.norm(centres - ego[:2], axis=1), initial=np.inf) > 1e-3)
-    result = shield(ego, hvs, POSTS_XY, u_nom)
+    result = shield.filter(ego, hvs, POSTS_XY, u_nom)
     check_result(result, shield, ego, hvs, POSTS_XY, u_nom)
     if result.status == STATUS_NOMINAL:
         np.testing.assert_array_equal(result.control, np.clip(u_nom, LOW, HIGH))

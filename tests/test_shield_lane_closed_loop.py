@@ -60,7 +60,7 @@ def test_the_backup_shield_saves_a_reckless_nominal(default_lane_value_functions
     class Recorded(BackupShield):
         def __call__(self, *args):
             result = super().__call__(*args)
-            assert result.verified, result
+            assert result.certified, result
             return result
 
     for trial in trial_plan(["reckless"], 3, 2, 0, suite):

@@ -200,14 +200,14 @@ def test_every_planner_reaches_the_issues_knobs():
     named = {
         "dualshield": {"gamma", "safety_threshold", "temperature", "k_alpha", "gamma_opening", "gamma_edge"},
         "mbd": {"gamma", "safety_threshold", "temperature", "gamma_opening", "gamma_edge"},
-        "dualguard_mppi": {"gamma", "safety_threshold", "temperature", "noise_std", "threshold", "post_row"},
+        "dualguard_mppi": {"gamma", "safety_threshold", "temperature", "noise_std", "threshold"},
         "nmpc": {"hv_margin", "post_margin", "gamma_b", "gamma_opening", "gamma_edge"},
     }
     for planner, knobs in named.items():  # the paper's games: DualShield's CBVF-QP has k_alpha
         assert knobs <= set(tunable_parameters(planner, "paper")), planner
-    # The default game's DualShield: its own settings and the backup shield's fallback, no QP rate.
+    # The default game's DualShield: its own settings and the backup shield's, no QP rate.
     lane = set(tunable_parameters("dualshield"))
-    assert {"gamma", "safety_threshold", "temperature", "gamma_opening", "gamma_edge", "backup_fallback"} <= lane
+    assert {"gamma", "safety_threshold", "temperature", "gamma_opening", "gamma_edge", "margin", "substeps"} <= lane
     assert "k_alpha" not in lane
     # Derived, not listed: every plain field of the dataclasses each planner is made of.
     weights = _plain_fields(CostWeights)
@@ -219,17 +219,20 @@ def test_every_planner_reaches_the_issues_knobs():
     assert not {"grid", "game", "t_hj", "value_functions"} & set(tunable_parameters("dualshield"))
     types = tunable_parameters("dualguard_mppi")
     assert types["gamma"] is float and types["n_samples"] is int and types["noise_std"] == tuple[float, float]
-    assert tunable_parameters("dualshield", "paper")["k_alpha"] == (float | None)
+    assert tunable_parameters("dualshield", "paper")["k_alpha"] is float
     assert tunable_parameters("nmpc")["warm_multipliers"] is bool
 
 
 def test_parameters_reach_the_planners_dataclasses():
+    from planners.dualshield import PAPER
+
     values = parse_parameters("dualshield", {"gamma": "5", "safety_threshold": "0.2", "temperature": "0.3",
-                                             "k_alpha": "2", "guidance_posts": "2"}, "paper")
-    arguments = planner_arguments("dualshield", values, "paper")
-    assert arguments["weights"] == dataclasses.replace(CostWeights(), gamma=5.0, safety_threshold=0.2)
-    assert arguments["config"] == dataclasses.replace(DiffusionConfig(), temperature=0.3)
-    assert arguments["k_alpha"] == 2.0 and arguments["options"].guidance_posts == 2
+                                             "k_alpha": "2", "n_posts": "2"}, "paper")
+    arguments = planner_arguments("dualshield", values, "paper")  # the preset's settings by name
+    settings = PAPER.with_(**arguments)
+    assert settings.weights == dataclasses.replace(CostWeights(), gamma=5.0, safety_threshold=0.2)
+    assert settings.diffusion == dataclasses.replace(DiffusionConfig(), temperature=0.3)
+    assert settings.shield.k_alpha == 2.0 and settings.shield.n_posts == 2
     mppi = planner_arguments("dualguard_mppi", parse_parameters("dualguard_mppi", {"noise_std": "0.3:0.4", "threshold": "0.1"}))
     assert mppi["config"].noise_std == (0.3, 0.4) and mppi["config"].threshold == 0.1 and set(mppi) == {"config"}
     nmpc = planner_arguments("nmpc", {"hv_margin": 0.1, "post_margin": 0.02, "gamma_b": 3.0})
