@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from dualshield.results import ResultsFile, read_sidecar
+from dualshield.results import ResultsFile, read_sidecar, sweep_groups
 
 
 def behaviour_mix(hv_modes: str) -> str:
@@ -42,8 +42,6 @@ def draw_figures(out: Path) -> list[Path]:
 def draw_sweep(out: Path) -> list[Path]:
     """Draw a tuning sweep's success and collision rates per setting (``sweep.png``/``.pdf`` in
     ``out``, :func:`dualshield.tune.sweep_groups`); returns the written paths."""
-    from dualshield.tune import sweep_groups
-
     settings, groups = sweep_groups(out)
     title = f"{settings['planner']}, suite {settings['suite']}, master seed {settings['master_seed']}"
     return _save(_sweep_rates(groups, title), Path(out), "sweep")

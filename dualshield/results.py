@@ -20,6 +20,7 @@ import contextlib
 import csv
 import fcntl
 import io
+import itertools
 import json
 import os
 import platform
@@ -227,3 +228,32 @@ def _atomic_write_text(path: Path, text: str) -> None:
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+Setting = tuple[tuple[str, str], ...]  # a tuning setting: (parameter, canonical text) pairs
+
+
+def setting_label(setting: Setting) -> str:
+    """``"gamma=5.0 temperature=0.1"``; ``"defaults"`` for the empty setting."""
+    return " ".join(f"{name}={text}" for name, text in setting) or "defaults"
+
+
+def sweep_groups(out: Path) -> tuple[dict[str, Any], list[tuple[str, list[dict[str, Any]]]]]:
+    """A sweep's recorded settings and its finished rows per setting, in the sweep's order:
+    ``(settings, [(setting label, rows), ...])``, from the results file and sidecar in ``out``."""
+    out = Path(out)
+    try:
+        settings = read_sidecar(out)["settings"]
+    except FileNotFoundError:
+        raise ValueError(f"no tuning results in {out}") from None
+    if settings.get("command") != "tune":
+        raise ValueError(f"{out} holds a benchmark, not a tuning sweep (dualshield bench --table-only)")
+    parameters: dict[str, list[str]] = settings["parameters"]
+    rows = ResultsFile(out, list(parameters)).read()
+    if not rows:
+        raise ValueError(f"no finished trials in {out}")
+    grouped: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+    for row in rows:
+        grouped.setdefault(tuple(row[parameter_column(name)] for name in parameters), []).append(row)
+    order = itertools.product(*parameters.values())
+    return settings, [(setting_label(tuple(zip(parameters, key))), grouped[key]) for key in order if key in grouped]

@@ -9,7 +9,7 @@ to ``OUT/table.md``. The tunable parameters are read off the planner's config da
 (:func:`planners.registry.tunable_parameters`; ``--list`` prints them). Table I's trials are
 drawn from master seed 0 (:data:`dualshield.trials.TABLE_I_SEED`): tuning refuses that seed,
 and any seed whose trials share a seed with Table I's, unless ``--force``. The lock, the
-sidecar, resumption and the workers are the benchmark's (:func:`dualshield.bench.run_jobs`).
+sidecar, resumption and the workers are the benchmark's (:func:`dualshield.jobs.run_jobs`).
 Protocol: docs/tuning.md.
 """
 
@@ -21,10 +21,11 @@ import sys
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from dualshield.bench import TABLE_FILE, Job, run_jobs
 from dualshield.cli import check_writable_directory, positive_int, positive_number, seed_int
+from dualshield.figures import draw_sweep
+from dualshield.jobs import TABLE_FILE, Job, run_jobs
 from dualshield.metrics import format_table, table_row
-from dualshield.results import ResultsFile, parameter_column, read_sidecar
+from dualshield.results import Setting, setting_label, sweep_groups
 from dualshield.trials import (
     PAPER_SUITE,
     SUITES,
@@ -39,7 +40,6 @@ from dualshield.trials import (
 TUNING_SEED = 1  # the default master seed of tuning trials: not Table I's
 DEFAULT_OUT = Path("tune_results")  # a sweep of planner P goes to DEFAULT_OUT / P by default
 
-Setting = tuple[tuple[str, str], ...]  # (parameter, canonical text) pairs
 
 
 def parse_param_flag(text: str) -> tuple[str, list[str]]:
@@ -82,11 +82,6 @@ def sweep_settings(planner: str, flags: Sequence[tuple[str, list[str]]], game: s
         except ValueError as refused:
             raise ValueError(f"setting {setting_label(setting)} of {planner}: {refused}") from None
     return names, settings
-
-
-def setting_label(setting: Setting) -> str:
-    """``"gamma=5.0 temperature=0.1"``; ``"defaults"`` for the empty setting."""
-    return " ".join(f"{name}={text}" for name, text in setting) or "defaults"
 
 
 def check_tuning_seed(master_seed: int, configs: int, trials: int, force: bool = False) -> None:
@@ -171,8 +166,6 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _draw(out: Path) -> int:
-    from dualshield.figures import draw_sweep
-
     for path in draw_sweep(out):
         print(f"wrote {path}")
     return 0
@@ -211,27 +204,6 @@ def run_sweep(
     jobs = [Job(trial, setting) for trial in plan for setting in settings]
     return run_jobs(jobs, Path(out), record, planner_options, workers=workers, progress=progress,
                     fast_noise=fast_noise, table=tuning_table)
-
-
-def sweep_groups(out: Path) -> tuple[dict[str, Any], list[tuple[str, list[dict[str, Any]]]]]:
-    """A sweep's recorded settings and its finished rows per setting, in the sweep's order:
-    ``(settings, [(setting label, rows), ...])``, from the results file and sidecar in ``out``."""
-    out = Path(out)
-    try:
-        settings = read_sidecar(out)["settings"]
-    except FileNotFoundError:
-        raise ValueError(f"no tuning results in {out}") from None
-    if settings.get("command") != "tune":
-        raise ValueError(f"{out} holds a benchmark, not a tuning sweep (dualshield bench --table-only)")
-    parameters: dict[str, list[str]] = settings["parameters"]
-    rows = ResultsFile(out, list(parameters)).read()
-    if not rows:
-        raise ValueError(f"no finished trials in {out}")
-    grouped: dict[tuple[str, ...], list[dict[str, Any]]] = {}
-    for row in rows:
-        grouped.setdefault(tuple(row[parameter_column(name)] for name in parameters), []).append(row)
-    order = itertools.product(*parameters.values())
-    return settings, [(setting_label(tuple(zip(parameters, key))), grouped[key]) for key in order if key in grouped]
 
 
 def tuning_table(out: Path, clearance: str = "paper") -> str:

@@ -16,16 +16,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pygame
+from highway_env.envs.common.abstract import AbstractEnv  # a highway_uturn.env.UTurnEnv
 from highway_env.road.lane import LineType
 
 from highway_uturn.constants import DT
-
-if TYPE_CHECKING:
-    from highway_uturn.env import UTurnEnv
 
 RGB = tuple[int, int, int]
 
@@ -194,7 +192,7 @@ class UTurnRenderer:
 
     # --- the frame ---------------------------------------------------------------------
     def render(
-        self, env: UTurnEnv, polylines: Sequence[Polyline] = (), scalar_field: ScalarField | None = None
+        self, env: AbstractEnv, polylines: Sequence[Polyline] = (), scalar_field: ScalarField | None = None
     ) -> np.ndarray:
         """``(height, width, 3)`` uint8 RGB frame of the env's current state."""
         if self._background is None:
@@ -214,7 +212,7 @@ class UTurnRenderer:
         return np.frombuffer(raw, dtype=np.uint8).reshape(self.camera.height, self.camera.width, 3).copy()
 
     # --- static scene ------------------------------------------------------------------
-    def _draw_background(self, env: UTurnEnv) -> pygame.Surface:
+    def _draw_background(self, env: AbstractEnv) -> pygame.Surface:
         cam = self.camera
         background = pygame.Surface((cam.width, cam.height))
         background.fill(GRASS)
@@ -282,7 +280,7 @@ class UTurnRenderer:
                 if len(xy) >= 2:
                     pygame.draw.lines(surface, color, False, self.camera.to_int_px(xy), width)
 
-    def _draw_hud(self, surface: pygame.Surface, env: UTurnEnv) -> None:
+    def _draw_hud(self, surface: pygame.Surface, env: AbstractEnv) -> None:
         if self._font is None:
             pygame.font.init()
             self._font = pygame.font.Font(None, 18)

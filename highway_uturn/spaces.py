@@ -10,17 +10,15 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
+from highway_env.envs.common.abstract import AbstractEnv  # a highway_uturn.env.UTurnEnv
 from highway_env.envs.common.action import ActionType
 from highway_env.envs.common.observation import ObservationType
 
 from highway_uturn.constants import EV_CONTROL_BOX, OBS_POSITION_BOUND, POSTS_XY, SPEED_MAX, SPEED_MIN
-
-if TYPE_CHECKING:
-    from highway_uturn.env import UTurnEnv
 
 
 def validate_action(action: Any) -> np.ndarray:
@@ -39,7 +37,7 @@ def validate_action(action: Any) -> np.ndarray:
 class UnicycleAction(ActionType):
     """Continuous ``[w, a]`` for the EV, clipped to ``EV_CONTROL_BOX``."""
 
-    def __init__(self, env: UTurnEnv, normalized: bool = False, **kwargs: Any) -> None:
+    def __init__(self, env: AbstractEnv, normalized: bool = False, **kwargs: Any) -> None:
         super().__init__(env)
         self.normalized = bool(normalized)
         self.last_control = np.zeros(2)
@@ -72,7 +70,7 @@ class UnicycleAction(ActionType):
 class UTurnObservation(ObservationType):
     """EV, HV and post states as float64 arrays (world frame)."""
 
-    def __init__(self, env: UTurnEnv, **kwargs: Any) -> None:
+    def __init__(self, env: AbstractEnv, **kwargs: Any) -> None:
         super().__init__(env)
 
     def space(self) -> spaces.Dict:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from dualshield import bench
+from dualshield import jobs
 from dualshield.bench import redraw_table, run_benchmark
 from dualshield.cli import main
 from dualshield.results import LOCK_FILE, RESULTS_FILE, ResultsFile
@@ -61,8 +61,8 @@ def test_two_trial_bench_end_to_end_in_worker_processes(tmp_path, capsys):
 def test_an_interrupted_bench_resumes_and_skips_finished_trials(tmp_path, monkeypatch):
     out = tmp_path / "bench"
     calls = []
-    original = bench._run_trial
-    monkeypatch.setattr(bench, "_run_trial", lambda trial: calls.append(trial.key) or original(trial))
+    original = jobs._run_trial
+    monkeypatch.setattr(jobs, "_run_trial", lambda trial: calls.append(trial.key) or original(trial))
     run_benchmark(["scripted"], configs=1, trials=3, workers=1, out=out, progress=False)
     assert len(calls) == 3
     results = ResultsFile(out)

@@ -119,7 +119,7 @@ def _sweep(tmp_path):
 
 def test_sweep_figure_plots_each_settings_rates_in_sweep_order(tmp_path):
     from dualshield.figures import _sweep_rates
-    from dualshield.tune import sweep_groups
+    from dualshield.results import sweep_groups
 
     settings, groups = sweep_groups(_sweep(tmp_path))
     assert [label for label, _ in groups] == ["gamma=10.0", "gamma=30.0"]

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import pytest
 from _cli_helpers import one_line_error
 
-from dualshield import bench, tune
+from dualshield import bench, jobs, tune
 from dualshield.cli import main
 from dualshield.results import ResultsFile, parameter_column
 from dualshield.trials import TABLE_I_CONFIGS, TABLE_I_SEED, TABLE_I_TRIALS, plan_seeds
@@ -148,8 +148,8 @@ def test_a_killed_sweep_resumes_without_repeating_rows(tmp_path, monkeypatch):
     out = tmp_path / "sweep"
     names, settings = tune.sweep_settings("scripted", [("preview_steps", ["10", "20"])])
     calls = []
-    original = bench._run_trial
-    monkeypatch.setattr(bench, "_run_trial", lambda job: calls.append(job.key) or original(job))
+    original = jobs._run_trial
+    monkeypatch.setattr(jobs, "_run_trial", lambda job: calls.append(job.key) or original(job))
 
     def sweep():
         return tune.run_sweep("scripted", names, settings, configs=1, trials=2, workers=1, out=out,
