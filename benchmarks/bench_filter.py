@@ -36,7 +36,7 @@ import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, POSTS_XY, SPEED_MAX
 from shield import load_value_functions
-from shield.filter import SafetyFilter, _jitted_terms
+from shield.filters.cbvf import SafetyFilter, _jitted_terms
 
 
 def random_scenes(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, ...]]:

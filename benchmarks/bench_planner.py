@@ -106,7 +106,7 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     sequential = jax.jit(jax.vmap(_sequential_rollout, in_axes=(None, 0)))
     parts["  same, whole step scanned"] = time_compiled(sequential, x0, controls)
     if planner.safety == "hj":
-        from shield.value_function import world_values
+        from shield.values.value_function import world_values
 
         values = jax.jit(lambda s, sc: safety_penalty(hj_margins(s, sc, planner.values_fn), weights))
         parts["value queries (HVs + post field)"] = time_compiled(values, states, scene)
@@ -135,7 +135,7 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
     parts["sampling noise"] = time_compiled(noise, key)
     if planner.safety == "hj":
         # once per control step, not per denoising step
-        from shield.value_function import fix_hv_speeds
+        from shield.values.value_function import fix_hv_speeds
 
         hv_speeds = jnp.asarray(PLANNING_SCENE_HVS[:, 3], jnp.float32)
         per_step = time_compiled(fix_hv_speeds, planner.value_functions, hv_speeds) / config.warm_steps
@@ -146,7 +146,7 @@ def breakdown(planner: DiffusionPlanner) -> dict[str, float]:
 def post_field_report(planner: DiffusionPlanner) -> None:
     """Build time of the post field, and its error against the exact minimum over all posts
     on the paper's batch of rollouts (uniform random controls) from the start."""
-    from shield.relative import post_relative_state
+    from shield.values.relative import post_relative_state
 
     start = time.perf_counter()
     planner._post_field = None

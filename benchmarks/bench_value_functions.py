@@ -7,7 +7,7 @@
 Query throughput: value and gradient together for a batch of 200 000 random 5D relative
 states, jitted, median of repeats, against a naive interpolant (one gather per corner from the
 lattice, gradient by autodiff) in the same run: the pure-JAX interpolant on each table layout,
-and the native kernel (``shield/multilinear.cc``) on the fully packed one. Then the planner's
+and the native kernel (``shield/values/multilinear.cc``) on the fully packed one. Then the planner's
 guidance queries: ``value_between`` of 2000 × 50 EV world states against 2 HVs on the 4D
 sections at their speeds, on each kernel. Precompute: run each preset in a fresh process
 under ``/usr/bin/time -v`` for its peak RSS. Timings on a shared CPU are noisy.
@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from shield import native
+from shield.values import native
 from shield import load_value_functions
-from shield.value_function import SafetyValueFunctions, ValueFunction, fix_hv_speeds
+from shield.values.value_function import SafetyValueFunctions, ValueFunction, fix_hv_speeds
 from timing import time_compiled
 
 
@@ -94,7 +94,7 @@ def bench_queries(vfs: SafetyValueFunctions, preset: str, batch: int) -> None:
     if native.available():
         t = time_compiled(fused, vf.with_kernel("native"), x, repeats=20)
         results["native kernel"] = t
-        print(f"  native kernel (shield/multilinear.cc), packed_axes={vf.ndim}  {t * 1e3:8.2f} ms  {batch / t:10.3g} /s"
+        print(f"  native kernel (shield/values/multilinear.cc), packed_axes={vf.ndim}  {t * 1e3:8.2f} ms  {batch / t:10.3g} /s"
               f"  ratio to naive {t_naive / t:5.1f}x")
         t_value = time_compiled(values_only, vf.with_kernel("native"), x, repeats=20)
         print(f"  native kernel, value only                 {t_value * 1e3:8.2f} ms  {batch / t_value:10.3g} /s")
@@ -143,7 +143,7 @@ def bench_precompute(preset: str, cache_dir: str) -> None:
 
 def bench_paper_partial(game_seconds: float) -> None:
     code = (
-        "from shield.grids import GridPreset; from shield.precompute import solve;"
+        "from shield.values.grids import GridPreset; from shield.values.precompute import solve;"
         f"r = solve('hv', GridPreset.paper().hv, stop_after_s={game_seconds}, progress=False);"
         "print('SECONDS', r.seconds)"
     )

@@ -11,7 +11,7 @@ they do (an HV in its own lane does not react to a waiting EV). Then, for every 
 out from the waiting pose against the HVs as recorded. A trial counts as *certified* for a
 margin ``δ`` when some ``(t0, cruise speed)`` reaches the target state and holds it before the
 episode ends while the HV values stay ``≥ δ`` all along, waiting included, and the post values
-``≥ 0``. With ``--certificate backup`` (the lane DualShield's shield, :mod:`shield.backup`) it
+``≥ 0``. With ``--certificate backup`` (the lane DualShield's shield, :mod:`shield.filters.backup`) it
 counts when the backup-verified shield, run step by step along the wait and the turn with the
 HVs as recorded, accepts every control (some library manoeuvre after it verified); ``--wait-x``
 lets the EV first roll west to other waiting points (a turn from ``x ≥ 1`` crosses the centre
@@ -71,7 +71,7 @@ def earliest_certified_start(vfs, evs: np.ndarray, hvs: np.ndarray, deltas: list
     """For each ``δ`` the first start step of a certified U-turn (module docstring), or ``None``."""
     from highway_uturn.constants import POSTS_XY, SUCCESS_HOLD_STEPS
     from highway_uturn.task import in_target_state
-    from shield.value_function import world_values
+    from shield.values.value_function import world_values
 
     posts = jnp.asarray(POSTS_XY, jnp.float32)
     waiting = world_values(vfs, jnp.asarray(evs, jnp.float32), jnp.asarray(hvs, jnp.float32), posts)
@@ -102,7 +102,7 @@ def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray) -
     from highway_uturn.constants import POSTS_XY, SUCCESS_HOLD_STEPS
     from highway_uturn.task import in_target_state
     from planners.scripted import UTurnFeedbackController
-    from shield.backup import BackupShield
+    from shield.filters.backup import BackupShield
 
     waiting, turning = BackupShield(), BackupShield()
     last = len(evs) - 1

@@ -4,7 +4,7 @@ Usage: ``python benchmarks/check_backup.py [--rollouts 14000] [--workers 2] [--s
 [--horizon 5] [--grid default] [--chunk 250] [--journal PATH]``.
 
 States are drawn where the backup certificate holds (some manoeuvre of the library verified,
-:mod:`shield.backup`): one in-lane HV and the scenario's posts. From each, the shield runs for
+:mod:`shield.filters.backup`): one in-lane HV and the scenario's posts. From each, the shield runs for
 ``--horizon`` s behind a random nominal against the lane game's HJ-optimal in-lane HV, at the simulator's 10 Hz. The
 rollouts run in chunks, each with its own seed, journaled so that a rerun of a killed check
 resumes (:mod:`dualshield.montecarlo`); the script prints each chunk, the total and the
@@ -24,8 +24,8 @@ def _share(spec: dict, n: int, seed: tuple[int, int]) -> dict:
     from dualshield.margin import check_backup
     from highway_uturn.constants import POSTS_XY
     from shield import load_value_functions
-    from shield.adversary import WorstCaseHVPolicy
-    from shield.backup import BackupShield
+    from shield.values.adversary import WorstCaseHVPolicy
+    from shield.filters.backup import BackupShield
 
     vfs = load_value_functions(spec["grid"], game="lane", progress=False)
     result = check_backup(BackupShield(), WorstCaseHVPolicy(vfs.hv), POSTS_XY, n, seed=seed,

@@ -40,8 +40,8 @@ def main() -> None:
     from dualshield.margin import reckless_nominal
     from dualshield.trials import trial_plan
     from shield import load_value_functions
-    from shield.backup import BackupShield
-    from shield.filter import SafetyFilter
+    from shield.filters.backup import BackupShield
+    from shield.filters.cbvf import SafetyFilter
 
     if args.shield == "backup":
         if args.delta is not None or args.post_delta is not None:

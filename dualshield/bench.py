@@ -48,8 +48,8 @@ def parse_planners(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from shield.games import DEFAULT_GAME, GAME_NAMES
-    from shield.grids import PRESET_NAMES
+    from shield.values.games import DEFAULT_GAME, GAME_NAMES
+    from shield.values.grids import PRESET_NAMES
 
     parser.add_argument("--planners", type=parse_planners, default="dualshield,mbd", help="comma-separated planner names")
     parser.add_argument("--configs", type=positive_int, default=TABLE_I_CONFIGS,
@@ -79,7 +79,7 @@ def main(args: argparse.Namespace) -> int:
         print(redraw_table(args.out))
         return 0
     check_writable_directory(args.out, "--out")
-    from shield.cache import check_setting
+    from shield.values.cache import check_setting
 
     check_setting(args.game, args.t_hj)
     planner_options: dict[str, Any] = {"grid": args.grid, "game": args.game}

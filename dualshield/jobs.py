@@ -100,7 +100,7 @@ def _prepare_value_functions(planners: list[str], suite: str, planner_options: M
     if suite not in ADVERSARIES and not any(uses_value_functions(name) for name in planners):
         return None
     from shield import load_value_functions
-    from shield.games import DEFAULT_GAME
+    from shield.values.games import DEFAULT_GAME
 
     grid, game, t_hj = planner_options.get("grid", "default"), planner_options.get("game", DEFAULT_GAME), planner_options.get("t_hj")
     if suite in ADVERSARIES:

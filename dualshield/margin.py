@@ -10,7 +10,7 @@ that; ``δ`` covers the difference, and it is chosen by sampling, not by hand:
 2. from each, run the shield in closed loop for ``horizon_s`` with the simulator's exact
    unicycle step at 10 Hz (zero-order hold) behind a random nominal control (one uniform draw
    from the EV box per second: the shield, not the nominal, must keep it safe), against the
-   value function's HJ-optimal HV (:class:`shield.adversary.WorstCaseHVPolicy`: in the lane
+   value function's HJ-optimal HV (:class:`shield.values.adversary.WorstCaseHVPolicy`: in the lane
    game, it brakes or accelerates and keeps its lane);
 3. count collisions of the two 1.0 m × 0.4 m rectangles (separating axes, checked at every
    step and ``substeps`` times in between), and *unsafe* rollouts: those whose dual-circle
@@ -170,8 +170,8 @@ def check_margin(vfs: Any, delta: float, n: int, seed: int | tuple[int, ...] = 0
                  **shield_options: Any) -> MarginCheck:
     """Run ``n`` rollouts of ``horizon_s`` from sampled states with ``V ≥ δ`` (module docstring)
     for the value functions ``vfs`` (``.hv``, ``.post``) and a shield with ``value_margin=δ``."""
-    from shield.adversary import WorstCaseHVPolicy
-    from shield.filter import SafetyFilter
+    from shield.values.adversary import WorstCaseHVPolicy
+    from shield.filters.cbvf import SafetyFilter
 
     _check_request(delta, n)
     shield = SafetyFilter.from_value_functions(vfs, value_margin=delta, **shield_options)
@@ -212,7 +212,7 @@ def sample_certified_states(certified: Any, posts: np.ndarray, n: int, rng: np.r
 
 def check_backup(shield: Any, policy: Any, posts: np.ndarray, n: int, seed: int | tuple[int, ...] = 0,
                  horizon_s: float = 5.0) -> MarginCheck:
-    """The backup shield's check (:class:`shield.backup.BackupShield`): ``n`` rollouts of
+    """The backup shield's check (:class:`shield.filters.backup.BackupShield`): ``n`` rollouts of
     ``horizon_s`` among one in-lane HV driven by ``policy`` and ``posts (P, 2)`` from sampled
     states its certificate holds in (:func:`sample_certified_states`), behind the random nominal;
     *unsafe* when the dual-circle clearance to the HV or a post went below 0. ``delta`` of the

@@ -14,9 +14,9 @@ from dualshield.cli import check_writable_directory, positive_number
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from shield.failure import FAILURE_SETS
-    from shield.games import DEFAULT_GAME, GAME_NAMES
-    from shield.grids import PRESET_NAMES
+    from shield.values.failure import FAILURE_SETS
+    from shield.values.games import DEFAULT_GAME, GAME_NAMES
+    from shield.values.grids import PRESET_NAMES
 
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="grid preset (default: default)")
     parser.add_argument("--failure", choices=FAILURE_SETS, default="footprint", help="failure set (default: footprint)")
@@ -30,9 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from shield.cache import check_setting, load_or_compute
-    from shield.games import GAMES
-    from shield.paths import cache_directory
+    from shield.values.cache import check_setting, load_or_compute
+    from shield.values.games import GAMES
+    from shield.values.paths import cache_directory
 
     check_setting(args.game, args.t_hj)
     check_writable_directory(cache_directory(args.cache_dir), "--cache-dir")

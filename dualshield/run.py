@@ -51,8 +51,8 @@ def parse_trial(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
-    from shield.games import DEFAULT_GAME, GAME_NAMES
-    from shield.grids import PRESET_NAMES
+    from shield.values.games import DEFAULT_GAME, GAME_NAMES
+    from shield.values.grids import PRESET_NAMES
 
     parser.add_argument("--planner", default="dualshield", choices=planner_names(), help="planner (default dualshield)")
     parser.add_argument("--seed", type=seed_int, default=None, help="scenario and trial seed (default 0)")
@@ -85,7 +85,7 @@ def main(args: argparse.Namespace) -> int:
     from dualshield.video import check_video_path
 
     out = check_video_path(Path(args.out), "--out")  # before any episode work; writes nothing
-    from shield.cache import check_setting
+    from shield.values.cache import check_setting
 
     check_setting(args.game, args.t_hj)
     import gymnasium

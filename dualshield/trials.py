@@ -59,7 +59,7 @@ class Trial:
 def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[str, Any]:
     """``env.reset`` options for one mode per HV, the adversaries included.
 
-    A worst-case HV is the shield's HJ-optimal adversary (``shield.adversary``) of the paper's
+    A worst-case HV is the shield's HJ-optimal adversary (``shield.values.adversary``) of the paper's
     game (``"worst_case"``) or of the lane game (``"worst_case_lane"``), handed to the
     environment as a caller-supplied policy; the environment itself stays shield-free.
     """
@@ -86,7 +86,7 @@ def worst_case_policy(grid: str, game: str) -> Any:
 
     Memoised per process: a benchmark worker loads the grid once, not once per trial.
     """
-    from shield.adversary import WorstCaseHVPolicy
+    from shield.values.adversary import WorstCaseHVPolicy
     from shield import load_value_functions
 
     return WorstCaseHVPolicy(load_value_functions(preset=grid, game=game).hv)

@@ -114,8 +114,8 @@ def _seeds(master_seed: int, configs: int, trials: int) -> set[int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from planners.registry import planner_names
-    from shield.games import DEFAULT_GAME, GAME_NAMES
-    from shield.grids import PRESET_NAMES
+    from shield.values.games import DEFAULT_GAME, GAME_NAMES
+    from shield.values.grids import PRESET_NAMES
 
     parser.add_argument("--planner", choices=planner_names(), default="dualshield", help="planner to tune")
     parser.add_argument("--param", type=parse_param_flag, action="append", default=[], metavar="KEY=V1,V2,...",
@@ -148,7 +148,7 @@ def main(args: argparse.Namespace) -> int:
     names, settings = sweep_settings(args.planner, args.param, args.game)
     check_tuning_seed(args.seed, args.configs, args.trials, args.force)
     check_writable_directory(out, "--out")
-    from shield.cache import check_setting
+    from shield.values.cache import check_setting
 
     check_setting(args.game, args.t_hj)
     if args.force and args.seed == TABLE_I_SEED:

@@ -175,7 +175,7 @@ WorldValuesFn = Callable[[Any, Array, Array, Array], Any]
 
 
 def _default_world_values() -> WorldValuesFn:
-    from shield.value_function import world_values  # lazy: the value-function module is heavy
+    from shield.values.value_function import world_values  # lazy: the value-function module is heavy
 
     return world_values
 
@@ -201,7 +201,7 @@ def make_cost(
         safety: ``"hj"`` (DualShield's HJ guidance; needs ``scene.value_functions``),
             ``"distance"`` (MBD's clearance penalty) or ``"none"`` (performance only).
         values_fn: the batched world-value query (default
-            ``shield.value_function.world_values``); tests pass stand-ins.
+            ``shield.values.value_function.world_values``); tests pass stand-ins.
 
     Cached on its arguments, so planners built alike share one compiled denoiser.
     """

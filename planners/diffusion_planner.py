@@ -23,7 +23,7 @@ from highway_uturn.kinematics import clip_control, effective_acceleration, speed
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, to_normalised, warm_start
-from shield.base import Shield
+from shield.filters.base import Shield
 
 
 def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
@@ -64,7 +64,7 @@ class PlannerOptions:
             by one considers (MBD's clearance penalty; DualShield with a custom ``values_fn``).
             Ours: the horizon covers a few metres; farther posts cannot be reached.
         post_field_spacing, post_field_headings: lattice of the world-frame post field that
-            the HJ guidance queries for all posts at once (:mod:`shield.post_field`).
+            the HJ guidance queries for all posts at once (:mod:`shield.values.post_field`).
         proposal_speeds: cruise speeds (m/s) of the scripted U-turns started now that every
             denoising step costs as fixed candidates, with braking to a stop
             (:func:`planners.scripted.uturn_proposals`); ``()`` none.
@@ -98,14 +98,14 @@ class DiffusionPlanner:
         weights: cost weights.
         safety: safety term of the cost: ``"hj"``, ``"distance"`` or ``"none"``.
         value_functions: the HJ value functions (required for ``safety="hj"``).
-        shield: a :class:`shield.base.Shield` on the first control, or ``None``.
+        shield: a :class:`shield.filters.base.Shield` on the first control, or ``None``.
         options: :class:`PlannerOptions`.
         values_fn: batched world-value query. By default the HJ term fixes each HV's speed
-            once per step (``shield.value_function.fix_hv_speeds``: the constant-velocity HVs
+            once per step (``shield.values.value_function.fix_hv_speeds``: the constant-velocity HVs
             keep it over the horizon) and queries the 4D sections
             (``fixed_speed_world_values``), the same values as ``world_values`` at half the
             gathers; and it reads all posts from one world-frame field
-            (``shield.post_field.build_post_field``, built on the first step for the observed
+            (``shield.values.post_field.build_post_field``, built on the first step for the observed
             posts). Stand-ins (tests) see the full value functions and the nearest posts.
     """
 
@@ -131,7 +131,7 @@ class DiffusionPlanner:
         self.options = options
         self._fix_speeds = safety == "hj" and values_fn is None
         if self._fix_speeds:
-            from shield.value_function import fixed_speed_world_values
+            from shield.values.value_function import fixed_speed_world_values
 
             values_fn = fixed_speed_world_values
         self.values_fn = values_fn
@@ -160,7 +160,7 @@ class DiffusionPlanner:
         if self.safety == "hj":
             value_functions = self.value_functions
             if self._fix_speeds:
-                from shield.value_function import fix_hv_speeds
+                from shield.values.value_function import fix_hv_speeds
 
                 field = self.post_field(posts)
                 value_functions = fix_hv_speeds(value_functions, jnp.asarray(hvs[:, 3], jnp.float32), field)
@@ -177,14 +177,14 @@ class DiffusionPlanner:
         )
 
     def post_field(self, posts: np.ndarray) -> Any:
-        """The world-frame post field (:func:`shield.post_field.build_post_field`) that the HJ
+        """The world-frame post field (:func:`shield.values.post_field.build_post_field`) that the HJ
         guidance reads for ``posts (P, 2)`` (m): built on first use, again only when the posts
         change; ``None`` without posts."""
         posts = np.asarray(posts, dtype=np.float32).reshape(-1, 2)
         if len(posts) == 0:
             return None
         if self._post_field is None or self._post_field[0] != posts.tobytes():
-            from shield.post_field import build_post_field
+            from shield.values.post_field import build_post_field
 
             post_vf = self.value_functions.post
             reach = max(abs(post_vf.lo[0]), abs(post_vf.lo[1]))  # beyond it every post is "far"

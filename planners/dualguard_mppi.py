@@ -47,9 +47,9 @@ from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DEFAULT_N_RECORD, CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
-from shield.games import DEFAULT_GAME
-from shield.constraints import constraint_terms, critical_constraint
-from shield.control import box_maximiser
+from shield.values.games import DEFAULT_GAME
+from shield.filters.constraints import constraint_terms, critical_constraint
+from shield.values.control import box_maximiser
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,7 @@ def guard_constraint(vfs: Any, ego: Array, hvs: Array, posts: Array, n_posts: in
 
     ``V_min`` is the minimum HJ value over every HV of ``hvs (M, 4)`` and the posts of
     ``posts (P, 2)`` — all of them, or with ``n_posts`` (static) the ``n_posts`` nearest to
-    each state (:func:`shield.constraints.constraint_terms`); ``L_GA V`` is that constraint's
+    each state (:func:`shield.filters.constraints.constraint_terms`); ``L_GA V`` is that constraint's
     sensitivity to ``[w, a]``. With no HV and no post: ``(+inf, 0)``.
     """
     terms = constraint_terms(vfs.hv, vfs.post, ego, hvs, posts, n_posts)
@@ -136,7 +136,7 @@ def guard_constraint(vfs: Any, ego: Array, hvs: Array, posts: Array, n_posts: in
 
 def safe_control(lga: Array, keep: Array, box: ControlBox = EV_CONTROL_BOX) -> Array:
     """The HJ-optimal safe control ``argmax_{u ∈ box} L_GA V · u`` ``(..., 2)``, keeping the
-    component of ``keep`` where the value is insensitive (:func:`shield.control.box_maximiser`)."""
+    component of ``keep`` where the value is insensitive (:func:`shield.values.control.box_maximiser`)."""
     return box_maximiser(lga, box.low, box.high, keep=keep, xp=jnp)
 
 
@@ -304,7 +304,7 @@ def make_mppi_step(
 
     ``z_mean`` is the current mean in normalised space (already shifted for a warm start);
     ``n_iterations`` is traced, so cold and warm steps share one compilation (one per
-    ``(M, P)``). ``vfs`` is a :class:`shield.value_function.SafetyValueFunctions` (an
+    ``(M, P)``). ``vfs`` is a :class:`shield.values.value_function.SafetyValueFunctions` (an
     argument, so new value functions do not recompile). ``safety`` says whether ``cost``
     reads the value functions from the scene (``"hj"``). Cached on its arguments.
     """
@@ -325,7 +325,7 @@ class DualGuardMPPIPlanner:
     """Receding-horizon DualGuard-MPPI (see the module docstring).
 
     Args:
-        value_functions: :class:`shield.value_function.SafetyValueFunctions`.
+        value_functions: :class:`shield.values.value_function.SafetyValueFunctions`.
         config: MPPI hyperparameters.
         weights: cost weights (the diffusion planners' ``J_perf`` and penalty weights).
         safety: safety term added to ``J_perf`` (see :func:`planners.costs.make_cost`):

@@ -17,9 +17,9 @@ from planners.costs import CostWeights, WorldValuesFn
 from planners.diffusion import DiffusionConfig
 from planners.diffusion_planner import DiffusionPlanner, PlannerOptions
 from planners.tunables import settings_tunables, with_settings
-from shield import games
-from shield.backup import MARGIN, SUBSTEPS, BackupShield
-from shield.filter import DEFAULT_K_ALPHA, DEFAULT_K_CUBIC, DEFAULT_N_POSTS, SafetyFilter
+from shield.values import games
+from shield.filters.backup import MARGIN, SUBSTEPS, BackupShield
+from shield.filters.cbvf import DEFAULT_K_ALPHA, DEFAULT_K_CUBIC, DEFAULT_N_POSTS, SafetyFilter
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class Guidance:
 
     Attributes:
         post_field_spacing, post_field_headings: lattice of the world-frame post field that the
-            guidance queries for all posts at once (:mod:`shield.post_field`; ours,
+            guidance queries for all posts at once (:mod:`shield.values.post_field`; ours,
             docs/value_functions.md "Post field"): position spacing (m) and heading nodes.
         proposal_speeds: cruise speeds (m/s) of the scripted U-turns started now that every
             denoising step costs as fixed candidates, with braking to a stop
@@ -49,12 +49,12 @@ class Guidance:
 
 @dataclass(frozen=True)
 class CBVFSettings:
-    """The paper's CBVF-QP shield (:class:`shield.filter.SafetyFilter`, whose fields these are).
+    """The paper's CBVF-QP shield (:class:`shield.filters.cbvf.SafetyFilter`, whose fields these are).
 
     Attributes:
         k_alpha, k_cubic: gains of ``α(h) = k_α h + k_cubic h³`` (1/s, 1/(s·V²)).
         value_margin, post_value_margin: ``δ`` of the HV and the post constraints (units of V);
-            ``None``: the game's margin (:data:`shield.games.GAMES`), and the HV's for the posts.
+            ``None``: the game's margin (:data:`shield.values.games.GAMES`), and the HV's for the posts.
         n_posts: how many nearest posts get a constraint (the paper's 3).
     """
 
@@ -70,7 +70,7 @@ class CBVFSettings:
 
 @dataclass(frozen=True)
 class BackupSettings:
-    """The backup-verified shield (:class:`shield.backup.BackupShield`, whose fields these are).
+    """The backup-verified shield (:class:`shield.filters.backup.BackupShield`, whose fields these are).
 
     Attributes:
         margin: clearance (m) every verified manoeuvre keeps from every reachable HV and post.
@@ -89,7 +89,7 @@ class DualShieldSettings:
     """Everything DualShield is made of, for one HJ game.
 
     Attributes:
-        game: the HJ game whose values guide the sampler (:data:`shield.games.GAMES`).
+        game: the HJ game whose values guide the sampler (:data:`shield.values.games.GAMES`).
         diffusion: the diffusion core (``N_m``, ``N_d``, the warm start, ...).
         weights: the cost ``J``'s weights.
         guidance: how the guidance reads posts, and the proposals.
@@ -137,7 +137,7 @@ PRESETS: dict[str, DualShieldSettings] = {"paper": PAPER, "lane": LANE}
 
 
 def preset(game: str | None = None) -> DualShieldSettings:
-    """The preset of HJ ``game`` (``None``: :data:`shield.games.DEFAULT_GAME`)."""
+    """The preset of HJ ``game`` (``None``: :data:`shield.values.games.DEFAULT_GAME`)."""
     return PRESETS[games.check_game(games.DEFAULT_GAME if game is None else game)]
 
 
@@ -158,7 +158,7 @@ def make_dualshield(
 
     ``value_functions`` default to ``shield.load_value_functions(preset=grid, game=...,
     t_hj=t_hj, solver=solver)`` (built and cached on first use); ``shield`` (a
-    :class:`shield.base.Shield`) defaults to the one the settings name. ``values_fn``: a stand-in
+    :class:`shield.filters.base.Shield`) defaults to the one the settings name. ``values_fn``: a stand-in
     for the batched world-value query (tests).
 
     Raises:

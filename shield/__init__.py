@@ -1,14 +1,19 @@
-"""shield: HJ-reachability safety of the EV — relative dynamics, value functions, queries.
+"""shield: HJ-reachability safety of the EV, pure math on states (no environment objects).
 
-Pure math on states (no environment objects). The value functions are precomputed with
-hj-reachability (:mod:`shield.precompute`), cached on disk (:mod:`shield.cache`) and queried
-with batched, jittable interpolants (:mod:`shield.value_function`); fixed posts also as one
-world-frame field (:mod:`shield.post_field`).
+- :mod:`shield.values`: the HJ games, their value functions (precomputed with
+  hj-reachability, cached on disk) and batched, jittable queries of them;
+- :mod:`shield.filters`: the :class:`Shield` protocol and its two implementations, the
+  backup-verified shield (:class:`BackupShield`, the default) and the paper's CBVF-QP
+  (:class:`SafetyFilter`).
 """
 
-from shield.cache import load_value_functions
-from shield.post_field import build_post_field
-from shield.value_function import (
+from shield.filters.backup import BackupShield
+from shield.filters.base import Shield, ShieldResult
+from shield.filters.cbvf import SafetyFilter
+from shield.values.cache import load_value_functions
+from shield.values.games import DEFAULT_GAME, GAMES
+from shield.values.post_field import build_post_field
+from shield.values.value_function import (
     FixedSpeedValueFunctions,
     SafetyValueFunctions,
     ValueFunction,
@@ -19,8 +24,14 @@ from shield.value_function import (
 )
 
 __all__ = [
+    "DEFAULT_GAME",
+    "GAMES",
+    "BackupShield",
     "FixedSpeedValueFunctions",
+    "SafetyFilter",
     "SafetyValueFunctions",
+    "Shield",
+    "ShieldResult",
     "ValueFunction",
     "WorldValues",
     "build_post_field",

@@ -1,6 +1,6 @@
 """Test helpers for the shield filter: analytic value-function stand-ins and exact oracles.
 
-The stand-ins satisfy the ``shield.value_function.ValueFunction`` protocol (a JAX pytree
+The stand-ins satisfy the ``shield.values.value_function.ValueFunction`` protocol (a JAX pytree
 with ``value(x)`` and ``value_and_grad(x)``) with closed-form values and gradients, so the
 filter can be tested independently of the HJ grids. They live here, not in ``shield``.
 """
@@ -140,7 +140,7 @@ def best_margin(rows, rhs, low, high):
 
 
 def np_relative_hv(ego, hv):
-    """Relative state by the spec's formula, in numpy (independent of shield.relative)."""
+    """Relative state by the spec's formula, in numpy (independent of shield.values.relative)."""
     c, s = np.cos(ego[2]), np.sin(ego[2])
     dx, dy = hv[0] - ego[0], hv[1] - ego[1]
     return np.array([c * dx + s * dy, -s * dx + c * dy, (hv[2] - ego[2]) % (2 * np.pi), ego[3], hv[3]])

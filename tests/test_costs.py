@@ -214,7 +214,7 @@ class _Values:
 
 
 def _standin_values(vfs, ego, hvs, posts):
-    """V = centre distance − offset: shapes as shield.value_function.world_values."""
+    """V = centre distance − offset: shapes as shield.values.value_function.world_values."""
     d_hv = jnp.linalg.norm(ego[..., None, :2] - hvs[..., :2], axis=-1) - vfs
     d_post = jnp.linalg.norm(ego[..., None, :2] - posts, axis=-1) - vfs
     return _Values(d_hv, d_post)

@@ -33,8 +33,8 @@ from planners.dualguard_mppi import (
     safe_control,
 )
 from planners.registry import make_planner, planner_names
-from shield.relative import hv_control_jacobian, post_control_jacobian, post_relative_state, relative_state
-from shield.value_function import world_values
+from shield.values.relative import hv_control_jacobian, post_control_jacobian, post_relative_state, relative_state
+from shield.values.value_function import world_values
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 # One small configuration shared by the tests (one compilation per HV count).

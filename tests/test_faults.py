@@ -20,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shield import cache, load_value_functions, native
-from shield.grids import GridPreset
-from shield.precompute import T_HJ
+from shield import load_value_functions
+from shield.values import cache, native
+from shield.values.grids import GridPreset
+from shield.values.precompute import T_HJ
 
 
 def _copy_tiny(tiny_value_functions, directory: Path) -> dict[str, Path]:
@@ -117,7 +118,8 @@ def test_another_grids_file_under_the_expected_name_is_refused_and_rebuilt(tiny_
 _NATIVE_SCRIPT = """
 import json, sys, warnings
 import jax.numpy as jnp
-from shield import load_value_functions, native
+from shield import load_value_functions
+from shield.values import native
 with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
     vfs = load_value_functions("tiny", "footprint", cache_dir=sys.argv[1], progress=False, game="paper")

@@ -44,7 +44,7 @@ class _Blind:
 def test_rollouts_detect_a_collision_and_the_shield_avoids_it(tiny_lane_value_functions):
     """Head-on in the lane at 3 m/s each, 6 m apart: full throttle without a shield collides;
     the check's own rollout reports it, and the shielded check runs to its end."""
-    from shield.adversary import WorstCaseHVPolicy
+    from shield.values.adversary import WorstCaseHVPolicy
 
     policy = WorstCaseHVPolicy(tiny_lane_value_functions.hv)
     ego, hv = np.array([6.0, LOWER_LANE_Y, math.pi, 3.0]), np.array([0.0, LOWER_LANE_Y, 0.0, 3.0])

@@ -18,8 +18,8 @@ from planners.diffusion_planner import DiffusionPlanner, PlannerOptions, unicycl
 from planners.dualshield import LANE, PAPER, PRESETS, DualShieldSettings, make_dualshield
 from planners.mbd import make_mbd
 from planners.registry import PlannerEntry, make_planner, planner_names, register, uses_value_functions
-from shield.base import ShieldResult
-from shield.games import DEFAULT_GAME
+from shield.filters.base import ShieldResult
+from shield.values.games import DEFAULT_GAME
 
 # Small settings shared by the tests (one compilation per cost kind).
 SMALL = DiffusionConfig(n_samples=128, n_denoise=30, n_warm=3, n_record=6)
@@ -156,7 +156,7 @@ def test_bad_observation_raises():
 
 
 class _RecordingShield:
-    """A stand-in :class:`shield.base.Shield`: brakes, and remembers its inputs and resets."""
+    """A stand-in :class:`shield.filters.base.Shield`: brakes, and remembers its inputs and resets."""
 
     def __init__(self):
         self.calls, self.resets = [], 0
@@ -192,13 +192,13 @@ def test_dualshield_with_the_real_filter(tiny_value_functions):
 
 
 def test_dualshield_guidance_reads_all_posts_from_one_field(tiny_value_functions, monkeypatch):
-    import shield.post_field
+    import shield.values.post_field
     from planners.costs import hj_margins
-    from shield.value_function import world_values
+    from shield.values.value_function import world_values
 
     builds = []
-    build = shield.post_field.build_post_field
-    monkeypatch.setattr(shield.post_field, "build_post_field", lambda *a, **k: builds.append(a[1]) or build(*a, **k))
+    build = shield.values.post_field.build_post_field
+    monkeypatch.setattr(shield.values.post_field, "build_post_field", lambda *a, **k: builds.append(a[1]) or build(*a, **k))
     planner = dualshield(tiny_value_functions, _RecordingShield())
     ego = np.array(EV_INITIAL_STATE)
     scene = planner.scene(ego, HVS, POSTS_XY)
@@ -338,7 +338,7 @@ def test_the_lane_dualshield_costs_its_proposals_and_certifies_by_a_backup_manoe
     shield's, certified; the planner resets the shield's stored manoeuvre with every episode."""
     from planners.diffusion import to_physical
     from planners.scripted import uturn_proposals
-    from shield.backup import BackupShield
+    from shield.filters.backup import BackupShield
 
     planner = dualshield(tiny_lane_value_functions, game="lane", proposal_speeds=(1.0, 2.0))
     assert isinstance(planner.shield, BackupShield)

@@ -9,7 +9,7 @@ import pytest
 
 from _shield_helpers import DiskValue, np_relative_hv
 from highway_uturn.constants import HV_CONTROL_BOX
-from shield.adversary import WorstCaseHVPolicy, worst_case_disturbance
+from shield.values.adversary import WorstCaseHVPolicy, worst_case_disturbance
 
 LOW, HIGH = HV_CONTROL_BOX.low, HV_CONTROL_BOX.high
 VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)

@@ -1,4 +1,4 @@
-"""The backup-verified shield (shield.backup): the HV's reachable interval, the verification,
+"""The backup-verified shield (shield.filters.backup): the HV's reachable interval, the verification,
 and the shield keeping a verified manoeuvre from step to step."""
 
 import math
@@ -10,8 +10,8 @@ from highway_uturn.constants import (DT, EV_CONTROL_BOX, HV_CONTROL_BOX, LANE_WI
                                      VEHICLE_LENGTH, VEHICLE_WIDTH)
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import held_control_flow, unicycle_step
-from shield.backup import BackupLibrary, BackupShield, braking_travel, throttle_travel
-from shield.lane import DEFAULT_BAND
+from shield.filters.backup import BackupLibrary, BackupShield, braking_travel, throttle_travel
+from shield.values.lane import DEFAULT_BAND
 
 SMALL_LIBRARY = BackupLibrary.braking(holds=50, lead_holds=(0, 3, 8), n_yaw_rates=5)
 NO_POSTS = np.zeros((0, 2))

@@ -1,4 +1,4 @@
-"""shield.cache: directory resolution, metadata + checksum validation, corruption, atomic writes."""
+"""shield.values.cache: directory resolution, metadata + checksum validation, corruption, atomic writes."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import shield
-from shield import cache, paths, precompute, value_function
-from shield.grids import GameGrid, GridPreset
+from shield.values import cache, paths, precompute, value_function
+from shield.values.grids import GameGrid, GridPreset
 
 GRID = GameGrid.hv(5, 4, 3, 2.0, "low")
 
@@ -46,7 +46,7 @@ def test_the_loader_lives_in_the_cache_one_way():
     assert not hasattr(value_function, "load_value_functions")
     tree = ast.parse(Path(value_function.__file__).read_text())
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
-    assert "shield.cache" not in imported
+    assert "shield.values.cache" not in imported
     leaf = ast.parse(Path(paths.__file__).read_text())  # stdlib only: anything may import it
     names = {node.module for node in ast.walk(leaf) if isinstance(node, ast.ImportFrom)}
     names |= {alias.name for node in ast.walk(leaf) if isinstance(node, ast.Import) for alias in node.names}

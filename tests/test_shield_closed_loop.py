@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
-from shield.adversary import WorstCaseHVPolicy
-from shield.filter import CONSERVATIVE_K_CUBIC, SafetyFilter
+from shield.values.adversary import WorstCaseHVPolicy
+from shield.filters.cbvf import CONSERVATIVE_K_CUBIC, SafetyFilter
 
 pytestmark = pytest.mark.slow
 

@@ -1,4 +1,4 @@
-"""shield.constraints: the CBVF constraint terms against a numpy assembly from the spec's
+"""shield.filters.constraints: the CBVF constraint terms against a numpy assembly from the spec's
 matrices (tests/_shield_helpers.py), and the choice of the critical constraint."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 
 from _shield_helpers import DiskValue, np_hv_terms, np_post_terms, np_relative_hv, np_relative_post
 from highway_uturn.constants import HV_CONTROL_BOX, ControlBox
-from shield.constraints import constraint_terms, critical_constraint
+from shield.filters.constraints import constraint_terms, critical_constraint
 
 HV_VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)
 POST_VF = DiskValue(3, 0.4, c_v=-0.1)

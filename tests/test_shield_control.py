@@ -1,4 +1,4 @@
-"""shield.control: the bang-bang box maximiser and box minimum against brute force over corners."""
+"""shield.values.control: the bang-bang box maximiser and box minimum against brute force over corners."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX
-from shield.control import INSENSITIVE, box_maximiser, box_minimum
+from shield.values.control import INSENSITIVE, box_maximiser, box_minimum
 
 BOXES = [EV_CONTROL_BOX, HV_CONTROL_BOX, (-0.5, 2.0, 0.25, 3.0)]  # the last one off-centre
 

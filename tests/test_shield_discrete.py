@@ -1,4 +1,4 @@
-"""shield.discrete: the lane game's one-hold dynamic programme (tiny lattice only)."""
+"""shield.values.discrete: the lane game's one-hold dynamic programme (tiny lattice only)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import pytest
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, LOWER_LANE_Y
 from highway_uturn.kinematics import held_control_flow
-from shield import discrete, precompute
-from shield.cache import CacheError, cache_key, cache_path, load, load_or_compute
-from shield.grids import GridPreset
-from shield.lane import lane_failure, lane_state
-from shield.value_function import ValueFunction
+from shield.values import discrete, precompute
+from shield.values.cache import CacheError, cache_key, cache_path, load, load_or_compute
+from shield.values.grids import GridPreset
+from shield.values.lane import lane_failure, lane_state
+from shield.values.value_function import ValueFunction
 
 GRID = GridPreset.tiny().lane
 
@@ -125,7 +125,7 @@ def test_a_static_obstacle_is_solved_with_its_own_failure_function():
     import jax.numpy as jnp
 
     from highway_uturn.geometry import post_clearance_footprint
-    from shield.grids import GameGrid
+    from shield.values.grids import GameGrid
 
     def failure(x):
         return post_clearance_footprint(x[..., :3], jnp.zeros(2), jnp)

@@ -1,4 +1,4 @@
-"""shield.dynamics: the hj games' (EV–HV, lane, post) optimal control and disturbance over
+"""shield.values.dynamics: the hj games' (EV–HV, lane, post) optimal control and disturbance over
 speed-limited boxes.
 
 At a speed bound the acceleration that would leave ``[SPEED_MIN, SPEED_MAX]`` is not
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, SPEED_MAX, SPEED_MIN
-from shield.dynamics import HvGameDynamics, LaneGameDynamics, PostGameDynamics
-from shield.lane import DEFAULT_BAND
+from shield.values.dynamics import HvGameDynamics, LaneGameDynamics, PostGameDynamics
+from shield.values.lane import DEFAULT_BAND
 
 HV_GAME, LANE_GAME, POST_GAME = HvGameDynamics(), LaneGameDynamics(), PostGameDynamics()
 LANE_BOX = DEFAULT_BAND.disturbance_box(HV_CONTROL_BOX)  # d = [c, a_h], c ∈ [cos 0.3, 1]

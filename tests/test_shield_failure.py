@@ -1,4 +1,4 @@
-"""shield.failure and shield.grids: failure sets by hand, presets and lattice parameters."""
+"""shield.values.failure and shield.values.grids: failure sets by hand, presets and lattice parameters."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shield.failure import hv_failure, post_failure
-from shield.grids import GameGrid, GridPreset
+from shield.values.failure import hv_failure, post_failure
+from shield.values.grids import GameGrid, GridPreset
 
 
 def test_hv_failure_by_hand():
@@ -57,7 +57,7 @@ def test_game_grid_lattice_matches_hj_reachability():
 
 
 def test_point_failure_on_a_grid_is_the_papers_quadratic():
-    from shield.precompute import failure_values
+    from shield.values.precompute import failure_values
 
     grid = GameGrid.hv(5, 4, 2, 2.0, "low")
     states = np.stack(np.meshgrid(*grid.coordinates(), indexing="ij"), axis=-1)

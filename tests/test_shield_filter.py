@@ -26,15 +26,15 @@ from _shield_helpers import (
     np_relative_post,
 )
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, POSTS_XY
-from shield.filter import (
+from shield.filters.cbvf import (
     DEFAULT_C_EPS,
     STATUS_NOMINAL,
     SafetyFilter,
     fallback_control,
 )
-import shield.qp as shield_qp
-from shield.control import box_minimum
-from shield.qp import POLISH_EXACT
+import shield.filters.qp as shield_qp
+from shield.values.control import box_minimum
+from shield.filters.qp import POLISH_EXACT
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 HV_VF = DiskValue(5, 0.6, c_phi=0.3, c_v=-0.2, c_vh=-0.15)

@@ -11,10 +11,10 @@ import pytest
 
 from highway_uturn.constants import FOOTPRINT_HV_RADIUS, LANE_WIDTH, LOWER_LANE_Y, VEHICLE_LENGTH, VEHICLE_WIDTH
 from highway_uturn.geometry import hv_clearance_footprint
-from shield import precompute
-from shield.cache import CacheError, cache_key, cache_path, load, load_or_compute
-from shield.grids import GridPreset
-from shield.lane import DEFAULT_BAND, LaneBand, lane_failure, lane_state
+from shield.values import precompute
+from shield.values.cache import CacheError, cache_key, cache_path, load, load_or_compute
+from shield.values.grids import GridPreset
+from shield.values.lane import DEFAULT_BAND, LaneBand, lane_failure, lane_state
 
 
 def world(ego, hv):

@@ -15,7 +15,7 @@ import pytest
 import highway_uturn  # noqa: F401  (registers uturn-v0)
 from dualshield.margin import reckless_nominal
 from dualshield.trials import trial_plan
-from shield.filter import SafetyFilter
+from shield.filters.cbvf import SafetyFilter
 
 pytestmark = pytest.mark.slow
 
@@ -55,7 +55,7 @@ def test_lane_shield_saves_a_reckless_nominal(default_lane_value_functions, suit
 def test_the_backup_shield_saves_a_reckless_nominal(default_lane_value_functions, suite):
     """The backup-verified shield on its own (no value function): the reckless nominal never
     touches an HV or a post, and every control it executes is verified."""
-    from shield.backup import BackupShield
+    from shield.filters.backup import BackupShield
 
     class Recorded(BackupShield):
         def __call__(self, *args):

@@ -1,4 +1,4 @@
-"""The native interpolation kernel (shield.native) against the pure-JAX interpolant as the
+"""The native interpolation kernel (shield.values.native) against the pure-JAX interpolant as the
 reference: values and gradients, under jit, vmap and grad, non-finite states, the kernel choice
 of ValueFunction (value_between included), the build and its fallbacks."""
 
@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from shield import native
-from shield.relative import relative_state
-from shield.value_function import ValueFunction, build_table
+from shield.values import native
+from shield.values.relative import relative_state
+from shield.values.value_function import ValueFunction, build_table
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C++ compiler: the native kernel is off")
 
@@ -262,7 +262,7 @@ def test_native_imports_nothing_of_the_shield_but_its_paths():
     tree = ast.parse(Path(native.__file__).read_text())
     imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
     imported |= {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
-    assert {name for name in imported if name.startswith("shield")} == {"shield.paths"}
+    assert {name for name in imported if name.startswith("shield")} == {"shield.values.paths"}
 
 
 def test_build_without_a_compiler_says_so(tmp_path, monkeypatch):
@@ -292,9 +292,9 @@ def test_a_corrupt_cached_library_is_built_again(tmp_path):
 def test_switched_off_the_queries_fall_back_to_jax_with_a_warning(tmp_path):
     code = (
         "import warnings, jax.numpy as jnp, numpy as np\n"
-        "from shield import native\n"
-        "from shield.grids import GameGrid\n"
-        "from shield.value_function import ValueFunction\n"
+        "from shield.values import native\n"
+        "from shield.values.grids import GameGrid\n"
+        "from shield.values.value_function import ValueFunction\n"
         "grid = GameGrid((3, 4), (0.0, 0.0), (2.0, 3.0), (False, False), 'low')\n"
         "vf = ValueFunction.from_lattice(np.arange(12.0).reshape(3, 4), grid)\n"
         "with warnings.catch_warnings(record=True) as caught:\n"

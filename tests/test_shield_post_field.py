@@ -1,4 +1,4 @@
-"""shield.post_field: the world-frame minimum over fixed posts, against the exact per-post values."""
+"""shield.values.post_field: the world-frame minimum over fixed posts, against the exact per-post values."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from highway_uturn.constants import POSTS_XY
-from shield.post_field import build_post_field
-from shield.relative import post_relative_state
-from shield.value_function import fix_hv_speeds, fixed_speed_world_values, world_values
+from shield.values.post_field import build_post_field
+from shield.values.relative import post_relative_state
+from shield.values.value_function import fix_hv_speeds, fixed_speed_world_values, world_values
 
 POSTS = np.asarray(POSTS_XY[7:13], np.float32)  # both sides of the opening
 LO, HI = (-6.0, -2.0), (9.0, 2.0)

@@ -7,8 +7,8 @@ import pytest
 
 from _shield_helpers import best_margin, exact_qp
 from highway_uturn.constants import EV_CONTROL_BOX
-import shield.qp
-from shield.qp import CBVFQP, DEFAULT_C_EPS, POLISH_ABOVE_SLACK, POLISH_EXACT
+import shield.filters.qp
+from shield.filters.qp import CBVFQP, DEFAULT_C_EPS, POLISH_ABOVE_SLACK, POLISH_EXACT
 
 LOW, HIGH = EV_CONTROL_BOX.low, EV_CONTROL_BOX.high
 
@@ -142,7 +142,7 @@ def test_iteration_limit_answers_match_exact_solver(k):
 
 
 def test_unsolved_only_when_the_exact_solve_fails_too(monkeypatch):
-    monkeypatch.setattr(shield.qp, "exact_minimiser", lambda *args, **kwargs: None)
+    monkeypatch.setattr(shield.filters.qp, "exact_minimiser", lambda *args, **kwargs: None)
     solution = CBVFQP(DEFAULT_C_EPS, max_iter=1).solve(np.array([[1.0, 1.0]]), np.array([0.5]), np.zeros(2))
     assert not solution.solved and not solution.rescued
     assert solution.status == "PIQP_MAX_ITER_REACHED"

@@ -10,10 +10,10 @@ import pytest
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
 from highway_uturn.geometry import hv_clearance_footprint
 from highway_uturn.kinematics import unicycle_step
-from shield.failure import hv_failure, post_failure
-from shield.grids import GameGrid
-from shield.precompute import failure_values, solve
-from shield.relative import hv_control_jacobian, hv_disturbance_jacobian, relative_state
+from shield.values.failure import hv_failure, post_failure
+from shield.values.grids import GameGrid
+from shield.values.precompute import failure_values, solve
+from shield.values.relative import hv_control_jacobian, hv_disturbance_jacobian, relative_state
 
 SMALL = GameGrid.hv(13, 12, 4, 3.0, "low")  # 32 k nodes: variant solves take seconds
 ZERO_BOX = ControlBox(0.0, 0.0, 0.0, 0.0)

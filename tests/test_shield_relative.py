@@ -1,4 +1,4 @@
-"""shield.relative: transforms by hand and the game dynamics against two simulated unicycles."""
+"""shield.values.relative: transforms by hand and the game dynamics against two simulated unicycles."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 from _shield_helpers import np_relative_hv, np_relative_post
 from highway_uturn.constants import HV_CONTROL_BOX
 from highway_uturn.kinematics import unicycle_step
-from shield import relative
+from shield.values import relative
 
 
 def test_relative_state_by_hand():

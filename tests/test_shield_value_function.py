@@ -1,4 +1,4 @@
-"""shield.value_function: the interpolant, its gradient, out-of-grid answers, jit/vmap, world_values."""
+"""shield.values.value_function: the interpolant, its gradient, out-of-grid answers, jit/vmap, world_values."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from highway_uturn.constants import POSTS_XY
-from shield.grids import GameGrid
-from shield.relative import post_relative_state, relative_state
-from shield.value_function import (
+from shield.values.grids import GameGrid
+from shield.values.relative import post_relative_state, relative_state
+from shield.values.value_function import (
     SafetyValueFunctions,
     ValueFunction,
     WorldValues,
@@ -234,7 +234,7 @@ def test_fixed_speed_world_values_equal_world_values(tiny_value_functions):
 
 @pytest.mark.parametrize("shape, periodic", [((4, 5, 6), (False, True, False)), ((3, 4, 5, 3), (False, False, True, False))])
 def test_build_table_under_jit_equals_the_numpy_build(shape, periodic):
-    from shield.value_function import build_table
+    from shield.values.value_function import build_table
 
     values = np.random.default_rng(3).normal(size=shape).astype(np.float32)
     for k in range(len(shape) + 1):

@@ -1,6 +1,6 @@
 """The lane game in discrete time: the fixed point of a one-hold dynamic programme on the lattice.
 
-The continuous-time solve (:mod:`shield.precompute`, hj-reachability's first-order
+The continuous-time solve (:mod:`shield.values.precompute`, hj-reachability's first-order
 Lax–Friedrichs scheme) is optimistic near its boundary for the simulator's 0.1 s zero-order
 hold: at many states with ``V`` just above the shield's margin no EV control held for one
 period keeps the worst-case next value at the required level. Here the value is the fixed
@@ -16,7 +16,7 @@ per iteration, i.e. per 0.1 s of game time; the returned lattice is the last ite
   :data:`highway_uturn.constants.DT` = 0.1 s: the EV's unicycle with speed clipping, the very
   flow the simulator integrates (:func:`highway_uturn.kinematics.held_control_flow`); the HV
   progresses along its lane by ``c`` times its own speed-clipped travel at acceleration
-  ``a_h`` (``d = [c, a_h]``, :mod:`shield.lane`), so ``s⁺ = s + Δx_ev − c·travel_hv``,
+  ``a_h`` (``d = [c, a_h]``, :mod:`shield.values.lane`), so ``s⁺ = s + Δx_ev − c·travel_hv``,
   ``v_h⁺`` its clipped speed. ``x_mid`` is the same at ``DT/2``, so a collision inside the
   hold is seen (``l`` is evaluated there exactly, no interpolation).
 - ``U`` (:data:`CONTROLS`): ``5 yaw rates × 3 accelerations``, the EV box's corners, edge
@@ -25,10 +25,10 @@ per iteration, i.e. per 0.1 s of game time; the returned lattice is the last ite
   the acceleration's midpoint. A finite ``U`` makes the value a lower bound of the game over the
   whole box (the EV may only use these controls); a finite ``D`` only checks these HVs.
 - ``V_k(x⁺)`` is the multilinear interpolant of the lattice (the shield's own interpolant,
-  :class:`shield.value_function.ValueFunction`): heading periodic; the speeds are never out of
+  :class:`shield.values.value_function.ValueFunction`): heading periodic; the speeds are never out of
   range (both flows clip them to ``[0, 4]``, the lattice's bounds); ``s`` and ``y`` are clamped
   onto the lattice's edges. Clamping is not optimistic on this lattice because its ranges
-  (:data:`shield.grids.LANE_GAP_RANGE`, :data:`~shield.grids.LANE_LATERAL_RANGE`) were chosen
+  (:data:`shield.values.grids.LANE_GAP_RANGE`, :data:`~shield.values.grids.LANE_LATERAL_RANGE`) were chosen
   to hold the whole converged unsafe set and every escape: a successor beyond an edge is
   farther from the HV's band (along the lane beyond ``s ∈ [−8, 16]``, or across it beyond
   ``y ∈ [−4, 2.4]``, both edges outside the band) than the clamped point with the same heading
@@ -66,8 +66,8 @@ import numpy as np
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, HV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
 from highway_uturn.kinematics import effective_acceleration, held_control_flow
-from shield.grids import GameGrid
-from shield.lane import DEFAULT_BAND, LaneBand, lane_failure
+from shield.values.grids import GameGrid
+from shield.values.lane import DEFAULT_BAND, LaneBand, lane_failure
 
 SOLVER = "discrete"
 TOLERANCE = 1e-3  # m: largest change of V over one iteration (one 0.1 s hold) at convergence
@@ -94,7 +94,7 @@ DISTURBANCES = disturbance_set()
 
 def key_fields(controls: np.ndarray = CONTROLS, disturbances: np.ndarray = DISTURBANCES,
                tolerance: float = TOLERANCE, dt: float = DT) -> dict[str, Any]:
-    """What of the discrete solve joins the cache key (:func:`shield.cache.cache_key`)."""
+    """What of the discrete solve joins the cache key (:func:`shield.values.cache.cache_key`)."""
     return {
         "name": SOLVER,
         "dt": float(dt),
@@ -258,7 +258,7 @@ class DiscreteLaneGame:
     """The one-hold operator of the lane game on ``grid`` (see the module docstring).
 
     ``failure`` (the argument) maps lattice states ``(..., 5)`` to ``l``: the lane game's
-    :func:`shield.lane.lane_failure` by default; any failure set of the EV's pose works the same
+    :func:`shield.values.lane.lane_failure` by default; any failure set of the EV's pose works the same
     way, e.g. a static obstacle with the "HV" at rest (disturbances ``[[0, 0]]``).
     ``failure`` (the attribute) ``(grid.shape)`` is ``l`` at the nodes, ``mid_failure`` ``(U,) + grid.shape``
     ``min_d l(x_mid(u, d))``; :meth:`step` is ``V ↦ V_{k+1}`` and :meth:`q_values` the per-control
@@ -340,9 +340,9 @@ def solve(grid: GameGrid, controls: np.ndarray = CONTROLS, disturbances: np.ndar
     (at most ``max_iterations``, default :data:`MAX_ITERATIONS`).
 
     Raises:
-        shield.precompute.NotConvergedError: still changing after ``max_iterations``.
+        shield.values.precompute.NotConvergedError: still changing after ``max_iterations``.
     """
-    from shield.precompute import NotConvergedError
+    from shield.values.precompute import NotConvergedError
 
     if not (np.isfinite(tolerance) and tolerance > 0):
         raise ValueError(f"tolerance must be a finite number > 0 (m), got {tolerance!r}")

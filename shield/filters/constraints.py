@@ -6,9 +6,9 @@ safety filter (paper eq. ``safety_filter_qp``) at an EV state is
     L_GA V · u  ≥  −(L_f0 V + min_{u_h ∈ U_h} L_GB V · u_h) − α(V) − ε
 
 :func:`constraint_terms` returns its parts, batched over EV states, for the shield
-(:mod:`shield.filter`, one state) and DualGuard-MPPI's guard (every rollout state);
+(:mod:`shield.filters.cbvf`, one state) and DualGuard-MPPI's guard (every rollout state);
 :func:`critical_constraint` picks the constraint with the lowest value, whose HJ-optimal
-control (:func:`shield.control.box_maximiser` of its ``L_GA V``) is the safe fallback.
+control (:func:`shield.values.control.box_maximiser` of its ``L_GA V``) is the safe fallback.
 
 Units: states ``[px, py, θ, v]`` (m, m, rad, m/s), post positions (m), values in the value
 function's units (m for the footprint failure set), Lie derivatives in value units per s per
@@ -24,9 +24,9 @@ from jax import Array
 
 from highway_uturn.constants import HV_CONTROL_BOX, ControlBox
 from highway_uturn.geometry import nearest_posts
-from shield.control import box_minimum
-from shield.games import hv_game
-from shield.relative import post_control_jacobian, post_drift, post_relative_state
+from shield.values.control import box_minimum
+from shield.values.games import hv_game
+from shield.values.relative import post_control_jacobian, post_drift, post_relative_state
 
 
 class ConstraintTerms(NamedTuple):
@@ -62,7 +62,7 @@ def constraint_terms(
     """The constraint terms at EV states ``ego (..., 4)`` (pure JAX, jittable).
 
     Args:
-        hv_vf: the EV–HV value function (with ``value_and_grad``; its game, :mod:`shield.games`,
+        hv_vf: the EV–HV value function (with ``value_and_grad``; its game, :mod:`shield.values.games`,
             gives the coordinates and dynamics).
         post_vf: the EV–post value function (3D relative state).
         ego: ``(..., 4)`` EV states.

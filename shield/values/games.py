@@ -3,12 +3,12 @@
 A *game* is what a user picks (``--game``, ``make_planner(..., game=...)``): a pair of value
 functions, one against an HV and one against a post.
 
-- ``"paper"``: the paper's relative EV–HV game over the horizon ``T_hj`` (:mod:`shield.relative`,
+- ``"paper"``: the paper's relative EV–HV game over the horizon ``T_hj`` (:mod:`shield.values.relative`,
   the HV steering anywhere its box allows) and the post game over the same horizon, both
   solved by hj-reachability.
-- ``"lane"`` (ours, :data:`DEFAULT_GAME`): the lane-aware EV–HV game (:mod:`shield.lane`, the
+- ``"lane"`` (ours, :data:`DEFAULT_GAME`): the lane-aware EV–HV game (:mod:`shield.values.lane`, the
   HV inside its lane) and the post game, both solved to convergence; the EV–HV game by default
-  in discrete time for the 10 Hz hold (:mod:`shield.discrete`).
+  in discrete time for the 10 Hz hold (:mod:`shield.values.discrete`).
 
 Each value function knows which problem it solves (``ValueFunction.game``): ``"hv"`` (the
 relative EV–HV game), ``"lane"`` (the lane-aware one) or ``"post"``; those names are the cache's
@@ -26,7 +26,7 @@ from typing import Any, Callable, NamedTuple
 from jax import Array
 
 from highway_uturn.constants import HV_CONTROL_BOX, ControlBox
-from shield import lane, relative
+from shield.values import lane, relative
 
 
 class HVGame(NamedTuple):
@@ -59,7 +59,7 @@ class Game:
         hv: the EV–HV problem it solves (``"hv"``, the relative game, or ``"lane"``).
         converged: whether both value functions are solved to convergence (no horizon).
         solver: how its EV–HV value function is solved by default: ``"hj"`` (hj-reachability)
-            or ``"discrete"`` (:mod:`shield.discrete`; the lane game only).
+            or ``"discrete"`` (:mod:`shield.values.discrete`; the lane game only).
         value_margin: ``δ`` (units of V): how far above 0 a value must be to count as safe: the
             paper game's 0; the lane game's, measured on the ``default`` grid by closed-loop
             sampling (docs/value_functions.md, "The margin"). DualShield's lane guidance

@@ -2,12 +2,12 @@
 proven to keep the EV clear of every in-lane HV and every post until the EV stands still
 outside every lane band, where no in-lane HV can reach it.
 
-Why: the lattice value functions (:mod:`shield.discrete`) are
+Why: the lattice value functions (:mod:`shield.values.discrete`) are
 optimistic by up to a few decimetres near their boundary, at the nodes as well as between
 them (the semi-Lagrangian programme interpolates at every hold, and the error adds up along an
 escape: docs/value_functions.md), so no margin makes ``V ≥ δ`` a proof. The check here reads no
 lattice. The EV's motion is the simulator's exact held-control flow; an in-lane HV
-(:mod:`shield.lane`: centre and heading inside its band, ``|a_h| ≤ 1``, speed in ``[0, 4]``) can
+(:mod:`shield.values.lane`: centre and heading inside its band, ``|a_h| ≤ 1``, speed in ``[0, 4]``) can
 only be, at time ``t``, somewhere along its lane between ``x_h + cos(band) · braking travel``
 and ``x_h + full-throttle travel``, so its reachable footprints over a time interval lie inside
 one rectangle (the band across, that interval's progress along). A manoeuvre (a sequence of
@@ -56,8 +56,8 @@ from highway_uturn.constants import (
 )
 from highway_uturn.geometry import circle_centres
 from highway_uturn.kinematics import held_control_flow
-from shield.base import ShieldResult, intervened
-from shield.lane import DEFAULT_BAND, LaneBand, lane_sign
+from shield.filters.base import ShieldResult, intervened
+from shield.values.lane import DEFAULT_BAND, LaneBand, lane_sign
 
 MARGIN = 0.05  # m: the dual circles miss the rectangles' corners by up to 2 cm per vehicle
 SUBSTEPS = 8  # sub-intervals per hold: the circles stray at most 2.7 cm from a sub-interval's middle
@@ -299,7 +299,7 @@ def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
 
 @dataclass
 class BackupShield:
-    """The backup-verified shield (module docstring), a :class:`shield.base.Shield`.
+    """The backup-verified shield (module docstring), a :class:`shield.filters.base.Shield`.
 
     It holds the last verified manoeuvre between calls: :meth:`reset` it at an episode's start.
     A refused proposal is replaced by the verified braking manoeuvre from now that brings the

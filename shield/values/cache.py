@@ -1,6 +1,6 @@
 """On-disk cache of precomputed value lattices: metadata, checksum, validation, atomic writes.
 
-Directory: :func:`shield.paths.cache_directory` (the ``cache_dir`` argument, else
+Directory: :func:`shield.values.paths.cache_directory` (the ``cache_dir`` argument, else
 ``$DUALSHIELD_CACHE_DIR``, else ``$XDG_CACHE_HOME/dualshield``, else ``~/.cache/dualshield``).
 
 One ``.npz`` file per (game, preset, failure set, control boxes, …). It holds the lattice
@@ -30,12 +30,12 @@ from typing import Any, Callable
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
-from shield.failure import FAILURE_SETS
-from shield.games import DEFAULT_GAME, GAMES, check_game
-from shield.grids import GameGrid, GridPreset
-from shield.lane import DEFAULT_BAND
-from shield.paths import cache_directory
-from shield.value_function import SafetyValueFunctions, ValueFunction
+from shield.values.failure import FAILURE_SETS
+from shield.values.games import DEFAULT_GAME, GAMES, check_game
+from shield.values.grids import GameGrid, GridPreset
+from shield.values.lane import DEFAULT_BAND
+from shield.values.paths import cache_directory
+from shield.values.value_function import SafetyValueFunctions, ValueFunction
 
 FORMAT_VERSION = 2  # bump whenever the file layout or the solve itself changes (2: speed-limited games)
 # Above this size the 5D corner table packs fewer axes (docs/value_functions.md).
@@ -59,10 +59,10 @@ def cache_key(
     convergence, whose tolerance and, for the lane game, lane band join the key).
 
     ``solver="discrete"`` (the lane game, converged, only): the one-hold dynamic programme of
-    :mod:`shield.discrete`, whose control and disturbance sets, hold ``DT`` and tolerance join
+    :mod:`shield.values.discrete`, whose control and disturbance sets, hold ``DT`` and tolerance join
     the key as ``"solver"`` (the hj solver's keys have no such entry, so their files stay valid).
     """
-    from shield.precompute import CONVERGENCE_TOL, CONVERGENCE_WINDOW_S, GAMES
+    from shield.values.precompute import CONVERGENCE_TOL, CONVERGENCE_WINDOW_S, GAMES
 
     if game not in GAMES:
         raise ValueError(f"unknown game {game!r}; choose one of {GAMES}")
@@ -81,7 +81,7 @@ def cache_key(
         "dtype": "float32",
     }
     if solver == "discrete":
-        from shield.discrete import key_fields
+        from shield.values.discrete import key_fields
 
         key["solver"] = key_fields()
     elif t_hj is None:
@@ -93,9 +93,9 @@ def cache_key(
 
 
 def check_solver(game: str, solver: str, t_hj: float | None = None) -> None:
-    """``ValueError`` unless ``solver`` is one of :data:`shield.precompute.SOLVERS` and, for
+    """``ValueError`` unless ``solver`` is one of :data:`shield.values.precompute.SOLVERS` and, for
     ``"discrete"``, the game is the (converged, horizon-free) lane game."""
-    from shield.precompute import SOLVERS
+    from shield.values.precompute import SOLVERS
 
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; choose one of {SOLVERS}")
@@ -202,7 +202,7 @@ def load_or_compute(
     converged: bool = False,
     solver: str = "hj",
 ) -> ValueFunction:
-    """The :class:`~shield.value_function.ValueFunction` of ``game`` (``"hv"``, ``"post"`` or
+    """The :class:`~shield.values.value_function.ValueFunction` of ``game`` (``"hv"``, ``"post"`` or
     ``"lane"``) on ``preset``.
 
     Loaded from the cache when a valid file exists (unless ``force``); otherwise solved with
@@ -210,10 +210,10 @@ def load_or_compute(
     recompute) or ``"raise"`` (raise :class:`CacheError`). ``t_hj``: the game's horizon in s
     (default: the paper's ``T_HJ = 1``); ``converged``: solve to convergence instead (no
     horizon; the lane game always is). ``solver``: ``"hj"`` (hj-reachability) or, for the lane
-    game, ``"discrete"`` (:mod:`shield.discrete`, the one-hold dynamic programme). Each setting
+    game, ``"discrete"`` (:mod:`shield.values.discrete`, the one-hold dynamic programme). Each setting
     is cached on its own; nothing is cached unless a converged solve converged.
     """
-    from shield.precompute import GAMES, T_HJ, check_horizon, solve  # lazy: pulls in hj-reachability
+    from shield.values.precompute import GAMES, T_HJ, check_horizon, solve  # lazy: pulls in hj-reachability
 
     if game not in GAMES:
         raise ValueError(f"unknown game {game!r}; choose one of {GAMES}")
@@ -235,7 +235,7 @@ def load_or_compute(
 
     def compute() -> tuple[np.ndarray, dict[str, Any]]:
         if solver == "discrete":
-            from shield import discrete
+            from shield.values import discrete
 
             result = discrete.solve(grid, progress=progress)  # raises NotConvergedError: nothing cached
             return result.values, discrete_info(result, preset.name)
@@ -273,14 +273,14 @@ def load_or_solve(path: Path, key: dict[str, Any], compute: Callable[[], tuple[n
 
 
 def discrete_info(result: Any, preset_name: str) -> dict[str, Any]:
-    """The cache file's info of a :func:`shield.discrete.solve` result on ``preset_name``."""
+    """The cache file's info of a :func:`shield.values.discrete.solve` result on ``preset_name``."""
     info = _info(result.seconds, preset_name)
     info.update(converged_after_s=round(result.game_seconds, 3), iterations=result.iterations, residual=result.residual)
     return info
 
 
 def check_setting(game: str, t_hj: float | None) -> None:
-    """``ValueError`` unless ``game`` is one of :data:`shield.games.GAMES` and ``t_hj`` (the paper
+    """``ValueError`` unless ``game`` is one of :data:`shield.values.games.GAMES` and ``t_hj`` (the paper
     game's horizon) is not given for a converged game, which has none."""
     check_game(game)
     if GAMES[game].converged and t_hj is not None:
@@ -304,13 +304,13 @@ def load_value_functions(
     Args:
         preset: grid preset.
         failure: ``"footprint"`` or ``"point"`` (the paper's games only).
-        cache_dir: cache directory (default: :func:`shield.paths.cache_directory`).
+        cache_dir: cache directory (default: :func:`shield.values.paths.cache_directory`).
         progress: show the solver's progress bars.
         t_hj: the paper games' horizon in s (default: the paper's 1 s); not for ``"lane"``.
-        game: a game of :data:`shield.games.GAMES` (``"paper"``, ``"lane"``).
+        game: a game of :data:`shield.values.games.GAMES` (``"paper"``, ``"lane"``).
         solver: how the EV–HV game is solved: ``"hj"`` (hj-reachability) or, for ``"lane"``,
-            ``"discrete"`` (:mod:`shield.discrete`); ``None``: the game's default
-            (:attr:`shield.games.Game.solver`). The post game is always hj's.
+            ``"discrete"`` (:mod:`shield.values.discrete`); ``None``: the game's default
+            (:attr:`shield.values.games.Game.solver`). The post game is always hj's.
     """
     check_setting(game, t_hj)
     solver = GAMES[game].solver if solver is None else solver

@@ -1,11 +1,11 @@
 """The CBVF-QP over ``z = [w, a, ε]`` on PIQP, made exact where PIQP's tolerance is not.
 
 ``min ‖u − u_nom‖² + c_ε ε²`` s.t. ``rows · u + ε ≥ rhs``, ``u ∈ box``, ``ε ≥ 0``: the safety
-filter's QP (:mod:`shield.filter` builds ``rows`` and ``rhs`` from the constraint terms).
+filter's QP (:mod:`shield.filters.cbvf` builds ``rows`` and ``rhs`` from the constraint terms).
 
 The QP is always feasible (ε has no upper bound and the box is not empty), so an answer is
 never missing for want of feasibility: where PIQP stops unsolved (its iteration limit, a
-numerical failure) the exact small-QP solve of :mod:`shield.small_qp` answers instead.
+numerical failure) the exact small-QP solve of :mod:`shield.filters.small_qp` answers instead.
 
 Each solve sets PIQP up afresh: a reused PIQP solver carries state from one solve to the next
 (measured with piqp 0.7: after other QPs, the same QP's answer differed in the last bits,
@@ -24,15 +24,15 @@ import numpy as np
 import piqp
 
 from highway_uturn.constants import EV_CONTROL_BOX, ControlBox
-from shield.small_qp import exact_minimiser
+from shield.filters.small_qp import exact_minimiser
 
 DEFAULT_C_EPS = 1e8  # spec §4 / paper
-# PIQP's answer is polished (made exact, see shield.small_qp) when its ε exceeds this: then
+# PIQP's answer is polished (made exact, see shield.filters.small_qp) when its ε exceeds this: then
 # the 2 c_ε ε term dominates PIQP's relative stopping test and the control can be off.
 POLISH_ABOVE_SLACK = 1e-6
 
 
-# ``QPSolution.polish`` when PIQP did not converge and shield.small_qp's exact solve answered.
+# ``QPSolution.polish`` when PIQP did not converge and shield.filters.small_qp's exact solve answered.
 POLISH_EXACT = "exact"
 
 
@@ -49,7 +49,7 @@ class QPSolution:
     iterations: int
     polish: str = ""
     solve_time_s: float = 0.0  # PIQP's update + solve
-    polish_time_s: float = 0.0  # shield.small_qp's exact step
+    polish_time_s: float = 0.0  # shield.filters.small_qp's exact step
 
     @property
     def solved(self) -> bool:
@@ -72,12 +72,12 @@ class CBVFQP:
     QPs solved before it (module docstring).
 
     ``c_ε = 1e8`` defeats PIQP's relative stopping test when the QP needs slack (see
-    :mod:`shield.small_qp`): when it reports solved with ``ε > POLISH_ABOVE_SLACK``, its
+    :mod:`shield.filters.small_qp`): when it reports solved with ``ε > POLISH_ABOVE_SLACK``, its
     answer is polished by solving the KKT system of the constraints that
     are active at it and checking the KKT conditions (exact to ~1e-9); if that check fails, an
     exhaustive active-set enumeration gives the exact minimiser. When PIQP does not report
     solved (or its answer is not finite), the exact small-QP solve
-    (:func:`shield.small_qp.exact_minimiser`) answers: ``polish == "exact"``, ``status`` still
+    (:func:`shield.filters.small_qp.exact_minimiser`) answers: ``polish == "exact"``, ``status`` still
     PIQP's; only if that finds no minimiser either (numerically impossible data) is the
     solution unsolved (the filter then falls back).
     """

@@ -8,7 +8,7 @@
 // knows nothing of the games whose states it is given. XLA's CPU gather recomputes a query's
 // index arithmetic for every gathered scalar and cannot keep the fold's intermediates between
 // the value and the gradient's components; this loop does each once
-// (docs/value_functions.md, "Native kernel"). Compiled and loaded by shield/native.py.
+// (docs/value_functions.md, "Native kernel"). Compiled and loaded by shield/values/native.py.
 
 #include <algorithm>
 #include <cmath>

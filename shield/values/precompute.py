@@ -28,16 +28,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, ControlBox
-from shield.dynamics import HvGameDynamics, LaneGameDynamics, PostGameDynamics
-from shield.failure import hv_failure, post_failure
-from shield.grids import GameGrid
-from shield.lane import lane_failure
+from shield.values.dynamics import HvGameDynamics, LaneGameDynamics, PostGameDynamics
+from shield.values.failure import hv_failure, post_failure
+from shield.values.grids import GameGrid
+from shield.values.lane import lane_failure
 
 T_HJ = 1.0  # s, the paper's time horizon of the reachability game (§IV-C)
 CHUNK_S = 0.05  # s of game time per jitted hj.step call of a horizon's solve
 GAMES = ("hv", "post", "lane")
 # How a game is solved: "hj" (hj-reachability, continuous time: a horizon's tube or converged)
-# or "discrete" (the lane game only: the one-hold dynamic programme of shield.discrete).
+# or "discrete" (the lane game only: the one-hold dynamic programme of shield.values.discrete).
 SOLVERS = ("hj", "discrete")
 # Convergence (t_hj=None): the largest change of V (m) over a window of game time (s).
 CONVERGENCE_TOL = 2e-3

@@ -1,7 +1,7 @@
 """hj-reachability dynamics of the EV–HV (5D), lane (5D) and EV–post (3D) games.
 
-Each wraps its game's definition (``f0``, ``G_A``, ``G_B``: :mod:`shield.relative`,
-:mod:`shield.lane`), so the solver, the shield and the tests share one definition. Avoidance with ``V ≥ 0`` safe: the EV
+Each wraps its game's definition (``f0``, ``G_A``, ``G_B``: :mod:`shield.values.relative`,
+:mod:`shield.values.lane`), so the solver, the shield and the tests share one definition. Avoidance with ``V ≥ 0`` safe: the EV
 (control) maximises, the HV (disturbance) minimises. The post game has no disturbance; hj
 needs a disturbance space, so it gets a one-dimensional box ``{0}``.
 
@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from highway_uturn.constants import EV_CONTROL_BOX, HV_CONTROL_BOX, SPEED_MAX, SPEED_MIN, ControlBox
-from shield import lane, relative
+from shield.values import lane, relative
 
 
 def _box(box: ControlBox) -> "hj.sets.Box":
@@ -87,7 +87,7 @@ class HvGameDynamics(_TwoPlayerGame):
 
 
 class LaneGameDynamics(_TwoPlayerGame):
-    """``ẋ_l = f0(x_l) + G_A u + G_B(x_l) d`` on ``x_l = [s, y, ψ, v, v_h]`` (:mod:`shield.lane`),
+    """``ẋ_l = f0(x_l) + G_A u + G_B(x_l) d`` on ``x_l = [s, y, ψ, v, v_h]`` (:mod:`shield.values.lane`),
     ``d = [c, a_h]`` in ``band``'s disturbance box."""
 
     def __init__(self, ev_box: ControlBox = EV_CONTROL_BOX, hv_box: ControlBox = HV_CONTROL_BOX,

@@ -2,9 +2,9 @@
 
 ``WorstCaseHVPolicy`` plays ``d* = argmin_{d ∈ D} ∇V(x) · G_B d`` at the current game state
 ``x`` of the HV against the EV (spec §2, "ours, beyond the paper"), bang-bang on the sign of
-``∇V · G_B`` per component (:func:`shield.control.box_maximiser` of its negative), the box's
+``∇V · G_B`` per component (:func:`shield.values.control.box_maximiser` of its negative), the box's
 centre where the value does not depend on that component (e.g. beyond the grid, where
-``∇V = 0``). What it steers with depends on the value function's game (:mod:`shield.games`):
+``∇V = 0``). What it steers with depends on the value function's game (:mod:`shield.values.games`):
 
 - the paper's relative game (``"hv"``): ``d = [w_h, a_h]``, an HV that swerves anywhere its
   box allows (``name = "worst_case"``);
@@ -27,8 +27,8 @@ import numpy as np
 
 from highway_uturn.constants import HV_CONTROL_BOX, LOWER_LANE_Y, UPPER_LANE_Y, ControlBox
 from highway_uturn.kinematics import lane_keeping_yaw_rate
-from shield.control import box_maximiser
-from shield.games import hv_game
+from shield.values.control import box_maximiser
+from shield.values.games import hv_game
 from shield.validation import check_array
 
 

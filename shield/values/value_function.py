@@ -2,7 +2,7 @@
 
 A :class:`ValueFunction` is the multilinear interpolant of the precomputed lattice values of
 one game (5D EV–HV ``[px_r, py_r, φ_r, v, v_h]`` or 3D EV–post ``[px_r, py_r, v]``, see
-:mod:`shield.relative`). It is a frozen dataclass registered as a JAX pytree (arrays are
+:mod:`shield.values.relative`). It is a frozen dataclass registered as a JAX pytree (arrays are
 leaves, lattice parameters and metadata are static), so it can be passed to or closed over by
 ``jit``/``vmap``-ed functions.
 
@@ -39,10 +39,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from shield import native
-from shield.grids import GameGrid
-from shield.games import hv_game
-from shield.relative import post_relative_state
+from shield.values import native
+from shield.values.grids import GameGrid
+from shield.values.games import hv_game
+from shield.values.relative import post_relative_state
 
 POSITION_AXES = (0, 1)  # out-of-grid on these axes means "far": clamp and zero gradient
 KERNELS = ("auto", "native", "jax")  # which code answers a ValueFunction's queries
@@ -113,10 +113,10 @@ class ValueFunction:
     Fields: ``table (rows, 2^k)`` the repacked corners, ``values (shape)`` the lattice itself
     (float32; for inspection and plots); static: ``shape``, ``lo``, ``spacing`` (per axis),
     ``periodic`` flags, ``packed_axes = k``, the cache ``metadata_json`` and ``kernel``, which
-    code answers queries: ``"auto"`` (the native CPU kernel of :mod:`shield.native` where it is
+    code answers queries: ``"auto"`` (the native CPU kernel of :mod:`shield.values.native` where it is
     built and the layout fully packed, else pure JAX), ``"native"`` (that kernel or an error) or
     ``"jax"`` (the pure-JAX interpolant). They agree to float32 rounding. ``game`` names the
-    game the lattice solves (``"hv"``, ``"lane"`` or ``"post"``, :mod:`shield.games`): it
+    game the lattice solves (``"hv"``, ``"lane"`` or ``"post"``, :mod:`shield.values.games`): it
     decides how :meth:`value_between` maps world states to the game's coordinates.
     """
 
@@ -274,7 +274,7 @@ class ValueFunction:
         """``V (...)`` of the HV ``other (..., 4)`` against the EV ``ego (..., 4)`` (world states
         ``[px, py, θ, v]``, broadcast against each other), for a 5D EV–HV game or a 4D section of
         it at a fixed HV speed: ``value(state(ego, other)[..., :d])`` with the game's transform
-        (:mod:`shield.games`), on either kernel (jitted: XLA writes the game states in one fused
+        (:mod:`shield.values.games`), on either kernel (jitted: XLA writes the game states in one fused
         loop)."""
         return _value_between(self, ego, other)
 
@@ -470,7 +470,7 @@ class FixedSpeedValueFunctions:
     """The value functions of one planning step, for HVs that keep their speeds: ``hv`` one 4D
     section of the EV–HV game per HV, at that HV's speed (:meth:`ValueFunction.section`);
     ``post`` the EV–post game, unchanged, for posts queried one by one; ``post_field``
-    optionally the world-frame minimum over a fixed set of posts (:func:`shield.post_field.build_post_field`)."""
+    optionally the world-frame minimum over a fixed set of posts (:func:`shield.values.post_field.build_post_field`)."""
 
     hv: tuple[ValueFunction, ...]
     post: ValueFunction

@@ -1,6 +1,6 @@
 """A native CPU kernel of multilinear interpolation on a packed lattice: build, cache, load, call.
 
-``shield/multilinear.cc`` interpolates a table that holds, per cell of a regular lattice, one
+``shield/values/multilinear.cc`` interpolates a table that holds, per cell of a regular lattice, one
 contiguous row of the cell's ``2^d`` corner values (first axis most significant), as an XLA
 FFI custom call: states in, values (and gradients) out, one pass per query, value and gradient
 folded together. It knows no game: what it needs of the lattice is a :class:`Lattice`, and the
@@ -8,7 +8,7 @@ caller brings the states in the lattice's coordinates (docs/value_functions.md, 
 
 It is compiled on first use with the system's C++ compiler (``$CXX``, else ``c++``, ``g++``
 or ``clang++``) against the FFI headers that ship with jaxlib, into the cache directory
-(:func:`shield.paths.cache_directory`), keyed by the source, the jaxlib version, the compiler
+(:func:`shield.values.paths.cache_directory`), keyed by the source, the jaxlib version, the compiler
 flags and the CPU's feature flags; the write is atomic, and a cached library that does not load
 is built again. If there is no compiler, the build fails, or ``$DUALSHIELD_NATIVE=0``,
 :func:`available` is ``False`` with a warning (once) that says why.
@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from shield.paths import cache_directory
+from shield.values.paths import cache_directory
 
 SOURCE = Path(__file__).with_name("multilinear.cc")
 # -march=native: the kernel's block loops are vectorised for this CPU; the library's cache

@@ -3,8 +3,8 @@
 A shield stands between a nominal controller and the EV: ``shield(ego, hvs, posts, u_nom)``
 returns a :class:`ShieldResult` whose ``control`` is what the EV executes. ``reset()`` starts
 an episode (a shield may keep a manoeuvre between steps). Two shields implement it: the
-backup-verified shield (:class:`shield.backup.BackupShield`, the default) and the paper's
-CBVF-QP (:class:`shield.filter.SafetyFilter`).
+backup-verified shield (:class:`shield.filters.backup.BackupShield`, the default) and the paper's
+CBVF-QP (:class:`shield.filters.cbvf.SafetyFilter`).
 
 Coordinates: ``ego (4,)`` ``[px, py, θ, v]``, ``hvs (M, 4)``, ``posts (P, 2)``; m, rad, m/s;
 controls ``[w, a]`` in rad/s and m/s².
@@ -35,7 +35,7 @@ class ShieldResult:
         source: where ``control`` came from, in the shield's words (``"proposed"``,
             ``"backup"``, ``"plan"``, ``"unverified"`` for the backup shield; ``"nominal"``,
             ``"qp"``, ``"fallback"`` for the CBVF-QP).
-        details: the shield's own diagnostics (the CBVF-QP's :class:`shield.filter.FilterResult`),
+        details: the shield's own diagnostics (the CBVF-QP's :class:`shield.filters.cbvf.FilterResult`),
             or ``None``.
     """
 

@@ -73,7 +73,7 @@ class GameGrid:
              gap: tuple[float, float] = LANE_GAP_RANGE,
              lateral: tuple[float, float] = LANE_LATERAL_RANGE) -> "GameGrid":
         """Lane-game lattice ``n_gap × n_lateral × n_heading × n_speed²`` over
-        ``gap × lateral × [0, 2π) × [v_min, v_max]²`` (:mod:`shield.lane`)."""
+        ``gap × lateral × [0, 2π) × [v_min, v_max]²`` (:mod:`shield.values.lane`)."""
         return cls(
             shape=(n_gap, n_lateral, n_heading, n_speed, n_speed),
             lo=(gap[0], lateral[0], 0.0, SPEED_MIN, SPEED_MIN),

@@ -9,13 +9,13 @@ Given the EV state, the HV states, the post positions and the planner's nominal 
 
 with ``α(h) = k_α h + k_cubic h³``, the value margin ``δ``, and one constraint per HV (EV–HV
 game) and per each of the ``n_posts`` nearest posts (EV–post game, no disturbance term).
-The constraint terms come from :func:`shield.constraints.constraint_terms` (one jitted call
-and one host copy per control step), the QP from :class:`shield.qp.CBVFQP`.
+The constraint terms come from :func:`shield.filters.constraints.constraint_terms` (one jitted call
+and one host copy per control step), the QP from :class:`shield.filters.qp.CBVFQP`.
 
 If the (box-clipped) nominal control already satisfies every constraint with ``ε = 0`` it is
 the QP's exact minimiser, and the solver is skipped (status ``"NOMINAL_FEASIBLE"``). The QP
 is always feasible (ε is unbounded above): where PIQP does not report solved (its iteration
-limit), the exact small-QP solve of :mod:`shield.small_qp` answers (``polish == "exact"``,
+limit), the exact small-QP solve of :mod:`shield.filters.small_qp` answers (``polish == "exact"``,
 ``status`` PIQP's). Only where that finds no minimiser either, or a value or gradient is
 non-finite, or anything raises, does the filter fall back to the bang-bang control that
 maximises the worst-case ``V̇`` of the most critical constraint (:func:`fallback_control`);
@@ -40,11 +40,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX
-from shield.base import ShieldResult, intervened
-from shield.constraints import constraint_terms, critical_constraint
-from shield.control import box_maximiser
-from shield.games import hv_game
-from shield.qp import CBVFQP, DEFAULT_C_EPS
+from shield.filters.base import ShieldResult, intervened
+from shield.filters.constraints import constraint_terms, critical_constraint
+from shield.values.control import box_maximiser
+from shield.values.games import hv_game
+from shield.filters.qp import CBVFQP, DEFAULT_C_EPS
 from shield.validation import check_array
 
 # α(h) = k_α h + k_cubic h³ (ours). k_α (1/s) is the linear gain near the boundary; the cubic
@@ -130,8 +130,8 @@ class FilterResult:
             ``"NO_CONSTRAINTS"`` or ``"FALLBACK"`` when nothing was solved.
         iterations: PIQP iterations (0 when it was not called).
         polish: how PIQP's answer was made exact: ``"none"`` (no slack: accurate as is),
-            ``"kkt"``, ``"enumeration"`` (:mod:`shield.small_qp`), ``"exact"`` (PIQP did not
-            solve; :mod:`shield.small_qp`'s exact solve answered) or ``""`` (no QP answer used).
+            ``"kkt"``, ``"enumeration"`` (:mod:`shield.filters.small_qp`), ``"exact"`` (PIQP did not
+            solve; :mod:`shield.filters.small_qp`'s exact solve answered) or ``""`` (no QP answer used).
         reason: why the fallback was used (``""`` when it was not).
         timings: :class:`FilterTimings`.
     """
@@ -182,8 +182,8 @@ def fallback_control(values: np.ndarray, rows: np.ndarray, u_nom: np.ndarray) ->
     """Bang-bang control maximising the worst-case ``V̇`` of the most critical constraint.
 
     The most critical constraint is the one with the lowest value among those whose value and
-    Lie derivative ``rows (K, 2)`` are finite (:func:`shield.constraints.critical_constraint`);
-    its HJ-optimal control is :func:`shield.control.box_maximiser` of ``L_GA V``, keeping the
+    Lie derivative ``rows (K, 2)`` are finite (:func:`shield.filters.constraints.critical_constraint`);
+    its HJ-optimal control is :func:`shield.values.control.box_maximiser` of ``L_GA V``, keeping the
     clipped nominal where the value is insensitive. With no usable constraint the EV brakes
     straight (``w = 0``, ``a = a_min``), the safest control without information.
 
@@ -218,7 +218,7 @@ class SafetyFilter:
         k_alpha: linear gain of ``α(h) = k_α h + k_cubic h³`` (1/s).
         k_cubic: cubic gain of ``α`` (1/(s·V²)); 0 makes ``α`` linear.
         value_margin: ``δ`` (units of V): the filter keeps ``h = V − δ ≥ 0`` invariant; ``None``
-            (default): the HV game's own (:mod:`shield.games`: 0 for the paper's game, the
+            (default): the HV game's own (:mod:`shield.values.games`: 0 for the paper's game, the
             measured margin for the lane game).
         post_value_margin: ``δ`` of the post constraints; ``None`` (default): ``value_margin``.
             A post neither moves nor plays, so its value errs only by the post game's
@@ -231,7 +231,7 @@ class SafetyFilter:
     Control bounds are the scenario's ``EV_CONTROL_BOX``; the disturbance bounds
     ``HV_CONTROL_BOX``. The filter keeps the QP's arrays per constraint count and the posts'
     device copy; neither changes a result (PIQP is set up afresh for every solve, see
-    :mod:`shield.qp`), so a call's answer is a function of its inputs alone, whatever was
+    :mod:`shield.filters.qp`), so a call's answer is a function of its inputs alone, whatever was
     filtered before. :meth:`reset` drops them (a new episode). One filter serves one control
     loop: it is not meant to be called from several threads at once.
     """
@@ -275,7 +275,7 @@ class SafetyFilter:
     @classmethod
     def from_value_functions(cls, vfs: Any, **options: Any) -> "SafetyFilter":
         """Filter over ``vfs`` (attributes ``hv`` and ``post``, e.g.
-        :class:`shield.value_function.SafetyValueFunctions`); ``options`` are the other fields
+        :class:`shield.values.value_function.SafetyValueFunctions`); ``options`` are the other fields
         (``k_alpha``, ``k_cubic``, ``value_margin``, ``post_value_margin``, ``n_posts``, ``c_eps``,
         ``max_iter``)."""
         if not (hasattr(vfs, "hv") and hasattr(vfs, "post")):
@@ -295,7 +295,7 @@ class SafetyFilter:
     # -- the control-loop entry point ------------------------------------------------------
 
     def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> ShieldResult:
-        """:meth:`filter` as a :class:`shield.base.Shield`: the QP's record is the result's
+        """:meth:`filter` as a :class:`shield.filters.base.Shield`: the QP's record is the result's
         ``details``; the control is certified when every constraint holds without slack, by
         the smallest margin (V/s; +inf with no constraint)."""
         result = self.filter(ego, hvs, posts, u_nom)

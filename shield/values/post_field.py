@@ -3,7 +3,7 @@
 The posts of the U-turn do not move, so ``min_p V_post(post_relative_state(x, p))`` — the
 least HJ value against any post, for an EV in world state ``x = [px, py, θ, v]`` — is a fixed
 function of ``x``. :func:`build_post_field` tabulates it once on a world-frame lattice and returns
-it as a 4D :class:`~shield.value_function.ValueFunction`, so a query is one 16-corner lookup
+it as a 4D :class:`~shield.values.value_function.ValueFunction`, so a query is one 16-corner lookup
 of the state itself instead of a rotation and an 8-corner lookup per post. The DualShield
 planner's guidance queries it for every candidate state (benchmarks/bench_planner.py: its HJ
 queries per denoising step took 23 ms instead of 50 ms with four posts one by one). The
@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from shield.grids import GameGrid
-from shield.relative import post_relative_state
-from shield.value_function import ValueFunction
+from shield.values.grids import GameGrid
+from shield.values.relative import post_relative_state
+from shield.values.value_function import ValueFunction
 
 
 def build_post_field(
