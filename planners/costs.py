@@ -108,7 +108,7 @@ def spin_cost(states: Array, controls: Array, weights: CostWeights) -> Array:
 def performance_cost(controls: Array, states: Array, weights: CostWeights) -> Array:
     """``J_perf`` ``(...)`` of sequences: controls ``(..., N, 2)``, states ``(..., N+1, 4)``."""
     # One transpose to components-first: XLA on CPU vectorises contiguous (..., N) rows far
-    # better than strided [..., i] slices of (..., N, 4) (measured 6 ms vs 41 ms at 2000×50).
+    # better than strided [..., i] slices of (..., N, 4) (benchmarks/bench_planner.py's breakdown).
     reached = jnp.moveaxis(states[..., 1:, :], -1, 0)  # (4, ..., N)
     omega = jnp.moveaxis(controls, -1, 0)[0]
     px, py, theta, v = reached[0], reached[1], reached[2], reached[3]
@@ -134,7 +134,7 @@ def safety_penalty(margins: Array, weights: CostWeights) -> Array:
     # ``where`` rather than ``maximum``: XLA's CPU reduction fusion (YNNPACK) takes a
     # ``maximum`` into the sum and with it the tail of every interpolation feeding the
     # margins, which splits the value queries into ~40 small fusions; a ``select`` stops it
-    # there (DualShield's queries 17 -> 10 ms per denoising step, benchmarks/bench_planner.py).
+    # there (DualShield's value queries, benchmarks/bench_planner.py).
     deficit = weights.safety_threshold - margins
     hinge = jnp.where(deficit > 0.0, deficit, 0.0)
     return weights.lambda_s * jnp.sum(weights.gamma * hinge, axis=-1)

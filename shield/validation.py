@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 # Up to this many elements the finiteness check runs on Python floats: for the control loop's
-# handful of numbers it is 5x cheaper than a numpy ufunc and its reduction (0.3 against 1.7 µs).
+# handful of numbers it is cheaper than a numpy ufunc and its reduction (benchmarks/bench_filter.py).
 _SMALL = 64
 
 

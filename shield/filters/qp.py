@@ -8,9 +8,9 @@ never missing for want of feasibility: where PIQP stops unsolved (its iteration 
 numerical failure) the exact small-QP solve of :mod:`shield.filters.small_qp` answers instead.
 
 Each solve sets PIQP up afresh: a reused PIQP solver carries state from one solve to the next
-(measured with piqp 0.7: after other QPs, the same QP's answer differed in the last bits,
-~1e-15, in about 70 % of random instances; also with ``preconditioner_reuse_on_update`` off),
-which made an episode depend on the episodes before it. A fresh setup costs ≈ 7 µs a solve.
+(the same QP's answer differed in its last bits after other QPs, with or without
+``preconditioner_reuse_on_update``; tests/test_shield_qp.py), which made an episode depend on
+the episodes before it. The setup's cost is in benchmarks/bench_filter.py.
 """
 
 from __future__ import annotations

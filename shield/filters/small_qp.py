@@ -42,7 +42,7 @@ class KKTPoint:
 
 def _gauss_solve(m: list[list[float]], r: list[float]) -> list[float] | None:
     """Solve a tiny dense system by Gaussian elimination with partial pivoting (pure Python:
-    for k ≤ 3 it is ~10× faster than ``np.linalg.solve``'s call overhead)."""
+    for k ≤ 3 it is cheaper than ``np.linalg.solve``'s call overhead)."""
     k = len(r)
     m = [row[:] + [r[i]] for i, row in enumerate(m)]
     size = max((abs(x) for row in m for x in row[:k]), default=0.0)

@@ -5,8 +5,8 @@ least HJ value against any post, for an EV in world state ``x = [px, py, θ, v]`
 function of ``x``. :func:`build_post_field` tabulates it once on a world-frame lattice and returns
 it as a 4D :class:`~shield.values.value_function.ValueFunction`, so a query is one 16-corner lookup
 of the state itself instead of a rotation and an 8-corner lookup per post. The DualShield
-planner's guidance queries it for every candidate state (benchmarks/bench_planner.py: its HJ
-queries per denoising step took 23 ms instead of 50 ms with four posts one by one). The
+planner's guidance queries it for every candidate state, faster than four posts one by one
+(benchmarks/bench_planner.py). The
 shield keeps the exact per-post values: the field is for the soft guidance cost only.
 
 Accuracy (docs/value_functions.md, "Post field"): exact at the lattice nodes, the multilinear

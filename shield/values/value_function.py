@@ -83,8 +83,8 @@ def build_table(values: Any, periodic: tuple[bool, ...], packed_axes: int, xp: A
 
 
 def _build_table_by_gather(values: Array, periodic: tuple[bool, ...], packed_axes: int) -> Array:
-    """:func:`build_table` under ``jit``: one gather from the flat lattice with iota indices
-    (3.5 ms for a 4D section of the default grid, against 11 ms for the slices and stack)."""
+    """:func:`build_table` under ``jit``: one gather from the flat lattice with iota indices,
+    faster than slicing and stacking (benchmarks/bench_value_functions.py)."""
     d, lead = values.ndim, values.ndim - packed_axes
     shape = values.shape
     extent = tuple(shape[:lead]) + tuple(_cell_count(shape[i], periodic[i]) for i in range(lead, d))
@@ -289,7 +289,7 @@ class ValueFunction:
     def _value_by_jax(self, x: Array) -> Array:
         corners, fractions, _, _ = self._corners(x)
         # Fold one axis at a time over a list of (...)-arrays: XLA fuses this into one loop
-        # with unit-stride operands, ~3x faster than slicing the (..., 2^d) block.
+        # with unit-stride operands, faster than slicing the (..., 2^d) block.
         columns = [corners[..., j] for j in range(corners.shape[-1])]
         for f in fractions:
             half = len(columns) // 2
@@ -487,7 +487,7 @@ def fix_hv_speeds(
     if hv_speeds.ndim != 1:
         raise ValueError(f"hv_speeds must have shape (M,), got {hv_speeds.shape}")
     # Only the sections are jitted: a jitted function that returned the inputs it passes
-    # through would copy them (the 72 MiB post field: 11 ms per planning step).
+    # through would copy them (the post field is tens of MiB, copied every planning step).
     return FixedSpeedValueFunctions(_hv_sections(vfs.hv, hv_speeds), vfs.post, post_field)
 
 
