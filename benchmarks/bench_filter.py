@@ -13,6 +13,7 @@ constraints bind) and random nominal controls are sorted by what the filter had 
 - ``nominal``: the nominal control already satisfies every constraint (no QP);
 - ``qp``: PIQP solves a QP that needs no slack (its own answer is exact);
 - ``qp+polish``: the QP needs slack; PIQP's answer is polished by the exact active-set step.
+- ``qp+exact``: PIQP stopped unsolved (its iteration limit); the exact small-QP solve answered.
 
 For each class it prints the median and minimum wall time per call, value and gradient
 queries included, and the split: terms (input checks, relative states, values, gradients, Lie
@@ -57,6 +58,8 @@ def classify(result) -> str:
         return "fallback"
     if result.status == "NOMINAL_FEASIBLE":
         return "nominal"
+    if result.polish == "exact":  # PIQP stopped unsolved: the exact small-QP solve answered
+        return "qp+exact"
     return "qp+polish" if result.polish in ("kkt", "enumeration") else "qp"
 
 
@@ -121,7 +124,7 @@ def main() -> None:
 def time_classes(shield: SafetyFilter, by_class: dict[str, list], repeats: int) -> None:
     """Print the per-class table for ``shield``."""
     print(f"{'class':<10} {'scenes':>6} {'total':>15} {'terms':>13} {'build':>11} {'PIQP':>11} {'polish':>11}")
-    for name in ("nominal", "qp", "qp+polish", "fallback"):
+    for name in ("nominal", "qp", "qp+polish", "qp+exact", "fallback"):
         group = by_class.get(name, [])
         if not group:
             print(f"{name:<10} {0:>6}")
