@@ -4,7 +4,8 @@
   hj-reachability, cached on disk) and batched, jittable queries of them;
 - :mod:`shield.filters`: the :class:`Shield` protocol and its two implementations, the
   backup-verified shield (:class:`BackupShield`, the default) and the paper's CBVF-QP
-  (:class:`SafetyFilter`).
+  (:class:`SafetyFilter`);
+- :class:`ShieldWrapper`: a shield in front of any policy, as a gymnasium wrapper of ``uturn-v0``.
 """
 
 from shield.filters.backup import BackupShield
@@ -13,6 +14,7 @@ from shield.filters.cbvf import SafetyFilter
 from shield.values.cache import load_value_functions
 from shield.values.games import DEFAULT_GAME, GAMES
 from shield.values.post_field import build_post_field
+from shield.wrapper import ShieldWrapper, make_shield
 from shield.values.value_function import (
     FixedSpeedValueFunctions,
     SafetyValueFunctions,
@@ -32,11 +34,13 @@ __all__ = [
     "SafetyValueFunctions",
     "Shield",
     "ShieldResult",
+    "ShieldWrapper",
     "ValueFunction",
     "WorldValues",
     "build_post_field",
     "fix_hv_speeds",
     "fixed_speed_world_values",
     "load_value_functions",
+    "make_shield",
     "world_values",
 ]
