@@ -77,7 +77,7 @@ def main() -> None:
 
         jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-    vfs = load_value_functions(args.preset, progress=True)
+    vfs = load_value_functions(args.preset, game="paper", progress=True)  # the CBVF-QP is the paper's shield
     shield = SafetyFilter.from_value_functions(vfs)
     rng = np.random.default_rng(args.seed)
     scenes = random_scenes(rng, args.states)
