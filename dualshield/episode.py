@@ -69,6 +69,7 @@ def run_episode(
     env: gymnasium.Env | None = None,
     keep_records: bool = False,
     on_step: StepCallback | None = None,
+    until_success: bool = False,
 ) -> EpisodeLog:
     """Run one episode of ``uturn-v0`` with ``planner`` and return its log.
 
@@ -80,6 +81,8 @@ def run_episode(
         keep_records: keep every :class:`PlanRecord` in the log (memory: candidates!).
         on_step: called after reset (record ``None``) and after every step with the env,
             the observation and the step's record: the place to render frames.
+        until_success: end the episode at the step that completes the paper's success (the
+            benchmark runs the full episode, as the paper does).
     """
     own_env = env is None
     if own_env:
@@ -107,6 +110,8 @@ def run_episode(
                 records.append(record)
             if on_step is not None:
                 on_step(env, observation, record)
+            if until_success and info.get("success"):
+                break
         return EpisodeLog(
             ev_states=np.array(ev_states),
             hv_states=np.array(hv_states),

@@ -76,6 +76,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="uturn_run.gif",
                         help="video to write, .gif or .mp4 (needs imageio-ffmpeg or av); default uturn_run.gif")
     parser.add_argument("--fps", type=positive_number, default=10.0, help="video frame rate (default 10, real time)")
+    parser.add_argument("--contours", action="store_true",
+                        help="draw the --game's value against the most threatening HV over the EV's position")
+    parser.add_argument("--until-success", action="store_true",
+                        help="end the episode at success (the benchmark runs the paper's 10 s)")
     parser.set_defaults(func=main)
 
 
@@ -102,9 +106,10 @@ def main(args: argparse.Namespace) -> int:
         seed, options = (0 if args.seed is None else args.seed), scenario_options(args.hv_modes, args.grid)
     planner = make_planner(args.planner, grid=args.grid, game=args.game, t_hj=args.t_hj, n_samples=args.samples)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
-    recorder = FrameRecorder()
+    recorder = FrameRecorder(_contours(env, args) if args.contours else None)
     try:
-        log = run_episode(planner, seed=seed, options=options, env=env, on_step=recorder)
+        log = run_episode(planner, seed=seed, options=options, env=env, on_step=recorder,
+                          until_success=args.until_success)
     finally:
         env.close()
     path = write_video(recorder.frames, out, fps=args.fps)
@@ -112,15 +117,29 @@ def main(args: argparse.Namespace) -> int:
     steps = len(log.actions)
     outcome = f"collision with {log.collided_with}" if log.collision else ("success" if metrics.success else "no success")
     which = f"trial {args.trial[0]},{args.trial[1]} (seed {seed})" if args.trial is not None else f"seed {seed}"
-    # A successful episode still runs its full length (success is judged over the episode):
-    # the step count says how long the episode ran, the completion time when it succeeded.
+    # Without --until-success a successful episode runs its full length (success is judged over
+    # the episode): the step count says how long it ran, the completion time when it succeeded.
     print(f"{args.planner}, {which}, HVs {', '.join(log.hv_modes)}: {outcome}; the episode ran {steps} steps")
     completion = metrics.completion_time
     print(f"completion time {completion:.1f} s" if not math.isnan(completion) else "completion time -")
     print(f"min clearance paper {metrics.min_clearance_paper:.3f} m, footprint {metrics.min_clearance_footprint:.3f} m")
     print(f"jerk {metrics.jerk:.2f} m/s^3, mean planning time {metrics.planning_time_mean * 1e3:.1f} ms per step")
+    print(f"the shield stepped in at {recorder.interventions} of {steps} steps (red rings)")
     print(f"wrote {len(recorder.frames)} frames to {path}")
     return 0
+
+
+def _contours(env, args: argparse.Namespace):
+    """The frame recorder's value field of ``--game`` on ``--grid``, over the rendered view."""
+    from dualshield.video import value_field
+    from shield import load_value_functions
+
+    config = env.unwrapped.config
+    half_width = config["screen_width"] / config["scaling"] / 2
+    half_height = config["screen_height"] / config["scaling"] / 2
+    cx, cy = config["camera_center"]
+    vfs = load_value_functions(args.grid, game=args.game, t_hj=args.t_hj)
+    return value_field(vfs, (cx - half_width, cx + half_width), (cy - half_height, cy + half_height))
 
 
 def _trial_scenario(config: int, trial: int, master_seed: int, grid: str) -> tuple[int, dict]:

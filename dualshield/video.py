@@ -23,6 +23,11 @@ NOMINAL_COLOR = (255, 255, 255)
 CANDIDATE_COLOR = (0, 220, 255)
 CANDIDATE_ALPHA = 0.25
 MAX_CANDIDATES_DRAWN = 32
+INTERVENED_COLOR = (255, 60, 60)
+INTERVENED_RING_M = 0.7  # radius of the ring around the EV on a step the shield stepped in
+CONTOUR_LEVELS = (-0.5, 0.0, 0.5, 1.0)  # V (m); 0 is the safe set's edge
+CONTOUR_COLORS = ((230, 120, 60), (0, 0, 0), (120, 200, 120), (60, 160, 230))
+FIELD_SPACING_M = 0.1
 VIDEO_SUFFIXES = (".gif", ".mp4")
 MP4_INSTALL_HINT = "pip install imageio-ffmpeg (or av)"
 
@@ -118,23 +123,59 @@ def _frame_stack(frames: Sequence[np.ndarray], fps: float) -> np.ndarray:
     return np.stack([np.asarray(frame, dtype=np.uint8) for frame in frames])
 
 
+def value_field(value_functions: Any, x_range: tuple[float, float], y_range: tuple[float, float],
+                spacing: float = FIELD_SPACING_M) -> Callable[[Any, Any], ScalarField | None]:
+    """A ``field_of`` for :class:`FrameRecorder`: contours of the EV–HV value against the most
+    threatening HV (the smallest over the observed HVs) at every EV position of a world grid
+    over ``x_range × y_range`` (m), the EV's heading and speed held at the current ones; the
+    zero level in black. ``None`` (no contours) without HVs."""
+    xs = np.arange(x_range[0], x_range[1] + spacing / 2, spacing)
+    ys = np.arange(y_range[0], y_range[1] + spacing / 2, spacing)
+    px, py = np.meshgrid(xs, ys)
+
+    def field(env: Any, observation: Any) -> ScalarField | None:
+        hvs = np.asarray(observation["hvs"], dtype=np.float32).reshape(-1, 4)
+        if len(hvs) == 0:
+            return None
+        ego = np.asarray(observation["ego"], dtype=np.float32)
+        states = np.stack([px, py, np.full_like(px, ego[2]), np.full_like(px, ego[3])], axis=-1).astype(np.float32)
+        values = np.asarray(value_functions.hv.value_between(states[..., None, :], hvs)).min(axis=-1)
+        return ScalarField(xs, ys, values, levels=CONTOUR_LEVELS, colors=CONTOUR_COLORS)
+
+    return field
+
+
+def ring(centre: Any, radius: float, color: tuple[int, int, int], points: int = 24) -> Polyline:
+    """A closed circle of ``radius`` (m) about ``centre (2,)`` as a polyline."""
+    angles = np.linspace(0.0, 2 * np.pi, points + 1)
+    xy = np.asarray(centre, dtype=float)[:2] + radius * np.column_stack([np.cos(angles), np.sin(angles)])
+    return Polyline(xy, color, 1.0, 2)
+
+
 class FrameRecorder:
     """Collects one rendered frame per step, with the step's plan drawn on it.
 
     Args:
         field_of: optional ``(env, observation) -> ScalarField | None`` for a contour overlay
-            (e.g. the HJ value around the EV), called every step.
+            (e.g. :func:`value_field`), called every step.
         max_candidates: how many candidate rollouts of a record to draw at most.
+        legend: write a legend of what is drawn into the frame's corner.
+
+    On a step where the planner's shield intervened (``record.shield.intervened``) a red ring
+    marks the EV; :attr:`interventions` counts those steps.
     """
 
     def __init__(
         self,
         field_of: Callable[[Any, Any], ScalarField | None] | None = None,
         max_candidates: int = MAX_CANDIDATES_DRAWN,
+        legend: bool = True,
     ) -> None:
         self.frames: list[np.ndarray] = []
         self.field_of = field_of
         self.max_candidates = max_candidates
+        self.legend = legend
+        self.interventions = 0
 
     def __call__(self, env: Any, observation: Any, record: Any) -> None:
         unwrapped = env.unwrapped
@@ -146,6 +187,30 @@ class FrameRecorder:
             nominal = np.asarray(record.nominal_states)
             if len(nominal) >= 2:
                 polylines.append(Polyline(nominal[:, :2], NOMINAL_COLOR, 1.0, 2))
+            if record.shield is not None and record.shield.intervened:
+                self.interventions += 1
+                polylines.append(ring(observation["ego"], INTERVENED_RING_M, INTERVENED_COLOR))
         field = self.field_of(env, observation) if self.field_of is not None else None
         unwrapped.set_overlays(polylines=polylines, scalar_field=field)
-        self.frames.append(env.render())
+        frame = env.render()
+        self.frames.append(self._with_legend(frame, field is not None) if self.legend else frame)
+
+    @staticmethod
+    def _with_legend(frame: np.ndarray, contours: bool) -> np.ndarray:
+        """``frame`` with a legend of the overlays in its lower left corner."""
+        from PIL import Image, ImageDraw  # pillow comes with matplotlib
+
+        entries = [("plan", NOMINAL_COLOR), ("candidates", CANDIDATE_COLOR), ("shield stepped in", INTERVENED_COLOR)]
+        if contours:
+            entries.append(("V = 0 (most threatening HV)", (0, 0, 0)))
+        image = Image.fromarray(np.asarray(frame, dtype=np.uint8))
+        draw = ImageDraw.Draw(image)
+        height = image.height
+        line_h, x0 = 12, 6
+        top = height - 6 - line_h * len(entries)
+        draw.rectangle([x0 - 3, top - 3, x0 + 190, height - 4], fill=(40, 40, 40))
+        for k, (label, color) in enumerate(entries):
+            y = top + k * line_h + line_h // 2
+            draw.line([x0, y, x0 + 18, y], fill=color, width=2)
+            draw.text((x0 + 24, y - 6), label, fill=(235, 235, 235))
+        return np.asarray(image)

@@ -95,3 +95,57 @@ def test_trial_flag_replays_the_benchmark_row(tmp_path, capsys):
     assert printed.startswith(f"scripted, trial 1,2 (seed {expected.seed})")
     # --trial fixes the seed: a --seed next to it is refused (tests/test_cli.py checks the message).
     assert main(["run", "--planner", "scripted", "--trial", "1,2", "--seed", "4", "--out", str(out)]) == 2
+
+
+def test_until_success_ends_the_episode_at_the_success(tmp_path, capsys):
+    out = tmp_path / "short.gif"
+    argv = ["run", "--planner", "scripted", "--seed", "3", "--hv-modes", "cooperative", "--out", str(out)]
+    assert main(argv + ["--until-success"]) == 0
+    printed = capsys.readouterr().out
+    steps = int(printed.split("the episode ran ")[1].split()[0])
+    assert ": success;" in printed and steps < 100
+    completion = float(printed.split("completion time ")[1].split()[0])
+    from highway_uturn.constants import DT, SUCCESS_HOLD_STEPS
+
+    # It ended on the step that completed the hold in the target state, which began at T_c.
+    assert steps == round(completion / DT) + SUCCESS_HOLD_STEPS - 1
+    assert iio.imread(out, index=None).shape[0] == steps + 1
+
+
+def test_contours_draw_the_value_field_and_a_legend(tiny_value_functions, shield_cache_dir, tmp_path, capsys,
+                                                   monkeypatch):
+    monkeypatch.setenv("DUALSHIELD_CACHE_DIR", str(shield_cache_dir))
+    plain, drawn = tmp_path / "plain.gif", tmp_path / "contours.gif"
+    argv = ["run", "--planner", "scripted", "--seed", "3", "--hv-modes", "cooperative", "--grid", "tiny",
+            "--game", "paper", "--until-success"]
+    assert main(argv + ["--out", str(plain)]) == 0
+    assert main(argv + ["--contours", "--out", str(drawn)]) == 0
+    assert "stepped in at 0 of" in capsys.readouterr().out  # the scripted controller has no shield
+    first_plain, first_drawn = iio.imread(plain, index=0), iio.imread(drawn, index=0)
+    assert first_plain.shape == first_drawn.shape and not np.array_equal(first_plain, first_drawn)
+
+
+def test_the_recorder_rings_the_ev_where_the_shield_stepped_in():
+    import gymnasium
+
+    import highway_uturn  # noqa: F401
+    from dualshield.video import FrameRecorder
+    from planners.base import PlanRecord
+    from shield import ShieldResult
+
+    def record(intervened):
+        shield = ShieldResult(np.zeros(2), np.ones(2), intervened, True, 0.1, "backup")
+        return PlanRecord(np.zeros((3, 2)), np.zeros((4, 4)), np.zeros((0, 4, 4)), np.zeros(2), shield)
+
+    env = gymnasium.make("uturn-v0", render_mode="rgb_array")
+    try:
+        obs, _ = env.reset(seed=0)
+        recorder = FrameRecorder(legend=False)
+        recorder(env, obs, record(False))
+        recorder(env, obs, record(True))
+        assert recorder.interventions == 1 and not np.array_equal(recorder.frames[0], recorder.frames[1])
+        with_legend = FrameRecorder()
+        with_legend(env, obs, record(False))
+        assert not np.array_equal(with_legend.frames[0], recorder.frames[0])
+    finally:
+        env.close()
