@@ -27,38 +27,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import gymnasium
 import jax.numpy as jnp
 import numpy as np
 
-CRUISE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 3.0)  # m/s after the turn: the goal's 0.5 and faster
-
-
-def waiting_run(seed: int, options: dict, wait_x: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """EV states ``(T+1, 4)`` while it brakes and waits, the HV states ``(T+1, M, 4)`` and the
-    EV's controls ``(T, 2)``. ``wait_x`` (m): first roll west at the start speed and brake so
-    as to stop near it (the braking law stops ``v / SPEED_GAIN`` further on); ``None``: brake at once."""
-    from planners.scripted import SPEED_GAIN, UTurnFeedbackController
-
-    def control(ego: np.ndarray) -> np.ndarray:
-        if wait_x is not None and ego[0] - ego[3] / SPEED_GAIN > wait_x:
-            return np.array([0.0, 0.0])  # roll on, heading and speed held
-        return UTurnFeedbackController.brake(ego)
-
-    env = gymnasium.make("uturn-v0")
-    try:
-        observation, _ = env.reset(seed=seed, options=options)
-        evs, hvs, controls = [observation["ego"]], [observation["hvs"]], []
-        terminated = truncated = False
-        while not (terminated or truncated):
-            controls.append(control(observation["ego"]))
-            observation, _, terminated, truncated, _ = env.step(controls[-1])
-            evs.append(observation["ego"])
-            hvs.append(observation["hvs"])
-    finally:
-        env.close()
-    return np.array(evs), np.array(hvs), np.array(controls)
-
+from dualshield.explain import CRUISE_SPEEDS, earliest_backup_start, waiting_run
 
 def turn_from(state: np.ndarray, steps: int, cruise: float) -> np.ndarray:
     """``(steps + 1, 4)`` states of the scripted U-turn from ``state`` at ``cruise`` m/s."""
@@ -94,32 +66,6 @@ def earliest_certified_start(vfs, evs: np.ndarray, hvs: np.ndarray, deltas: list
         if all(step is not None for step in found.values()):
             break
     return found
-
-
-def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray) -> int | None:
-    """The first start step of a U-turn that the backup-verified shield accepts at every step of
-    the wait before it (the controls ``waits (T, 2)``) and of the turn (module docstring), or ``None``."""
-    from highway_uturn.constants import POSTS_XY, SUCCESS_HOLD_STEPS
-    from highway_uturn.task import in_target_state
-    from planners.scripted import UTurnFeedbackController
-    from shield.filters.backup import BackupShield
-
-    waiting, turning = BackupShield(), BackupShield()
-    last = len(evs) - 1
-    for t0 in range(last):
-        for cruise in CRUISE_SPEEDS:
-            controls, states = UTurnFeedbackController(cruise_speed=cruise).track_rollout(evs[t0], last - t0)
-            held = np.convolve(in_target_state(states).astype(int), np.ones(SUCCESS_HOLD_STEPS, int), "valid")
-            if not (held == SUCCESS_HOLD_STEPS).any():
-                continue
-            end = t0 + int(np.argmax(held == SUCCESS_HOLD_STEPS)) + SUCCESS_HOLD_STEPS  # success reached
-            turning.reset()
-            if all(turning(states[k], hvs[t0 + k], POSTS_XY, controls[k]).source == "proposed"
-                   for k in range(end - t0)):
-                return t0
-        if waiting(evs[t0], hvs[t0], POSTS_XY, waits[t0]).source != "proposed":
-            return None  # the wait itself is refused from here on
-    return None
 
 
 def _trial_list(text: str) -> set[tuple[int, int]]:
@@ -161,7 +107,7 @@ def main() -> None:
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.trials import trial_plan
-    from highway_uturn.constants import DT
+    from highway_uturn.constants import DT, POSTS_XY
     from shield import load_value_functions
 
     vfs = load_value_functions(args.grid, game=args.game, progress=False)
@@ -177,7 +123,7 @@ def main() -> None:
             starts = []
             for wait_x in args.wait_x:
                 evs, hvs, waits = waiting_run(trial.seed, trial.reset_options(args.grid), wait_x)
-                step = earliest_backup_start(evs, hvs, waits)
+                step = earliest_backup_start(evs, hvs, waits, POSTS_XY)
                 starts.append(f"wait at {'start' if wait_x is None else f'x = {wait_x:g}'}: "
                               f"{'-' if step is None else f'{step * DT:.1f} s'}")
                 if step is not None:

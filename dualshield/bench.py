@@ -21,7 +21,14 @@ from dualshield.cli import check_writable_directory, integer_at_least, positive_
 from dualshield.figures import draw_figures
 from dualshield.metrics import format_table, table_row
 from dualshield.jobs import TABLE_FILE, Job, run_jobs
-from dualshield.results import SIDECAR_FILE, ResultsFile, read_sidecar
+from dualshield.results import (
+    SIDECAR_FILE,
+    ResultsFile,
+    count_classes,
+    explanation_summary,
+    read_explanations,
+    read_sidecar,
+)
 from dualshield.trials import (
     PAPER_SUITE,
     SUITES,
@@ -162,7 +169,9 @@ def redraw_table(out: Path, clearance: str = "paper") -> str:
     by_planner = _rows_by_planner(rows)
     table = format_table([table_row(name, by_planner[name], clearance) for name in order])
     header = f"Table I — suite {settings['suite']!r}, clearance by the {clearance} definition"
-    return f"{header}\n\n{table}"
+    explained = read_explanations(out)
+    footer = f"\n\n{explanation_summary(count_classes(explained))}" if explained else ""
+    return f"{header}\n\n{table}{footer}"
 
 
 def _rows_by_planner(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:

@@ -27,6 +27,7 @@ SUBCOMMANDS = {
     "precompute": "dualshield.precompute",
     "bench": "dualshield.bench",
     "tune": "dualshield.tune",
+    "explain": "dualshield.explain",
 }
 PLANNING_SUBCOMMANDS = ("run", "bench", "tune")
 USAGE_ERROR = 2  # argparse's exit status for bad input

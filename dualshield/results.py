@@ -45,6 +45,12 @@ _TEXT = {"planner", "suite", "hv_modes", "hv_speeds", "hv_x", "collided_with"}
 PARAMETER_PREFIX = "param."  # columns of tuned parameters: text, read back as written
 
 
+# dualshield explain's classes of a non-success (dualshield.explain), one row each in EXPLAIN_FILE
+CLASSES = ("collision", "no_certified_turn", "missed_turn", "other")
+EXPLAIN_FILE = "explain.csv"
+EXPLAIN_COLUMNS = ("planner", "config", "trial", "seed", "class", "earliest_start_s", "wait", "reason")
+
+
 def parameter_column(name: str) -> str:
     """The results-file column of tuned parameter ``name``."""
     return f"{PARAMETER_PREFIX}{name}"
@@ -257,3 +263,27 @@ def sweep_groups(out: Path) -> tuple[dict[str, Any], list[tuple[str, list[dict[s
         grouped.setdefault(tuple(row[parameter_column(name)] for name in parameters), []).append(row)
     order = itertools.product(*parameters.values())
     return settings, [(setting_label(tuple(zip(parameters, key))), grouped[key]) for key in order if key in grouped]
+
+
+def read_explanations(out: Path) -> list[dict[str, Any]]:
+    """The rows of ``out/explain.csv`` (none if absent)."""
+    path = Path(out) / EXPLAIN_FILE
+    if not path.exists():
+        return []
+    with path.open(newline="") as handle:
+        return [row | {"config": int(row["config"]), "trial": int(row["trial"]), "seed": int(row["seed"])}
+                for row in csv.DictReader(handle) if row.get("class")]
+
+
+def count_classes(explanations: Any) -> dict[str, int]:
+    """``{class: count}`` over explanation rows, every class of :data:`CLASSES` present."""
+    counts = dict.fromkeys(CLASSES, 0)
+    for row in explanations:
+        counts[row["class"]] += 1
+    return counts
+
+
+def explanation_summary(counts: Mapping[str, int]) -> str:
+    """One line of the counts, for the table."""
+    return ("Non-successes: " + ", ".join(f"{counts[c]} {c.replace('_', ' ')}" for c in CLASSES)
+            + " (dualshield explain)")
