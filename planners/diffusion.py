@@ -198,6 +198,26 @@ def forward_noise(z0: Array, alpha_bar: float, key: Array) -> Array:
     return jnp.sqrt(alpha_bar) * z0 + jnp.sqrt(1.0 - alpha_bar) * jax.random.normal(key, z0.shape, z0.dtype)
 
 
+class DenoiseTrace(NamedTuple):
+    """The candidates of every denoising step of one call (``make_denoiser(..., trace=K)``).
+
+    Row ``j`` is step ``j`` of the loop, from level ``n_steps − j`` to ``n_steps − j − 1``;
+    rows past ``n_steps`` are NaN (``level`` −1).
+
+    Attributes:
+        level: ``(N_d,)`` the noise level ``i`` each row's candidates were drawn at.
+        candidate_states: ``(N_d, K, N + 1, d)`` rollouts of the step's first ``K`` candidates
+            (the centre, the anchors, then noisy ones), clipped to the box as costed.
+        candidate_cost: ``(N_d, K)`` their costs ``J``.
+        mean_states: ``(N_d, N + 1, d)`` the rollout of the step's weighted mean ``z̄``.
+    """
+
+    level: Array
+    candidate_states: Array
+    candidate_cost: Array
+    mean_states: Array
+
+
 def _denoise_impl(
     config: DiffusionConfig,
     rollout: RolloutFn,
@@ -208,7 +228,8 @@ def _denoise_impl(
     key: Array,
     n_steps: Array,
     anchors: Array | None = None,
-) -> DenoiseResult:
+    trace: int = 0,
+) -> DenoiseResult | tuple[DenoiseResult, DenoiseTrace]:
     schedule = noise_schedule(config)
     alpha_bar = jnp.asarray(schedule.alpha_bar, dtype=z_start.dtype)
     box = config.control_box
@@ -225,7 +246,7 @@ def _denoise_impl(
         return states, cost(controls, states, params)
 
     def body(j, carry):
-        z, key, step_cost, step_unsafe, _ = carry
+        z, key, step_cost, step_unsafe, _ = carry[:5]
         level = n_steps - j
         ab, ab_prev = alpha_bar[level], alpha_bar[level - 1]
         centre = z / jnp.sqrt(ab)
@@ -236,21 +257,32 @@ def _denoise_impl(
         states, out = evaluate(samples)
         weights = normalised_weights(out.total, config.temperature, config.std_floor)
         z_bar = jnp.tensordot(weights, samples, axes=1)
-        _, mean_out = evaluate(z_bar[None])
+        mean_states, mean_out = evaluate(z_bar[None])
         step_cost = step_cost.at[j].set(mean_out.total[0])
         step_unsafe = step_unsafe.at[j].set(jnp.mean(out.safety < 0))
-        return jnp.sqrt(ab_prev) * z_bar, key, step_cost, step_unsafe, states[: config.record_count]
+        new = (jnp.sqrt(ab_prev) * z_bar, key, step_cost, step_unsafe, states[: config.record_count])
+        if not trace:  # the planning path: nothing more is carried or computed
+            return new
+        level_row, states_row, cost_row, mean_row = carry[5]
+        rows = (level_row.at[j].set(level), states_row.at[j].set(states[:trace]),
+                cost_row.at[j].set(out.total[:trace]), mean_row.at[j].set(mean_states[0]))
+        return (*new, rows)
 
     nan = jnp.full((config.n_denoise,), jnp.nan, z_start.dtype)
     d = jnp.shape(x0)[-1]
     cand0 = jnp.zeros((config.record_count, config.horizon + 1, d), z_start.dtype)
-    z, _, step_cost, step_unsafe, cand = jax.lax.fori_loop(
-        0, n_steps, body, (z_start, key, nan, nan, cand0)
-    )
+    init = (z_start, key, nan, nan, cand0)
+    if trace:
+        if not 1 <= trace <= config.n_samples:
+            raise ValueError(f"trace must be in [1, n_samples = {config.n_samples}], got {trace}")
+        steps, length = config.n_denoise, config.horizon + 1
+        init += ((jnp.full((steps,), -1, jnp.int32), jnp.full((steps, trace, length, d), jnp.nan, z_start.dtype),
+                  jnp.full((steps, trace), jnp.nan, z_start.dtype), jnp.full((steps, length, d), jnp.nan, z_start.dtype)),)
+    z, _, step_cost, step_unsafe, cand, *rows = jax.lax.fori_loop(0, n_steps, body, init)
     controls = to_physical(z, box)
     states = rollout(x0, controls)
     final = cost(controls[None], states[None], params)
-    return DenoiseResult(
+    result = DenoiseResult(
         controls=controls,
         z=z,
         states=states,
@@ -260,11 +292,12 @@ def _denoise_impl(
         step_cost=step_cost,
         step_unsafe_share=step_unsafe,
     )
+    return (result, DenoiseTrace(*rows[0])) if trace else result
 
 
 @functools.lru_cache(maxsize=32)
 def make_denoiser(
-    config: DiffusionConfig, rollout: RolloutFn, cost: CostFn
+    config: DiffusionConfig, rollout: RolloutFn, cost: CostFn, trace: int = 0
 ) -> Callable[[Array, Array, Any, Array, Any], DenoiseResult]:
     """A jitted ``denoise(z_start (N,2), x0 (d,), params, key, n_steps, anchors=None) -> DenoiseResult``.
 
@@ -277,8 +310,12 @@ def make_denoiser(
     with demonstrations); the weighting pulls the mean toward them only as far as they are
     cheaper. Cached on ``(config, rollout, cost)``: pass module-level or cached functions to
     share compilations between planners.
+
+    ``trace`` ``K >= 1`` (off by default, for figures): the denoiser returns
+    ``(DenoiseResult, DenoiseTrace)``, the :class:`DenoiseTrace` holding the first ``K``
+    candidates of every step and their costs; the result is the same as without it.
     """
-    impl = functools.partial(_denoise_impl, config, rollout, cost)
+    impl = functools.partial(_denoise_impl, config, rollout, cost, trace=trace)
 
     @jax.jit
     def denoise(z_start: Array, x0: Array, params: Any, key: Array, n_steps: Any, anchors: Array | None = None) -> DenoiseResult:

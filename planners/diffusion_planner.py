@@ -22,7 +22,8 @@ from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import clip_control, effective_acceleration, speed_after, unicycle_flow, wrap_angle
 from planners.base import PlanRecord, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
-from planners.diffusion import DiffusionConfig, cold_start, make_denoiser, to_normalised, warm_start
+from planners.diffusion import (DenoiseResult, DenoiseTrace, DiffusionConfig, cold_start, make_denoiser,
+                                to_normalised, warm_start)
 from shield.filters.base import Shield
 
 
@@ -135,7 +136,8 @@ class DiffusionPlanner:
 
             values_fn = fixed_speed_world_values
         self.values_fn = values_fn
-        self._denoise = make_denoiser(config, unicycle_rollout, make_cost(weights, safety, values_fn))
+        self._cost = make_cost(weights, safety, values_fn)
+        self._denoise = make_denoiser(config, unicycle_rollout, self._cost)
         self._proposals = None
         if options.proposal_speeds:
             from planners.scripted import jitted_uturn_proposals
@@ -217,6 +219,28 @@ class DiffusionPlanner:
             return None
         return to_normalised(proposals, self.config.control_box)
 
+    def _start(self, key: jax.Array) -> tuple[jax.Array, int]:
+        """The next plan's level-``n_steps`` sequence and ``n_steps``: cold, or warm from the last plan."""
+        if self._z_prev is None:
+            return cold_start(self.config, key), self.config.n_denoise
+        return warm_start(self.config, self._z_prev, key), self.config.warm_steps
+
+    def denoising_trace(self, observation: Mapping[str, np.ndarray],
+                        candidates: int = 64) -> tuple[DenoiseResult, DenoiseTrace]:
+        """The plan :meth:`act` would make next from ``observation`` (the same noise) and the
+        first ``candidates`` candidates of each of its denoising steps with their costs
+        (:class:`planners.diffusion.DenoiseTrace`); the planner's state is left as it is.
+
+        For figures: it compiles a denoiser of its own (``make_denoiser(..., trace=K)``).
+        """
+        if self._key is None:
+            raise ValueError("call reset() before denoising_trace()")
+        ego, hvs, posts = read_observation(observation)
+        _, k_init, k_loop = jax.random.split(self._key, 3)
+        z_start, n_steps = self._start(k_init)
+        denoise = make_denoiser(self.config, unicycle_rollout, self._cost, min(candidates, self.config.n_samples))
+        return denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps, self.anchors(ego))
+
     def act(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, PlanRecord]:
         """Plan from ``observation``; return the action ``(2,)`` and the step's record."""
         if self._key is None:
@@ -224,10 +248,7 @@ class DiffusionPlanner:
         t_start = time.perf_counter()
         ego, hvs, posts = read_observation(observation)
         self._key, k_init, k_loop = jax.random.split(self._key, 3)
-        if self._z_prev is None:
-            z_start, n_steps = cold_start(self.config, k_init), self.config.n_denoise
-        else:
-            z_start, n_steps = warm_start(self.config, self._z_prev, k_init), self.config.warm_steps
+        z_start, n_steps = self._start(k_init)
         proposals = self.proposals(ego)
         result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts), k_loop, n_steps,
                                self._anchors(proposals))
