@@ -1,7 +1,8 @@
 """Figures from a benchmark's results file (outcome bars, clearance and planning-time spreads)
 and from a tuning sweep's (P_s and P_c per setting).
 
-Each figure is written as PNG and PDF next to the results. The figures are plain
+Each figure is written as PNG and PDF next to the results (or where the caller says), in
+fonts for one paper column (:data:`PAPER_RC`). The figures are plain
 ``matplotlib.figure.Figure`` objects, outside pyplot: they need no display and leave
 matplotlib's backend and pyplot's figure list as the caller has them.
 """
@@ -11,10 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
-from dualshield.results import ResultsFile, read_sidecar, sweep_groups
+from dualshield.results import SIDECAR_FILE, ResultsFile, read_sidecar, sweep_groups
 
 
 def behaviour_mix(hv_modes: str) -> str:
@@ -22,20 +25,36 @@ def behaviour_mix(hv_modes: str) -> str:
     return "+".join(sorted(hv_modes.split("|")))
 
 
-def draw_figures(out: Path) -> list[Path]:
-    """Draw every figure for the results in ``out``; returns the written paths."""
+# Fonts for figures printed one paper column (3.5 in) wide per panel group: nothing below 7 pt.
+PAPER_RC = {"font.size": 8, "axes.titlesize": 8, "axes.labelsize": 8, "xtick.labelsize": 7,
+            "ytick.labelsize": 7, "legend.fontsize": 7, "figure.titlesize": 9}
+
+
+def results_rows(out: Path) -> tuple[list[dict[str, Any]], list[str]]:
+    """The finished rows of the results in ``out`` and the planners that have any, in the
+    sidecar's order; ``ValueError`` when there are none."""
     out = Path(out)
     rows = ResultsFile(out).read()
-    if not rows:
+    if not rows or not (out / SIDECAR_FILE).is_file():
         raise ValueError(f"no finished trials in {out}")
-    planners = [p for p in read_sidecar(out)["settings"]["planners"] if any(r["planner"] == p for r in rows)]
+    return rows, [p for p in read_sidecar(out)["settings"]["planners"] if any(r["planner"] == p for r in rows)]
+
+
+def draw_figures(out: Path, into: Path | None = None) -> list[Path]:
+    """Draw every figure for the results in ``out`` into ``into`` (default ``out``); returns the
+    written paths. The clearance is the paper's definition, as Table I's (``table_row``)."""
+    rows, planners = results_rows(out)
+    into = Path(out if into is None else into)
     written = []
-    for name, figure in (
-        ("outcomes", _outcome_bars(rows, planners)),
-        ("clearance", _distribution(rows, planners, "min_clearance_footprint", "minimum clearance, footprint (m)")),
-        ("planning_time", _distribution(rows, planners, "planning_time_mean", "mean planning time per step (s)")),
-    ):
-        written += _save(figure, out, name)
+    with matplotlib.rc_context(PAPER_RC):
+        for name, figure in (
+            ("outcomes", _outcome_bars(rows, planners)),
+            ("clearance", _distribution(rows, planners, "min_clearance_paper",
+                                        "minimum clearance l_r,min (m)", "minimum clearance (paper's definition)")),
+            ("planning_time", _distribution(rows, planners, "planning_time_mean",
+                                            "mean planning time per step (s)", "planning time")),
+        ):
+            written += _save(figure, into, name)
     return written
 
 
@@ -48,6 +67,7 @@ def draw_sweep(out: Path) -> list[Path]:
 
 
 def _save(figure: Figure, out: Path, name: str) -> list[Path]:
+    """Write ``figure`` as ``name.png`` (150 dpi) and ``name.pdf`` in ``out``."""
     paths = [out / f"{name}.{suffix}" for suffix in ("png", "pdf")]
     for path in paths:
         figure.savefig(path, dpi=150, bbox_inches="tight")
@@ -71,7 +91,7 @@ def _sweep_rates(groups: list[tuple[str, list[dict[str, Any]]]], title: str) -> 
 
 def _outcome_bars(rows: list[dict[str, Any]], planners: list[str]) -> Figure:
     mixes = sorted({behaviour_mix(r["hv_modes"]) for r in rows})
-    figure = Figure(figsize=(11, 3.8))
+    figure = Figure(figsize=(7.0, 2.8), layout="constrained")
     axes = figure.subplots(1, 2, sharey=True)
     width = 0.8 / len(planners)
     for axis, column, title in ((axes[0], "success", "success rate"), (axes[1], "collision", "collision rate")):
@@ -85,17 +105,24 @@ def _outcome_bars(rows: list[dict[str, Any]], planners: list[str]) -> Figure:
         axis.set_title(title)
         axis.set_ylim(0, 105)
     axes[0].set_ylabel("%")
-    axes[1].legend()
+    # Outside the axes, to their right: a bar may reach 100 % anywhere.
+    axes[1].legend(title="planner", loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    figure.suptitle("outcomes per HV behaviour mix")
     return figure
 
 
-def _distribution(rows: list[dict[str, Any]], planners: list[str], column: str, label: str) -> Figure:
-    figure = Figure(figsize=(5.5, 3.8))
+def _distribution(rows: list[dict[str, Any]], planners: list[str], column: str, label: str,
+                  title: str = "") -> Figure:
+    figure = Figure(figsize=(3.5, 2.6), layout="constrained")
     axis = figure.subplots()
     data = [[r[column] for r in rows if r["planner"] == p and np.isfinite(r[column])] for p in planners]
     axis.boxplot(data, showmeans=True)
     axis.set_xticks(range(1, len(planners) + 1), planners)
     axis.set_ylabel(label)
+    axis.set_title(title or label)
+    # boxplot's own styles: an orange median line, a green triangle for the mean.
+    handles = [Line2D([], [], color="C1", label="median"), Line2D([], [], color="green", marker="^", ls="", label="mean")]
     if column.startswith("min_clearance"):
-        axis.axhline(0.0, color="red", lw=1, ls="--")
+        handles.append(axis.axhline(0.0, color="red", lw=1, ls="--", label="contact (0 m)"))
+    axis.legend(handles=handles, loc="best")
     return figure

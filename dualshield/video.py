@@ -131,18 +131,25 @@ def value_field(value_functions: Any, x_range: tuple[float, float], y_range: tup
     zero level in black. ``None`` (no contours) without HVs."""
     xs = np.arange(x_range[0], x_range[1] + spacing / 2, spacing)
     ys = np.arange(y_range[0], y_range[1] + spacing / 2, spacing)
-    px, py = np.meshgrid(xs, ys)
 
     def field(env: Any, observation: Any) -> ScalarField | None:
-        hvs = np.asarray(observation["hvs"], dtype=np.float32).reshape(-1, 4)
-        if len(hvs) == 0:
-            return None
-        ego = np.asarray(observation["ego"], dtype=np.float32)
-        states = np.stack([px, py, np.full_like(px, ego[2]), np.full_like(px, ego[3])], axis=-1).astype(np.float32)
-        values = np.asarray(value_functions.hv.value_between(states[..., None, :], hvs)).min(axis=-1)
-        return ScalarField(xs, ys, values, levels=CONTOUR_LEVELS, colors=CONTOUR_COLORS)
+        values = value_slice(value_functions, observation["ego"], observation["hvs"], xs, ys)
+        return None if values is None else ScalarField(xs, ys, values, levels=CONTOUR_LEVELS, colors=CONTOUR_COLORS)
 
     return field
+
+
+def value_slice(value_functions: Any, ego: Any, hvs: Any, xs: np.ndarray, ys: np.ndarray) -> np.ndarray | None:
+    """``(len(ys), len(xs))`` values of the EV–HV game against the most threatening HV (the
+    smallest over ``hvs (M, 4)``) with the EV at each ``(x, y)`` (m) and the heading and speed
+    of ``ego (4,)``; ``None`` without HVs. What :func:`value_field` draws."""
+    hvs = np.asarray(hvs, dtype=np.float32).reshape(-1, 4)
+    if len(hvs) == 0:
+        return None
+    ego = np.asarray(ego, dtype=np.float32)
+    px, py = np.meshgrid(xs, ys)
+    states = np.stack([px, py, np.full_like(px, ego[2]), np.full_like(px, ego[3])], axis=-1).astype(np.float32)
+    return np.asarray(value_functions.hv.value_between(states[..., None, :], hvs)).min(axis=-1)
 
 
 def ring(centre: Any, radius: float, color: tuple[int, int, int], points: int = 24) -> Polyline:
