@@ -6,7 +6,7 @@ declares its flags and sets ``parser.set_defaults(func=...)``, and nothing heavy
 Bad input of any kind (a flag argparse refuses, or a ``ValueError`` / ``OSError`` raised by
 the subcommand) ends in one line, ``dualshield <cmd>: error: <message>``, on stderr and exit
 status 2; ``--debug`` (before or after the subcommand) shows the traceback instead.
-Before a subcommand that plans (``run``, ``bench``, ``tune``) runs, :func:`main` calls
+Before a subcommand that plans (``run``, ``bench``, ``tune``, ``figures``) runs, :func:`main` calls
 :func:`planners.enable_fast_noise`, which opts this process into JAX's straight-line lowering
 of its random hash on the CPU: the same bits, faster noise.
 """
@@ -27,9 +27,10 @@ SUBCOMMANDS = {
     "precompute": "dualshield.precompute",
     "bench": "dualshield.bench",
     "tune": "dualshield.tune",
+    "figures": "dualshield.paper_figures",
     "explain": "dualshield.explain",
 }
-PLANNING_SUBCOMMANDS = ("run", "bench", "tune")
+PLANNING_SUBCOMMANDS = ("run", "bench", "tune", "figures")
 USAGE_ERROR = 2  # argparse's exit status for bad input
 
 
