@@ -111,12 +111,12 @@ def make_figures(out: Path, grid: str, game: str, seed: int = 0, samples: int | 
     written: list[Path] = []
     with matplotlib.rc_context(PAPER_RC):
         for name, figure in (
-            ("closed_loop_comparison", panels.episode_panels(compared, f"adversarial HVs ({setting})")),
+            ("closed_loop_comparison", panels.episode_panels(compared, f"four planners against adversarial HVs\n({setting})")),
             ("snapshots", panels.snapshots(main_log, dualshield.value_functions,
                                            panels.snapshot_steps(len(main_log.records), include=first_step_in(main_log)),
-                                           f"DualShield, adversarial HVs ({setting})")),
-            ("behaviour_mixes", panels.episode_panels(mixes, f"DualShield, HV behaviours front/rear ({setting})")),
-            ("denoising", panels.denoising(trace, plan.states, rows, f"DualShield's first plan ({setting})")),
+                                           f"DualShield, adversarial HVs\n({setting})")),
+            ("behaviour_mixes", panels.episode_panels(mixes, f"DualShield, HV behaviours front/rear\n({setting})")),
+            ("denoising", panels.denoising(trace, plan.states, rows, f"DualShield's first plan\n({setting})")),
             ("shield_activity", panels.shield_activity(main_log, unit, f"DualShield, adversarial HVs ({where})")),
         ):
             written += _save(figure, out, name)
