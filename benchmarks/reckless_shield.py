@@ -1,14 +1,18 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
-Usage: ``python benchmarks/reckless_shield.py [--shield backup|cbvf] [--game lane] [--delta D]
-[--post-delta D] [--configs 5] [--trials 5] [--suites paper,worst_case_lane] [--grid default]``.
+Usage: ``python benchmarks/reckless_shield.py [--shield backup|cbvf] [--policy reckless|random]
+[--game lane] [--delta D] [--post-delta D] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
+[--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
 throttle along the target lane: left alone it runs into HVs and posts. A safety layer that only
 works behind a careful planner is not one, so this counts the collisions that remain with the
 shield (the backup-verified one, or the CBVF-QP over ``--game``'s values with ``value_margin = δ``)
 between that nominal and the environment, over the
-benchmark's own scenario configurations and HV behaviours (``dualshield.trials``).
+benchmark's own scenario configurations and HV behaviours (``dualshield.trials``). The shield
+sits in front of the policy as ``shield.ShieldWrapper`` does for any policy; ``--policy random``
+draws each control uniformly from the EV box instead (seeded by the trial, the same draws with
+and without the shield).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ def main() -> None:
     parser.add_argument("--grid", default="default")
     parser.add_argument("--delta", type=float, default=None, help="the CBVF-QP's value margin (m; default: the game's)")
     parser.add_argument("--post-delta", type=float, default=None, help="the CBVF-QP's post margin (m; default: --delta)")
+    parser.add_argument("--policy", default="reckless", choices=("reckless", "random"), help="the nominal controller")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=5)
     parser.add_argument("--suites", default="paper,worst_case_lane")
@@ -41,6 +46,8 @@ def main() -> None:
     from dualshield.trials import trial_plan
     from shield import load_value_functions
     from shield.filters.backup import BackupShield
+    from highway_uturn.constants import EV_CONTROL_BOX
+    from shield import ShieldWrapper
     from shield.filters.cbvf import SafetyFilter
 
     if args.shield == "backup":
@@ -52,7 +59,8 @@ def main() -> None:
         shield = SafetyFilter.from_value_functions(load_value_functions(args.grid, game=args.game),
                                                    value_margin=args.delta, post_value_margin=args.post_delta)
         described = f"CBVF-QP on the {args.game} game (delta {shield.value_margin:g}, posts {shield.post_value_margin:g})"
-    env = gymnasium.make("uturn-v0").unwrapped
+    plain = gymnasium.make("uturn-v0")
+    envs = {False: plain, True: ShieldWrapper(plain, shield=shield)}
     started = time.perf_counter()
     total = crashes = 0
     try:
@@ -61,13 +69,14 @@ def main() -> None:
             worst = math.inf
             for trial in trial_plan(["reckless"], args.configs, args.trials, args.seed, suite):
                 options = trial.reset_options(args.grid)
-                for shielded in (False, True):
+                for shielded, env in envs.items():
+                    draws = np.random.default_rng(trial.seed)
                     obs, info = env.reset(seed=trial.seed, options=options)
-                    shield.reset()
                     for _ in range(100):
-                        control = reckless_nominal(obs)
-                        if shielded:
-                            control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
+                        if args.policy == "reckless":
+                            control = reckless_nominal(obs)
+                        else:
+                            control = draws.uniform(EV_CONTROL_BOX.low, EV_CONTROL_BOX.high)
                         obs, _, terminated, truncated, info = env.step(control)
                         if shielded:
                             worst = min(worst, float(np.min(info["clearance_hv_footprint"])),
@@ -84,10 +93,11 @@ def main() -> None:
                         counts["unshielded"] += bool(info["collision"])
             total += counts["episodes"]
             crashes += counts["collisions"]
-            print(f"{suite}: {counts['episodes']} episodes, the nominal alone collides in {counts['unshielded']}, "
-                  f"behind the shield in {counts['collisions']}; min footprint clearance {worst:.3f} m")
+            print(f"{suite}: {counts['episodes']} episodes, the {args.policy} nominal alone collides in "
+                  f"{counts['unshielded']}, behind the shield in {counts['collisions']}; "
+                  f"min footprint clearance {worst:.3f} m")
     finally:
-        env.close()
+        plain.close()
     print(f"{described}: {crashes} collisions in {total} shielded episodes ({time.perf_counter() - started:.0f} s)")
 
 
