@@ -16,8 +16,9 @@ import highway_uturn  # noqa: F401  (registers uturn-v0)
 from dualshield.metrics import TrialMetrics, trial_metrics
 from planners.base import Planner, PlanRecord
 
-CLEARANCE_KEYS_PAPER = ("clearance_hv_paper", "clearance_post_paper")
-CLEARANCE_KEYS_FOOTPRINT = ("clearance_hv_footprint", "clearance_post_footprint")
+# HVs, posts, then the divider's walls (none in the "posts" world)
+CLEARANCE_KEYS_PAPER = ("clearance_hv_paper", "clearance_post_paper", "clearance_divider_paper")
+CLEARANCE_KEYS_FOOTPRINT = ("clearance_hv_footprint", "clearance_post_footprint", "clearance_divider_footprint")
 
 
 @dataclass(frozen=True)
@@ -28,8 +29,9 @@ class EpisodeLog:
         ev_states: ``(T + 1, 4)`` EV states, index 0 the initial state.
         hv_states: ``(T + 1, M, 4)`` HV states.
         actions: ``(T, 2)`` executed controls.
-        clearance_paper: ``(T + 1, M + P)`` clearances to HVs then posts (paper's definition).
-        clearance_footprint: ``(T + 1, M + P)`` the same by the dual-circle definition.
+        clearance_paper: ``(T + 1, M + P + S)`` clearances to HVs, posts, then the divider's walls
+            (paper's definition).
+        clearance_footprint: ``(T + 1, M + P + S)`` the same by the dual-circle definition.
         planning_times: ``(T,)`` wall time (s) of each planner call.
         collision: whether the episode ended in a collision; ``collided_with`` says with what.
         hv_modes: the behaviour of each HV.
@@ -129,5 +131,5 @@ def run_episode(
             env.close()
 
 
-def _clearances(info: Mapping[str, Any], keys: tuple[str, str]) -> np.ndarray:
+def _clearances(info: Mapping[str, Any], keys: tuple[str, ...]) -> np.ndarray:
     return np.concatenate([np.atleast_1d(np.asarray(info[key], dtype=float)) for key in keys])

@@ -68,6 +68,9 @@ ROAD_X_MIN, ROAD_X_MAX = -25.0, 20.0  # extent of the road network
 # 10 posts west of the opening and 10 east of it, 1 m apart.
 OPENING_X_MIN, OPENING_X_MAX = 0.0, 3.0
 POST_SPACING = 1.0
+# The divider: "solid" joins adjacent posts of each row by a wall as thick as a post, so that the
+# opening is the only way from one lane to the other; "posts" leaves the 1 m gaps between them.
+DIVIDER_MODES = ("solid", "posts")
 POSTS_XY = np.array(
     [[OPENING_X_MIN - POST_SPACING * i, 0.0] for i in range(10)][::-1]
     + [[OPENING_X_MAX + POST_SPACING * i, 0.0] for i in range(10)]

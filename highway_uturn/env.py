@@ -34,6 +34,7 @@ from highway_uturn import geometry
 from highway_uturn.constants import (
     DT,
     EPISODE_STEPS,
+    DIVIDER_MODES,
     EV_INITIAL_STATE,
     GOAL_STATE,
     HV_COUNT,
@@ -51,7 +52,7 @@ from highway_uturn.constants import (
 )
 from highway_uturn.kinematics import wrap_angle
 from highway_uturn.rendering import Polyline, ScalarField, UTurnRenderer
-from highway_uturn.road import LOWER_LANE_INDEX, UTurnRoad, make_network, make_posts
+from highway_uturn.road import LOWER_LANE_INDEX, UTurnRoad, make_divider, make_network, make_posts
 from highway_uturn.spaces import UnicycleAction, UTurnObservation
 from highway_uturn.task import completion_time, in_target_state, success_onset
 from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, half_extent, make_hv, plan_period
@@ -91,6 +92,10 @@ class UTurnEnv(AbstractEnv):
                 "simulation_frequency": 30,
                 "policy_frequency": round(1 / DT),
                 "episode_steps": EPISODE_STEPS,
+                # "solid": adjacent posts of each row joined by a wall (the opening the only way
+                # across); "posts": the posts alone, 1 m apart (the permissive world). The default
+                # becomes "solid" once every planner sees the divider (issue 32).
+                "divider": "posts",
                 # Defaults for the HVs, overridden by reset options; None = drawn per reset.
                 "hv_modes": None,
                 "hv_policies": None,
@@ -121,6 +126,14 @@ class UTurnEnv(AbstractEnv):
     @property
     def hv_count(self) -> int:
         return HV_COUNT
+
+    @property
+    def divider(self) -> np.ndarray:
+        """The divider's walls ``(S, 2, 2)`` (m): the rows of posts joined in the ``"solid"``
+        world, none (``(0, 2, 2)``) in the ``"posts"`` one."""
+        if self.config["divider"] == "solid":
+            return geometry.divider_segments(POSTS_XY)
+        return np.zeros((0, 2, 2))
 
     @property
     def substeps(self) -> int:
@@ -206,6 +219,8 @@ class UTurnEnv(AbstractEnv):
             road.vehicles.append(hv)
             self.hvs.append(hv)
         road.objects = make_posts(road)
+        if self.config["divider"] == "solid":
+            road.objects += make_divider(road, self.divider)
         self.road = road
         self.controlled_vehicles = [ev]
 
@@ -322,6 +337,8 @@ class UTurnEnv(AbstractEnv):
             "clearance_hv_footprint": geometry.hv_clearance_footprint(ev_state[None, :], hv_states),
             "clearance_post_paper": geometry.post_clearance_point(ev_state[None, :], posts),
             "clearance_post_footprint": geometry.post_clearance_footprint(ev_state[None, :], posts),
+            "clearance_divider_paper": geometry.divider_clearance_point(ev_state, self.divider),
+            "clearance_divider_footprint": geometry.divider_clearance_footprint(ev_state, self.divider),
             "in_target_state": self._in_target[-1],
             "success": self.success,
             "completion_time": completion_time(self._onset) if self.success else None,
@@ -410,6 +427,8 @@ def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
             f"unknown config key(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}"
         )
     _integer_at_least(config, "episode_steps", 1)
+    if config["divider"] not in DIVIDER_MODES:
+        raise ValueError(f"config divider must be one of {DIVIDER_MODES}, got {config['divider']!r}")
     _substeps(config)
     for key in REWARD_KEYS:
         value = config[key]

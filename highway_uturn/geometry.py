@@ -24,6 +24,7 @@ from highway_uturn.constants import (
     FOOTPRINT_POST_RADIUS,
     POINT_MODEL_HV_RADIUS,
     POINT_MODEL_POST_RADIUS,
+    POST_SPACING,
 )
 
 
@@ -77,6 +78,44 @@ def post_clearance_footprint(ego: Any, post_xy: Any, xp: Any = np) -> Any:
     front, rear = _centre_components(ego, xp)
     post = (post_xy[..., 0], post_xy[..., 1])
     return xp.sqrt(xp.minimum(_squared_distance(front, post), _squared_distance(rear, post))) - FOOTPRINT_POST_RADIUS
+
+
+def divider_segments(posts: np.ndarray, spacing: float = POST_SPACING) -> np.ndarray:
+    """The walls ``(S, 2, 2)`` that join each row of ``posts (P, 2)``: consecutive posts on one
+    line ``y`` no farther than ``spacing`` (m) apart are one wall, from the first centre to the
+    last (a run of a single post is no wall)."""
+    posts = np.asarray(posts, dtype=float).reshape(-1, 2)
+    segments = []
+    for y in np.unique(posts[:, 1]):
+        xs = np.sort(posts[posts[:, 1] == y, 0])
+        breaks = np.flatnonzero(np.diff(xs) > spacing + 1e-9)
+        for run in np.split(xs, breaks + 1):
+            if len(run) > 1:
+                segments.append([[run[0], y], [run[-1], y]])
+    return np.asarray(segments, dtype=float).reshape(-1, 2, 2)
+
+
+def _segment_distance(point: tuple[Any, Any], segments: Any, xp: Any) -> Any:
+    """Distance (m) from ``point`` (``(px, py)``, each ``(...)``) to each of ``segments (S, 2,
+    2)``: ``(..., S)``."""
+    ax, ay = segments[:, 0, 0], segments[:, 0, 1]
+    dx, dy = segments[:, 1, 0] - ax, segments[:, 1, 1] - ay
+    px, py = point[0][..., None] - ax, point[1][..., None] - ay
+    t = xp.clip((px * dx + py * dy) / xp.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+    return xp.sqrt((px - t * dx) ** 2 + (py - t * dy) ** 2)
+
+
+def divider_clearance_point(ego: Any, segments: Any, xp: Any = np) -> Any:
+    """Paper's clearance to each wall ``(..., S)``: centre distance − 0.4 m, as to a post."""
+    return _segment_distance((ego[..., 0], ego[..., 1]), segments, xp) - POINT_MODEL_POST_RADIUS
+
+
+def divider_clearance_footprint(ego: Any, segments: Any, xp: Any = np) -> Any:
+    """Dual-circle clearance to each wall ``(..., S)``: min over the EV's 2 circles of distance −
+    0.4 m, as to a post (a wall is a post swept along its segment)."""
+    front, rear = _centre_components(ego, xp)
+    return xp.minimum(_segment_distance(front, segments, xp), _segment_distance(rear, segments, xp)) \
+        - FOOTPRINT_POST_RADIUS
 
 
 def nearest_posts(positions: Any, posts: Any, count: int, xp: Any = np) -> Any:

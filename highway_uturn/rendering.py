@@ -230,9 +230,14 @@ class UTurnRenderer:
                 elif line_type == LineType.STRIPED:
                     for start in np.arange(0.0, lane.length, STRIPE_SPACING):
                         self._draw_marking(background, lane, start, min(start + STRIPE_LENGTH, lane.length), lateral)
-        for post in env.road.objects:
-            centre = cam.to_int_px(post.position)[0]
-            radius = cam.pix(post.RADIUS)
+        for thing in env.road.objects:
+            if hasattr(thing, "segment"):  # a wall of the divider: its rectangle
+                corners = cam.to_int_px(thing.polygon()[:-1])
+                pygame.draw.polygon(background, POST, corners)
+                pygame.draw.polygon(background, POST_EDGE, corners, width=1)
+                continue
+            centre = cam.to_int_px(thing.position)[0]
+            radius = cam.pix(thing.RADIUS)
             pygame.draw.circle(background, POST, centre, radius)
             pygame.draw.circle(background, POST_EDGE, centre, radius, width=1)
         return background

@@ -90,6 +90,31 @@ class Post(Obstacle):
         return self._polygon
 
 
+class Divider(Obstacle):
+    """A wall from ``start (2,)`` to ``end (2,)`` (m), as thick as a post: with the posts at its
+    ends, the posts swept along the segment. Touching it is a collision with ``"divider"``."""
+
+    RADIUS = POST_RADIUS
+
+    def __init__(self, road: Road, start: np.ndarray, end: np.ndarray) -> None:
+        start, end = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
+        direction = end - start
+        self.LENGTH = float(np.hypot(*direction))  # per instance: highway-env's pre-check reads it
+        self.WIDTH = 2 * POST_RADIUS
+        super().__init__(road, (start + end) / 2, heading=float(np.arctan2(direction[1], direction[0])), speed=0.0)
+        normal = np.array([-direction[1], direction[0]]) / max(self.LENGTH, 1e-12) * POST_RADIUS
+        self.segment = np.stack([start, end])
+        self._polygon = np.array([start + normal, end + normal, end - normal, start - normal, start + normal])
+
+    @property
+    def name(self) -> str:
+        return "divider"
+
+    def polygon(self) -> np.ndarray:
+        """Closed ``(5, 2)`` rectangle between the segment's ends (walls do not move)."""
+        return self._polygon
+
+
 class UTurnRoad(Road):
     """A highway-env ``Road`` whose collision pass is vectorised and records its contacts.
 
@@ -155,3 +180,9 @@ class UTurnRoad(Road):
 def make_posts(road: Road) -> list[Post]:
     """One :class:`Post` per row of ``constants.POSTS_XY``."""
     return [Post(road, np.array(xy, dtype=float), index) for index, xy in enumerate(POSTS_XY)]
+
+
+def make_divider(road: Road, segments: np.ndarray) -> list[Divider]:
+    """One :class:`Divider` per wall of ``segments (S, 2, 2)``
+    (:func:`highway_uturn.geometry.divider_segments`)."""
+    return [Divider(road, start, end) for start, end in np.asarray(segments, dtype=float).reshape(-1, 2, 2)]

@@ -15,6 +15,8 @@ from gymnasium.utils.env_checker import check_env
 
 import highway_uturn
 from highway_uturn.constants import (
+    DIVIDER_MODES,
+    FOOTPRINT_POST_RADIUS,
     DT,
     EPISODE_STEPS,
     EV_CONTROL_BOX,
@@ -27,6 +29,7 @@ from highway_uturn.constants import (
     LOWER_LANE_Y,
     POSTS_XY,
 )
+from highway_uturn.geometry import divider_clearance_footprint, divider_segments, post_clearance_footprint
 from highway_uturn.kinematics import unicycle_step, wrap_angle
 from highway_uturn.task import completion_time, in_target_state, success_onset
 
@@ -355,3 +358,49 @@ def test_reward_is_the_sum_of_its_documented_parts(env):
     env.reset(seed=0, options={**FAR, "ev_state": [5.0, 1.4, math.pi, 0.5]})
     *_, info = env.step([0.0, 0.0])
     assert info["off_road"] and info["rewards"]["off_road"] < 0
+
+
+# --- the divider ---------------------------------------------------------------------
+
+
+def _drive_south(x: float, divider: str, steps: int = 20) -> dict:
+    """The EV starts in the upper lane at ``x`` heading south at 1 m/s and holds its control;
+    the HVs far west. Returns the last step's info."""
+    env = gymnasium.make("uturn-v0", config={"divider": divider})
+    try:
+        env.reset(seed=0, options={"ev_state": [x, 0.7, -math.pi / 2, 1.0], "hv_x": [-8.0, -12.0]})
+        for _ in range(steps):
+            _, _, terminated, _, info = env.step([0.0, 0.0])
+            if terminated:
+                break
+        return info
+    finally:
+        env.close()
+
+
+def test_the_solid_divider_leaves_only_the_opening():
+    """Across y = 0 between two posts (x = -1.5 m) the EV hits the divider in the solid world
+    and passes in the permissive one; through the opening it passes in both."""
+    crossed = _drive_south(-1.5, "solid")
+    assert crossed["collision"] and crossed["collided_with"] == "divider"
+    assert crossed["clearance_divider_footprint"].shape == (2,) and crossed["clearance_divider_footprint"].min() < 0
+    permissive = _drive_south(-1.5, "posts")
+    assert not permissive["collision"] and permissive["clearance_divider_footprint"].shape == (0,)
+    for divider in DIVIDER_MODES:
+        through = _drive_south(1.5, divider)
+        assert not through["collision"], divider
+        assert np.all(through["clearance_divider_footprint"] > 0.9)
+
+
+def test_the_divider_joins_each_row_of_posts():
+    walls = divider_segments(POSTS_XY)
+    np.testing.assert_allclose(walls, [[[-9.0, 0.0], [0.0, 0.0]], [[3.0, 0.0], [12.0, 0.0]]])
+    assert divider_segments(np.array([[0.0, 0.0], [2.5, 0.0], [3.5, 0.0]])).tolist() == [[[2.5, 0.0], [3.5, 0.0]]]
+    # Each circle's clearance is to its nearest point of the wall, as to a post there: above the
+    # west wall both circles are 0.9 m off it; above the opening the nearest is the east wall's end.
+    ego = np.array([[-4.3, 0.9, 0.0, 1.0], [1.5, 0.9, 0.0, 1.0]])
+    got = divider_clearance_footprint(ego, walls)
+    assert got[0, 0] == pytest.approx(0.9 - FOOTPRINT_POST_RADIUS, abs=1e-12)
+    assert got[1].min() == pytest.approx(float(post_clearance_footprint(ego[1:], np.array([[3.0, 0.0]]))[0]), abs=1e-9)
+    with pytest.raises(ValueError, match="divider must be one of"):
+        gymnasium.make("uturn-v0", config={"divider": "glass"})
