@@ -68,6 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
+    parser.add_argument("--divider", choices=("solid", "posts"), default=None,
+                        help="the world's divider: solid walls between the posts, or the posts alone (default: the env's)")
     parser.add_argument("--game", choices=GAME_NAMES, default=DEFAULT_GAME,
                         help="HJ games of the planners' value functions: the paper's relative 1 s game, or the "
                         "lane-aware game solved to convergence (default %(default)s)")
@@ -104,6 +106,7 @@ def main(args: argparse.Namespace) -> int:
         master_seed=args.seed,
         planner_options=planner_options,
         fast_noise=True,  # the command line opts in (dualshield.cli)
+        divider=args.divider,
     )
     print((args.out / TABLE_FILE).read_text(), end="")
     if args.figures:
@@ -124,8 +127,10 @@ def run_benchmark(
     planner_options: Mapping[str, Any] | None = None,
     progress: bool = True,
     fast_noise: bool = False,
+    divider: str | None = None,
 ) -> Path:
-    """Run (or resume) the benchmark into ``out`` and return the results file's path.
+    """Run (or resume) the benchmark into ``out`` and return the results file's path;
+    ``divider``: the world's (``uturn-v0``'s ``config["divider"]``; ``None``: its default).
 
     Every argument is checked before anything is written. ``out`` is locked for the run
     (:func:`dualshield.results.locked`): a second benchmark on it raises
@@ -149,10 +154,18 @@ def run_benchmark(
         "master_seed": master_seed,
         "planner_options": planner_options,
     }
+    world: tuple[tuple[str, Any], ...] = ()
+    if divider is not None:
+        from highway_uturn.constants import DIVIDER_MODES
+
+        if divider not in DIVIDER_MODES:
+            raise ValueError(f"divider must be one of {DIVIDER_MODES}, got {divider!r}")
+        settings["divider"] = divider
+        world = (("divider", divider),)
     plan = trial_plan(planners, configs, trials, master_seed, suite)
     return run_jobs(
-        [Job(trial) for trial in plan], out, settings, planner_options, workers=workers, progress=progress,
-        fast_noise=fast_noise, table=redraw_table,
+        [Job(trial, world=world) for trial in plan], out, settings, planner_options, workers=workers,
+        progress=progress, fast_noise=fast_noise, table=redraw_table,
     )
 
 

@@ -27,10 +27,13 @@ class Job:
         trial: the trial (planner name, configuration, seed, suite).
         params: ``(parameter, canonical text)`` pairs of a tuning setting
             (:meth:`planners.tunables.Tunable.format`); empty for the benchmark.
+        world: ``(key, value)`` pairs of the environment's config for the episode (e.g. the
+            divider); empty: the environment's defaults.
     """
 
     trial: Trial
     params: tuple[tuple[str, str], ...] = ()
+    world: tuple[tuple[str, Any], ...] = ()
 
     @property
     def key(self) -> tuple[Any, ...]:
@@ -152,6 +155,8 @@ def _run_trial(job: Job) -> dict[str, Any]:
         params = parse_parameters(trial.planner, dict(job.params), _WORKER["options"].get("game"))
         planners[name] = make_planner(trial.planner, params=params, **_WORKER["options"])
     options = trial.reset_options(_WORKER["options"].get("grid") or "default")
+    if job.world:
+        options["config"] = {**options.get("config", {}), **dict(job.world)}
     started = time.perf_counter()
     log = run_episode(planners[name], trial.seed, options)
     row = trial_row(trial, log.hv_modes, log.metrics(), time.perf_counter() - started)

@@ -68,6 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bench-seed", type=seed_int, default=0,
                         help="master seed of the benchmark for --trial (default 0)")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset (default default)")
+    parser.add_argument("--divider", choices=("solid", "posts"), default=None,
+                        help="the world's divider: solid walls between the posts, or the posts alone (default: the env's)")
     parser.add_argument("--game", choices=GAME_NAMES, default=DEFAULT_GAME,
                         help="HJ games of the planner's value functions: paper (relative, 1 s) or lane (converged); default %(default)s")
     parser.add_argument("--t-hj", type=positive_number, default=None,
@@ -104,6 +106,8 @@ def main(args: argparse.Namespace) -> int:
         seed, options = _trial_scenario(*args.trial, args.bench_seed, args.grid)
     else:
         seed, options = (0 if args.seed is None else args.seed), scenario_options(args.hv_modes, args.grid)
+    if args.divider is not None:
+        options["config"] = {**options.get("config", {}), "divider": args.divider}
     planner = make_planner(args.planner, grid=args.grid, game=args.game, t_hj=args.t_hj, n_samples=args.samples)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder(_contours(env, args) if args.contours else None)

@@ -95,6 +95,16 @@ def divider_segments(posts: np.ndarray, spacing: float = POST_SPACING) -> np.nda
     return np.asarray(segments, dtype=float).reshape(-1, 2, 2)
 
 
+def wall_points(segments: np.ndarray, spacing: float) -> np.ndarray:
+    """Points ``(Q, 2)`` along each of ``segments (S, 2, 2)``, its ends included, at most
+    ``spacing`` (m) apart: a wall as a row of posts, for costs that read posts one by one."""
+    points = []
+    for start, end in np.asarray(segments, dtype=float).reshape(-1, 2, 2):
+        count = max(2, int(np.ceil(np.hypot(*(end - start)) / spacing)) + 1)
+        points.append(start + np.linspace(0.0, 1.0, count)[:, None] * (end - start))
+    return np.concatenate(points) if points else np.zeros((0, 2))
+
+
 def _segment_distance(point: tuple[Any, Any], segments: Any, xp: Any) -> Any:
     """Distance (m) from ``point`` (``(px, py)``, each ``(...)``) to each of ``segments (S, 2,
     2)``: ``(..., S)``."""

@@ -68,7 +68,7 @@ class UnicycleAction(ActionType):
 
 
 class UTurnObservation(ObservationType):
-    """EV, HV and post states as float64 arrays (world frame)."""
+    """EV, HV and post states and the divider's walls ``(W, 2, 2)`` as float64 arrays (world frame)."""
 
     def __init__(self, env: AbstractEnv, **kwargs: Any) -> None:
         super().__init__(env)
@@ -83,10 +83,12 @@ class UTurnObservation(ObservationType):
                 "ego": spaces.Box(low, high, dtype=np.float64),
                 "hvs": spaces.Box(np.tile(low, (hv_count, 1)), np.tile(high, (hv_count, 1)), dtype=np.float64),
                 "posts": spaces.Box(-bound, bound, shape=POSTS_XY.shape, dtype=np.float64),
+                "divider": spaces.Box(-bound, bound, shape=self.env.divider.shape, dtype=np.float64),
             }
         )
 
     def observe(self) -> dict[str, np.ndarray]:
         env = self.env
         hvs = np.array([hv.state for hv in env.hvs]).reshape(env.hv_count, 4)
-        return {"ego": env.vehicle.state, "hvs": hvs, "posts": np.array(POSTS_XY, dtype=np.float64)}
+        return {"ego": env.vehicle.state, "hvs": hvs, "posts": np.array(POSTS_XY, dtype=np.float64),
+                "divider": np.array(env.divider, dtype=np.float64)}

@@ -58,6 +58,14 @@ def read_observation(observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray,
     return ego, hvs, posts
 
 
+def read_divider(observation: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The divider's walls ``(W, 2, 2)`` of an observation (none where it has no ``"divider"``)."""
+    walls = np.asarray(observation.get("divider", np.zeros((0, 2, 2))), dtype=float).reshape(-1, 2, 2)
+    if not np.all(np.isfinite(walls)):
+        raise ValueError("observation['divider'] holds non-finite values")
+    return walls
+
+
 class Planner(Protocol):
     """A receding-horizon controller for ``uturn-v0``."""
 

@@ -42,6 +42,16 @@ def make_shield(name: str, grid: str = "default", game: str | None = None) -> Sh
     raise ValueError(f"unknown shield {name!r}; choose one of {SHIELDS} or pass a shield.Shield")
 
 
+def call_shield(shield: Shield, observation: Any, u_nom: Any) -> Any:
+    """``shield`` on the state of ``observation`` (a ``uturn-v0`` observation dict), with the
+    divider's walls where the world has them (so a shield written without walls still serves the
+    world of posts)."""
+    divider = observation.get("divider")
+    if divider is not None and np.size(divider):
+        return shield(observation["ego"], observation["hvs"], observation["posts"], u_nom, divider=divider)
+    return shield(observation["ego"], observation["hvs"], observation["posts"], u_nom)
+
+
 class ShieldWrapper(gymnasium.ActionWrapper, gymnasium.utils.RecordConstructorArgs):
     """``env`` with ``shield`` between the policy and the EV (module docstring).
 
@@ -80,7 +90,7 @@ class ShieldWrapper(gymnasium.ActionWrapper, gymnasium.utils.RecordConstructorAr
             raise ValueError("call reset() before step()")
         nominal = np.asarray(action, dtype=float).reshape(2)
         observation = self._observation
-        self._last = self.shield(observation["ego"], observation["hvs"], observation["posts"], self._physical(nominal))
+        self._last = call_shield(self.shield, observation, self._physical(nominal))
         return self._in_action_units(np.asarray(self._last.control, dtype=float))
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:

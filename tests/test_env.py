@@ -159,8 +159,9 @@ def test_spaces_and_first_observation(env):
     obs, info = env.reset(seed=3)
     assert env.action_space.low.tolist() == list(EV_CONTROL_BOX.low)
     assert env.action_space.high.tolist() == list(EV_CONTROL_BOX.high)
-    assert set(obs) == {"ego", "hvs", "posts"}
+    assert set(obs) == {"ego", "hvs", "posts", "divider"}
     assert obs["ego"].shape == (4,) and obs["hvs"].shape == (HV_COUNT, 4) and obs["posts"].shape == (20, 2)
+    assert obs["divider"].shape == (0, 2, 2)  # the default world has the posts alone
     assert all(a.dtype == np.float64 for a in obs.values())
     assert obs in env.observation_space
     expected_ev = EV_INITIAL_STATE.copy()
@@ -381,6 +382,14 @@ def _drive_south(x: float, divider: str, steps: int = 20) -> dict:
 def test_the_solid_divider_leaves_only_the_opening():
     """Across y = 0 between two posts (x = -1.5 m) the EV hits the divider in the solid world
     and passes in the permissive one; through the opening it passes in both."""
+    env = gymnasium.make("uturn-v0", config={"divider": "solid"})
+    try:
+        obs, _ = env.reset(seed=0)
+        np.testing.assert_array_equal(obs["divider"], divider_segments(POSTS_XY))
+        assert obs in env.observation_space
+        check_env(env.unwrapped)
+    finally:
+        env.close()
     crossed = _drive_south(-1.5, "solid")
     assert crossed["collision"] and crossed["collided_with"] == "divider"
     assert crossed["clearance_divider_footprint"].shape == (2,) and crossed["clearance_divider_footprint"].min() < 0

@@ -361,3 +361,30 @@ def test_the_lane_dualshield_costs_its_proposals_and_certifies_by_a_backup_manoe
     assert dualshield(tiny_lane_value_functions).anchors(ego) is None  # the paper's: no proposals
     with pytest.raises(ValueError, match="proposal_speeds"):
         PlannerOptions(proposal_speeds=(5.0,))
+
+
+def test_the_divider_reaches_the_shield_and_the_guidance_where_the_world_has_it(tiny_value_functions):
+    """With walls in the observation the shield is called with them and the guidance reads each
+    wall as posts along it; without, the shield is called as before and the posts alone."""
+    from highway_uturn.geometry import divider_segments
+    from planners.diffusion_planner import WALL_POST_SPACING, guidance_posts
+
+    class Walls(_RecordingShield):
+        def __call__(self, ego, hvs, posts, u_nom, **walls):
+            self.walls = walls
+            return super().__call__(ego, hvs, posts, u_nom)
+
+    shield = Walls()
+    planner = dualshield(tiny_value_functions, shield)
+    walls = divider_segments(POSTS_XY)
+    solid = {**observation(), "divider": walls}
+    planner.reset(solid, 0)
+    planner.act(solid)
+    np.testing.assert_array_equal(shield.walls["divider"], walls)
+    planner.act(observation())
+    assert shield.walls == {}
+    points = guidance_posts(POSTS_XY, walls)
+    assert len(points) > len(POSTS_XY) and np.all(np.abs(points[:, 1]) < 1e-12)
+    west = np.sort(points[(points[:, 0] <= 0.0)][:, 0])
+    assert np.diff(west).max() <= WALL_POST_SPACING + 1e-9 and west.min() == -9.0
+    np.testing.assert_array_equal(guidance_posts(POSTS_XY, np.zeros((0, 2, 2))), POSTS_XY)

@@ -3,6 +3,7 @@ and the shield keeping a verified manoeuvre from step to step."""
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -349,3 +350,46 @@ def test_accepts_a_sequence_as_its_controls_then_a_library_manoeuvre():
         assert (found is not None) == verified == bool(slacks.max() >= 0)
         assert found == (int(np.argmax(slacks >= 0)) if verified else None)
         assert slack == pytest.approx(float(slacks[found] if verified else slacks.max()))
+
+
+# --- the divider's walls -------------------------------------------------------------
+
+
+def test_the_walls_of_the_divider_are_obstacles_to_the_backup_shield():
+    """Between two posts (x = -1.5 m) the posts alone leave a gap the EV's turn fits through;
+    with the solid divider a manoeuvre across it is refused, at the opening it is not, and the
+    shield replaces a reckless turn into the wall by a verified stop clear of it."""
+    from highway_uturn.geometry import divider_clearance_footprint, divider_segments
+
+    walls = divider_segments(POSTS_XY)
+    shield = BackupShield()
+    south = np.tile([0.0, EV_CONTROL_BOX.a_min], (shield.library.holds, 1))[None]  # roll south, braking
+    for x, blocked in ((-1.5, True), (1.5, False)):
+        ego = np.array([x, 0.75, -math.pi / 2, 1.5])
+        without = float(shield.slack(ego, np.zeros((0, 4)), POSTS_XY, south)[0])
+        with_walls = float(shield.slack(ego, np.zeros((0, 4)), POSTS_XY, south, walls)[0])
+        assert without >= 0  # it stops in the gap (x = -1.5) or the opening, clear of every post
+        assert (with_walls < 0) == blocked, (x, with_walls)
+    ego = np.array([-1.5, 1.1, -math.pi / 2, 0.5])
+    shield.reset()
+    for _ in range(15):
+        result = shield(ego, np.zeros((0, 4)), POSTS_XY, np.array([0.0, EV_CONTROL_BOX.a_max]), divider=walls)
+        assert result.certified
+        ego = unicycle_step(ego, result.control)
+        assert divider_clearance_footprint(ego, walls).min() > 0
+    assert result.source != "proposed"
+
+
+def test_a_straight_run_is_checked_against_the_walls_for_ever():
+    """At top speed running on (the running manoeuvres' end), a ray across a wall is refused and
+    one along the road beside it is not."""
+    from highway_uturn.geometry import divider_segments
+    from shield.filters.backup import _ray_wall_distance
+
+    walls = jnp.asarray(divider_segments(POSTS_XY), jnp.float32)
+    px, py = jnp.asarray([-4.0, -4.0, 20.0]), jnp.asarray([1.0, 1.0, 0.5])
+    cos, sin = jnp.asarray([0.0, 1.0, -1.0]), jnp.asarray([-1.0, 0.0, 0.0])  # south; east; west
+    got = np.asarray(_ray_wall_distance(px, py, cos, sin, walls))
+    assert got[0] == 0.0  # south across the west wall
+    assert got[1] == pytest.approx(1.0, abs=1e-6)  # east along it, 1 m off
+    assert got[2] == pytest.approx(0.5, abs=1e-6)  # west from beyond the east wall's end: 0.5 m off

@@ -322,3 +322,12 @@ def test_property_random_states(shield, ego, hv_offsets, u_nom):
     check_result(result, shield, ego, hvs, POSTS_XY, u_nom)
     if result.status == STATUS_NOMINAL:
         np.testing.assert_array_equal(result.control, np.clip(u_nom, LOW, HIGH))
+
+
+def test_a_wall_counts_as_a_post_at_its_point_nearest_the_ev():
+    from highway_uturn.geometry import divider_segments
+    from shield.filters.cbvf import nearest_wall_points
+
+    walls = divider_segments(POSTS_XY)
+    np.testing.assert_allclose(nearest_wall_points(np.array([-4.3, 0.7, 0.0, 1.0]), walls), [[-4.3, 0.0], [3.0, 0.0]])
+    np.testing.assert_allclose(nearest_wall_points(np.array([20.0, 0.7, 0.0, 1.0]), walls), [[0.0, 0.0], [12.0, 0.0]])

@@ -124,3 +124,14 @@ def test_the_paper_shield_by_name_reads_the_paper_games_values(tiny_value_functi
         assert all(i["shield_source"] in ("nominal", "qp", "fallback") for i in infos)
     finally:
         env.close()
+
+
+def test_the_backup_shield_keeps_a_reckless_policy_off_the_solid_divider():
+    env = ShieldWrapper(gymnasium.make("uturn-v0", config={"divider": "solid"}))
+    try:
+        for seed in range(3):
+            info, _, infos = _episode(env, reckless_nominal, seed=seed)
+            assert not info["collision"], info["collided_with"]
+            assert min(float(i["clearance_divider_footprint"].min()) for i in infos) > 0
+    finally:
+        env.close()

@@ -22,7 +22,7 @@ def _env(n_hvs=2):
     ev = EgoVehicle(road, np.array([2.0, 0.7, math.pi, 0.5]))
     hvs = [make_hv(road, np.array([-2.0 - 3 * i, -0.75, 0.1 * i, 1.0 + i]), LOWER_LANE_INDEX, i, "oblivious")
            for i in range(n_hvs)]
-    return SimpleNamespace(hv_count=n_hvs, hvs=hvs, vehicle=ev)
+    return SimpleNamespace(hv_count=n_hvs, hvs=hvs, vehicle=ev, divider=np.zeros((0, 2, 2)))
 
 
 def test_validate_action_accepts_two_finite_numbers():
@@ -84,7 +84,7 @@ def test_observation_space_and_arrays(n_hvs):
     env = _env(n_hvs)
     observation = UTurnObservation(env)
     space = observation.space()
-    assert set(space.spaces) == {"ego", "hvs", "posts"}
+    assert set(space.spaces) == {"ego", "hvs", "posts", "divider"}
     assert space["ego"].shape == (4,) and space["hvs"].shape == (n_hvs, 4) and space["posts"].shape == POSTS_XY.shape
     bound = OBS_POSITION_BOUND
     np.testing.assert_array_equal(space["ego"].low, [-bound, -bound, -math.pi, SPEED_MIN])

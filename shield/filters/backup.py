@@ -1,6 +1,7 @@
 """A backup-verified shield: a control is executed only when a braking manoeuvre after it is
 proven to keep the EV clear of every in-lane HV and every post until the EV stands still
-outside every lane band, where no in-lane HV can reach it.
+outside every lane band, where no in-lane HV can reach it. The divider's walls, where the world
+has them, are obstacles like the posts.
 
 Why: the lattice value functions (:mod:`shield.values.discrete`) are
 optimistic by up to a few decimetres near their boundary, at the nodes as well as between
@@ -14,7 +15,7 @@ one rectangle (the band across, that interval's progress along). A manoeuvre (a 
 held controls, :class:`BackupLibrary`) is *verified* when
 
 - over every sub-interval of ``dt / substeps`` the EV's footprint circles, grown by how far they
-  can move inside it, keep ``margin`` from every HV's rectangle and every post, and
+  can move inside it, keep ``margin`` from every HV's rectangle, every post and every wall, and
 - it ends at rest with both circles ``margin`` clear of every HV's whole band (beyond the end the
   EV holds still, which no in-lane HV can disturb).
 
@@ -186,6 +187,37 @@ def _box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
 RUN_HORIZON = 1e4  # s: how long a straight run at top speed is followed (for ever, in effect)
 
 
+def _wall_distance(px: jax.Array, py: jax.Array, walls: jax.Array) -> jax.Array:
+    """Distance (m) from points ``(...)`` to the nearest of ``walls (W, 2, 2)`` (segments)."""
+    ax, ay = walls[:, 0, 0], walls[:, 0, 1]
+    dx, dy = walls[:, 1, 0] - ax, walls[:, 1, 1] - ay
+    rx, ry = px[..., None] - ax, py[..., None] - ay
+    t = jnp.clip((rx * dx + ry * dy) / jnp.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+    return jnp.min(jnp.sqrt((rx - t * dx) ** 2 + (ry - t * dy) ** 2), axis=-1)
+
+
+def _ray_wall_distance(px: jax.Array, py: jax.Array, cos: jax.Array, sin: jax.Array, walls: jax.Array) -> jax.Array:
+    """Distance (m) from the rays from ``(px, py)`` along ``(cos, sin)`` (each ``(C,)``) to the
+    nearest of ``walls (W, 2, 2)``: 0 where a ray crosses a wall, else the least of the ray's
+    origin to the wall and the wall's ends to the ray."""
+    ax, ay, bx, by = (walls[None, :, i, j] for i in (0, 1) for j in (0, 1))
+    ox, oy, ux, uy = px[:, None], py[:, None], cos[:, None], sin[:, None]
+
+    def to_ray(qx, qy):  # distance of the points q to the rays
+        s = jnp.maximum((qx - ox) * ux + (qy - oy) * uy, 0.0)
+        return jnp.sqrt((qx - ox - s * ux) ** 2 + (qy - oy - s * uy) ** 2)
+
+    ex, ey = bx - ax, by - ay
+    denominator = ux * ey - uy * ex
+    safe = jnp.where(jnp.abs(denominator) > 1e-12, denominator, 1.0)
+    along_ray = ((ax - ox) * ey - (ay - oy) * ex) / safe
+    along_wall = ((ax - ox) * uy - (ay - oy) * ux) / safe
+    crosses = (jnp.abs(denominator) > 1e-12) & (along_ray >= 0.0) & (along_wall >= 0.0) & (along_wall <= 1.0)
+    apart = jnp.minimum(jnp.minimum(to_ray(ax, ay), to_ray(bx, by)),
+                        _wall_distance(px, py, walls)[:, None])
+    return jnp.min(jnp.where(crosses, 0.0, apart), axis=1)
+
+
 def _hv_interval(hv: jax.Array, t: jax.Array, band: LaneBand) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The HV's lane sign and the bounds of its centre's reachable progress, in its lane's frame,
     at times ``t``."""
@@ -208,8 +240,8 @@ def _stop_slack(rest: tuple, end_time: float, hvs: jax.Array, margin: float, ban
     return slack
 
 
-def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, posts: jax.Array, margin: float,
-               band: LaneBand) -> jax.Array:
+def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, posts: jax.Array, walls: jax.Array,
+               margin: float, band: LaneBand) -> jax.Array:
     """``(C,)``: at top speed at ``end_time``, then straight on at it for ever: against each HV,
     while the circles are within its band's lateral reach, either ahead of the farthest it can
     have got (which gains at most top speed) or behind the least it can have got (which never
@@ -246,25 +278,31 @@ def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, pos
             s = jnp.maximum(dx * cos[:, None] + dy * sin[:, None], 0.0)
             off = jnp.sqrt((dx - s * cos[:, None]) ** 2 + (dy - s * sin[:, None]) ** 2)
             slack = jnp.minimum(slack, jnp.min(off, axis=1) - (CIRCLE_RADIUS + POST_RADIUS) - margin)
+    if walls.shape[0]:
+        for cx, cy in rest:
+            slack = jnp.minimum(slack, _ray_wall_distance(cx, cy, cos, sin, walls) - (CIRCLE_RADIUS + POST_RADIUS) - margin)
     return slack
 
 
 @partial(jax.jit, static_argnames=("substeps", "band"))
 def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
-           substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND) -> jax.Array:
+           substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND, walls: jax.Array | None = None) -> jax.Array:
     """``(C,)``: each manoeuvre's slack (m), ``≥ 0`` where it is verified (module docstring),
-    for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, in-lane HVs ``hvs (H, 4)``
-    and ``posts (P, 2)``. Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
+    for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, in-lane HVs ``hvs (H, 4)``,
+    ``posts (P, 2)`` and the divider's ``walls (W, 2, 2)`` (segments as thick as a post; none by
+    default). Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
     must then be clear of every HV's band, or behind the HV: :func:`_stop_slack`), one that
     ends at top speed runs straight on (:func:`_run_slack`); any other is ``-inf``."""
-    return verify_with_ends(ego, sequences, hvs, posts, margin, substeps, band)[0]
+    return verify_with_ends(ego, sequences, hvs, posts, margin, substeps, band, walls)[0]
 
 
 @partial(jax.jit, static_argnames=("substeps", "band"))
 def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
-                     substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND) -> tuple[jax.Array, jax.Array]:
+                     substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND, walls: jax.Array | None = None
+                     ) -> tuple[jax.Array, jax.Array]:
     """:func:`verify`'s slack ``(C,)`` and the states ``(C, 4)`` the manoeuvres leave the EV in
     (the simulator's held-control flow, the motion the slack was computed on)."""
+    walls = jnp.zeros((0, 2, 2), jnp.float32) if walls is None else walls
     (fx, fy, rx, ry), stray, (t0, t1), end = _ev_segments(ego, sequences, substeps)
     rest = circle_centres(end[:, 0], end[:, 1], end[:, 2], jnp)  # the circles at the end
     end_time = DT * sequences.shape[1]
@@ -282,18 +320,21 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
             d2 = (cx[..., None] - posts[:, 0]) ** 2 + (cy[..., None] - posts[:, 1]) ** 2  # (C, S, P)
             gap = jnp.sqrt(jnp.min(d2, axis=-1))
             slack = jnp.minimum(slack, gap - (CIRCLE_RADIUS + POST_RADIUS) - stray - margin)
+    if walls.shape[0]:
+        for cx, cy in ((fx, fy), (rx, ry)):
+            slack = jnp.minimum(slack, _wall_distance(cx, cy, walls) - (CIRCLE_RADIUS + POST_RADIUS) - stray - margin)
     stopped = jnp.where(end[:, 3] <= STOPPED, _stop_slack(rest, end_time, hvs, margin, band), -jnp.inf)
-    running = jnp.where(end[:, 3] >= SPEED_MAX - STOPPED, _run_slack(end, rest, end_time, hvs, posts, margin, band),
+    running = jnp.where(end[:, 3] >= SPEED_MAX - STOPPED, _run_slack(end, rest, end_time, hvs, posts, walls, margin, band),
                         -jnp.inf)
     return jnp.minimum(jnp.min(slack, axis=1), jnp.maximum(stopped, running)), end
 
 
 @partial(jax.jit, static_argnames=("substeps",))
 def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
-                    substeps: int = SUBSTEPS) -> jax.Array:
+                    substeps: int = SUBSTEPS, walls: jax.Array | None = None) -> jax.Array:
     """``(B,)``: the best slack over ``sequences (C, K, 2)`` from each of ``egos (B, 4)`` among
-    ``hvs (B, H, 4)`` and ``posts (P, 2)``."""
-    per_state = jax.vmap(lambda e, h: jnp.max(verify(e, sequences, h, posts, margin, substeps)))
+    ``hvs (B, H, 4)``, ``posts (P, 2)`` and ``walls (W, 2, 2)``."""
+    per_state = jax.vmap(lambda e, h: jnp.max(verify(e, sequences, h, posts, margin, substeps, DEFAULT_BAND, walls)))
     return per_state(egos, hvs)
 
 
@@ -323,41 +364,46 @@ class BackupShield:
         """Forget the stored manoeuvre (a new episode)."""
         self._plan, self._last = None, None
 
-    def slack(self, ego: Any, hvs: Any, posts: Any, sequences: Any) -> np.ndarray:
+    def slack(self, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any = None) -> np.ndarray:
         """``(C,)``: :func:`verify` of ``sequences (C, K, 2)`` from ``ego``."""
-        return np.asarray(verify(*self._arrays(ego, hvs, posts, sequences), self.margin, self.substeps))
+        ego, sequences, hvs, posts, walls = self._arrays(ego, hvs, posts, sequences, divider)
+        return np.asarray(verify(ego, sequences, hvs, posts, self.margin, self.substeps, DEFAULT_BAND, walls))
 
-    def slack_and_ends(self, ego: Any, hvs: Any, posts: Any, sequences: Any) -> tuple[np.ndarray, np.ndarray]:
+    def slack_and_ends(self, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`slack` and the end states ``(C, 4)`` of ``sequences`` (:func:`verify_with_ends`)."""
-        slack, ends = verify_with_ends(*self._arrays(ego, hvs, posts, sequences), self.margin, self.substeps)
+        ego, sequences, hvs, posts, walls = self._arrays(ego, hvs, posts, sequences, divider)
+        slack, ends = verify_with_ends(ego, sequences, hvs, posts, self.margin, self.substeps, DEFAULT_BAND, walls)
         return np.asarray(slack), np.asarray(ends)
 
     @staticmethod
-    def _arrays(ego: Any, hvs: Any, posts: Any, sequences: Any) -> tuple[jax.Array, ...]:
+    def _arrays(ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any) -> tuple[jax.Array, ...]:
         return (jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32),
                 jnp.asarray(np.asarray(hvs, np.float32).reshape(-1, 4)),
-                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)))
+                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), _walls(divider))
 
-    def certified(self, egos: Any, hvs: Any, posts: Any) -> np.ndarray:
+    def certified(self, egos: Any, hvs: Any, posts: Any, divider: Any = None) -> np.ndarray:
         """``(B,)``: whether some library manoeuvre is verified from each of ``egos (B, 4)``
-        among ``hvs (B, H, 4)`` and ``posts (P, 2)`` (the certificate's set)."""
+        among ``hvs (B, H, 4)``, ``posts (P, 2)`` and the ``divider``'s walls (the certificate's set)."""
         slack = certified_slack(jnp.asarray(np.asarray(egos, np.float32).reshape(-1, 4)),
                                 jnp.asarray(self.library.controls),
                                 jnp.asarray(np.asarray(hvs, np.float32).reshape(len(egos), -1, 4)),
-                                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps)
+                                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps,
+                                _walls(divider))
         return np.asarray(slack) >= 0
 
-    def accepts(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None = None) -> tuple[int | None, float]:
+    def accepts(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None = None,
+                divider: Any = None) -> tuple[int | None, float]:
         """Whether ``control`` (one ``(2,)``, or ``(m, 2)`` held one after another) from ``ego``
         has a verified library manoeuvre after it, against every in-lane motion of the HVs from
         now: ``(index, slack)`` of manoeuvre ``hint`` if it is verified (the usual case, one
         check), else of the first verified in library order; ``(None, best slack)`` if none is.
         The manoeuvre's last hold is dropped, so a single control is checked over the library's
         own length (the shield's step)."""
-        found, slack, _ = self._first_verified(ego, hvs, posts, control, hint)
+        found, slack, _ = self._first_verified(ego, hvs, posts, control, hint, divider)
         return found, slack
 
-    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None
+    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None, divider: Any = None
                         ) -> tuple[int | None, float, np.ndarray | None]:
         """:meth:`accepts`, plus the verified sequence ``(m + K − 1, 2)`` (the controls, then the
         manoeuvre less its last hold), ``None`` when none is."""
@@ -368,11 +414,11 @@ class BackupShield:
         library = self.library.controls
         if hint is not None:  # most steps: the manoeuvre that worked last time still does
             after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)
-            slack = float(self.slack(ego, hvs, posts, after)[0])
+            slack = float(self.slack(ego, hvs, posts, after, divider)[0])
             if slack >= 0:
                 return hint, slack, after[0]
         after = np.concatenate([np.broadcast_to(controls, (len(library),) + controls.shape), library[:, :-1]], axis=1)
-        slack = self.slack(ego, hvs, posts, after)
+        slack = self.slack(ego, hvs, posts, after, divider)
         if slack.max() >= 0:
             first = int(np.argmax(slack >= 0))
             return first, float(slack[first]), after[first]
@@ -397,19 +443,19 @@ class BackupShield:
         :meth:`reset` or a step without one)."""
         return self._last
 
-    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> ShieldResult:
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any, divider: Any = None) -> ShieldResult:
         nominal = np.asarray(u_nom, dtype=float).reshape(2)
         proposed = np.clip(nominal.astype(np.float32), EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
         library = self.library.controls
-        found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last)
+        found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last, divider)
         if found is not None:
             return self._follow(nominal, after, "proposed", slack, found)
-        slack, ends = self.slack_and_ends(ego, hvs, posts, library)
+        slack, ends = self.slack_and_ends(ego, hvs, posts, library, divider)
         if slack.max() >= 0:
             chosen = self.fallback_manoeuvre(ego, slack >= 0, ends)
             return self._follow(nominal, library[chosen], "backup", float(slack[chosen]), chosen)
         if self._plan is not None:
-            plan_slack = float(self.slack(ego, hvs, posts, self._plan[None])[0])
+            plan_slack = float(self.slack(ego, hvs, posts, self._plan[None], divider)[0])
             # Only an HV that left its band (the model) can have broken the stored manoeuvre:
             # it still clears the posts, and the proposal may not.
             holds = plan_slack >= 0
@@ -431,3 +477,8 @@ class BackupShield:
         control = np.asarray(sequence[0], dtype=float)
         return ShieldResult(control, nominal, intervened(control, nominal), True, slack, source)
 
+
+def _walls(divider: Any) -> jax.Array:
+    """The divider's walls ``(W, 2, 2)`` as float32 (none for ``None``)."""
+    return jnp.asarray(np.zeros((0, 2, 2)) if divider is None else np.asarray(divider, np.float32).reshape(-1, 2, 2),
+                       jnp.float32)

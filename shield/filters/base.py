@@ -1,13 +1,14 @@
 """The one interface of a shield, and the one record of what it did.
 
-A shield stands between a nominal controller and the EV: ``shield(ego, hvs, posts, u_nom)``
-returns a :class:`ShieldResult` whose ``control`` is what the EV executes. ``reset()`` starts
+A shield stands between a nominal controller and the EV: ``shield(ego, hvs, posts, u_nom,
+divider=None)`` returns a :class:`ShieldResult` whose ``control`` is what the EV executes. ``reset()`` starts
 an episode (a shield may keep a manoeuvre between steps). Two shields implement it: the
 backup-verified shield (:class:`shield.filters.backup.BackupShield`, the default) and the paper's
 CBVF-QP (:class:`shield.filters.cbvf.SafetyFilter`).
 
-Coordinates: ``ego (4,)`` ``[px, py, θ, v]``, ``hvs (M, 4)``, ``posts (P, 2)``; m, rad, m/s;
-controls ``[w, a]`` in rad/s and m/s².
+Coordinates: ``ego (4,)`` ``[px, py, θ, v]``, ``hvs (M, 4)``, ``posts (P, 2)``, the divider's
+walls ``divider (W, 2, 2)`` (segments as thick as a post; ``None``: none); m, rad, m/s; controls
+``[w, a]`` in rad/s and m/s².
 """
 
 from __future__ import annotations
@@ -60,5 +61,5 @@ class Shield(Protocol):
     def reset(self) -> None:
         """Start an episode: forget whatever the last one left behind."""
 
-    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> ShieldResult:
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any, divider: Any = None) -> ShieldResult:
         """The control to execute instead of ``u_nom (2,)`` at this state."""

@@ -294,23 +294,27 @@ class SafetyFilter:
 
     # -- the control-loop entry point ------------------------------------------------------
 
-    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> ShieldResult:
+    def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any, divider: Any = None) -> ShieldResult:
         """:meth:`filter` as a :class:`shield.filters.base.Shield`: the QP's record is the result's
         ``details``; the control is certified when every constraint holds without slack, by
         the smallest margin (V/s; +inf with no constraint)."""
-        result = self.filter(ego, hvs, posts, u_nom)
+        result = self.filter(ego, hvs, posts, u_nom, divider)
         slack = float(result.margins.min()) if result.margins.size else math.inf
         source = "fallback" if result.fallback_used else ("qp" if result.modified else "nominal")
         return ShieldResult(result.control, result.nominal, intervened(result.control, result.nominal),
                             not result.fallback_used and slack >= 0, slack, source, result)
 
-    def filter(self, ego: Any, hvs: Any, posts: Any, u_nom: Any) -> FilterResult:
+    def filter(self, ego: Any, hvs: Any, posts: Any, u_nom: Any, divider: Any = None) -> FilterResult:
         """Safe control for ``ego (4,)``, ``hvs (M, 4)``, ``posts (P, 2)`` and ``u_nom (2,)``.
+        Each wall of ``divider (W, 2, 2)`` counts as a post at its point nearest the EV (the post
+        game's value of the nearest point; the paper has no walls).
 
         Raises ValueError for wrongly shaped or non-finite inputs; never raises afterwards.
         """
         t0 = time.perf_counter()
         ego, hvs, posts = _checked_world(ego, hvs, posts)
+        if divider is not None and np.size(divider):
+            posts = np.concatenate([posts, nearest_wall_points(ego, divider)])
         u_nom = check_array("u_nom", u_nom, (2,))
         n_hv, n_post = hvs.shape[0], min(self.n_posts, posts.shape[0])
         if n_hv + n_post == 0:
@@ -410,6 +414,14 @@ class SafetyFilter:
                             constraints.rows, constraints.offsets)
         return self._result(t0, control, u_nom, shown, margins, slack, status, iterations, "", timings,
                             reason=f"{why}; bang-bang on {used}")
+
+
+def nearest_wall_points(ego: np.ndarray, divider: Any) -> np.ndarray:
+    """``(W, 2)``: the point of each wall of ``divider (W, 2, 2)`` nearest the EV's centre."""
+    walls = np.asarray(divider, dtype=float).reshape(-1, 2, 2)
+    start, direction = walls[:, 0], walls[:, 1] - walls[:, 0]
+    t = np.clip(np.sum((ego[:2] - start) * direction, axis=1) / np.maximum(np.sum(direction**2, axis=1), 1e-12), 0, 1)
+    return start + t[:, None] * direction
 
 
 def _checked_world(ego: Any, hvs: Any, posts: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
