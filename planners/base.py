@@ -66,6 +66,21 @@ def read_divider(observation: Mapping[str, np.ndarray]) -> np.ndarray:
     return walls
 
 
+# A planner's cost or constraints read a wall as posts this far apart: the post game's unsafe
+# discs (0.4 m about each, for the EV's centre) then overlap, and miss the wall's by 2 cm at most.
+WALL_POST_SPACING = 0.25  # m
+
+
+def posts_with_walls(posts: np.ndarray, divider: np.ndarray) -> np.ndarray:
+    """``posts (P, 2)`` and the divider's walls ``(W, 2, 2)`` as the planners read them: the
+    posts, then each wall as posts every :data:`WALL_POST_SPACING` (m)."""
+    if not len(divider):
+        return posts
+    from highway_uturn.geometry import wall_points
+
+    return np.concatenate([posts, wall_points(divider, WALL_POST_SPACING)])
+
+
 class Planner(Protocol):
     """A receding-horizon controller for ``uturn-v0``."""
 

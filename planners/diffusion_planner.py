@@ -18,9 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN
-from highway_uturn.geometry import nearest_posts, wall_points
+from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import clip_control, effective_acceleration, speed_after, unicycle_flow, wrap_angle
-from planners.base import PlanRecord, read_divider, read_observation
+from planners.base import PlanRecord, posts_with_walls, read_divider, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import (DenoiseResult, DenoiseTrace, DiffusionConfig, cold_start, make_denoiser,
                                 to_normalised, warm_start)
@@ -54,17 +54,7 @@ def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
 
 
 POST_FIELD_LATERAL_MARGIN = 1.0  # m beyond the road's lateral bounds the post field covers
-# The cost reads a wall as posts this far apart: the post game's unsafe discs (0.4 m about each,
-# for the EV's centre) then overlap, and their union misses the wall's by 2 cm at most.
-WALL_POST_SPACING = 0.25  # m
 
-
-def guidance_posts(posts: np.ndarray, divider: np.ndarray) -> np.ndarray:
-    """``posts (P, 2)`` and the divider's walls ``(W, 2, 2)`` as the cost reads them: the posts,
-    then each wall as posts every :data:`WALL_POST_SPACING` (m)."""
-    if not len(divider):
-        return posts
-    return np.concatenate([posts, wall_points(divider, WALL_POST_SPACING)])
 
 
 @dataclass(frozen=True)
@@ -247,7 +237,7 @@ class DiffusionPlanner:
         if self._key is None:
             raise ValueError("call reset() before denoising_trace()")
         ego, hvs, posts = read_observation(observation)
-        posts = guidance_posts(posts, read_divider(observation))
+        posts = posts_with_walls(posts, read_divider(observation))
         _, k_init, k_loop = jax.random.split(self._key, 3)
         z_start, n_steps = self._start(k_init)
         denoise = make_denoiser(self.config, unicycle_rollout, self._cost, min(candidates, self.config.n_samples))
@@ -263,7 +253,7 @@ class DiffusionPlanner:
         self._key, k_init, k_loop = jax.random.split(self._key, 3)
         z_start, n_steps = self._start(k_init)
         proposals = self.proposals(ego)
-        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, guidance_posts(posts, divider)),
+        result = self._denoise(z_start, jnp.asarray(ego), self.scene(ego, hvs, posts_with_walls(posts, divider)),
                                k_loop, n_steps, self._anchors(proposals))
         result = jax.block_until_ready(result)
         self._z_prev = result.z

@@ -43,7 +43,7 @@ from jax import Array
 
 from highway_uturn.constants import DT, EV_CONTROL_BOX, ControlBox
 from highway_uturn.kinematics import constant_velocity, unicycle_step
-from planners.base import PlanRecord, read_observation
+from planners.base import PlanRecord, posts_with_walls, read_divider, read_observation
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import DEFAULT_N_RECORD, CostFn, normalised_weights, to_normalised, to_physical, warm_start_shift
 from planners.diffusion_planner import unicycle_rollout
@@ -375,6 +375,7 @@ class DualGuardMPPIPlanner:
             raise ValueError("call reset() before act()")
         t_start = time.perf_counter()
         ego, hvs, posts = read_observation(observation)  # checked: shapes, finite values
+        posts = posts_with_walls(posts, read_divider(observation))  # the divider's walls as posts
         self._key, key = jax.random.split(self._key)
         if self._z_prev is None:
             z_mean, n_iter = jnp.zeros((self.config.horizon, 2)), self.config.n_iterations_cold

@@ -35,7 +35,7 @@ import numpy as np
 from highway_uturn.constants import DT, EV_CONTROL_BOX
 from highway_uturn.geometry import nearest_posts, post_clearance_footprint, post_clearance_point
 from highway_uturn.kinematics import constant_velocity, unicycle_step
-from planners.base import PlanRecord, read_observation
+from planners.base import PlanRecord, posts_with_walls, read_divider, read_observation
 from planners.nmpc_problem import (
     CONTROL_DIM,
     STATE_DIM,
@@ -120,6 +120,7 @@ class NMPCPlanner:
         """Solve the NLP from the observation; return ``[w, a]`` and the step's record."""
         start = time.perf_counter()
         ego, hvs, posts = read_observation(observation)
+        posts = posts_with_walls(posts, read_divider(observation))  # the divider's walls as posts
         self._ensure_capacity(len(hvs))
         n = self.config.horizon
         guess = self._aligned_guess(ego)

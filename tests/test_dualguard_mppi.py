@@ -302,3 +302,16 @@ def test_closed_loop_episode_runs_to_its_end(tiny_value_functions):
         assert info["hv_modes"] == ("oblivious", "adversarial")
     finally:
         env.close()
+
+
+def test_the_guard_reads_the_divider_as_posts(tiny_value_functions):
+    from highway_uturn.geometry import divider_segments
+    from planners.base import posts_with_walls
+
+    planner = DualGuardMPPIPlanner(tiny_value_functions, MPPIConfig(**SMALL))
+    walls = divider_segments(POSTS_XY)
+    observation = {"ego": np.array([2.0, 0.7, np.pi, 0.5]), "hvs": np.zeros((0, 4)), "posts": POSTS_XY.copy(),
+                   "divider": walls}
+    planner.reset(observation, 0)
+    planner.act(observation)
+    np.testing.assert_array_equal(planner.last_posts, posts_with_walls(POSTS_XY, walls))

@@ -289,3 +289,18 @@ def test_registered_by_name():
     # The registry's shared options (grid, sample count) do not apply to the NMPC.
     planner = make_planner("nmpc", grid="tiny", n_samples=10, horizon=5)
     assert isinstance(planner, NMPCPlanner) and planner.config.horizon == 5
+
+
+def test_nmpc_reads_the_divider_as_posts(planner, monkeypatch):
+    from highway_uturn.geometry import divider_segments
+    from planners.base import posts_with_walls
+
+    walls = divider_segments(POSTS_XY)
+    seen = []
+    solve = planner._solve
+    monkeypatch.setattr(planner, "_solve", lambda guess, hv, posts, *rest: seen.append(posts) or solve(guess, hv, posts, *rest))
+    observation = {"ego": np.array([2.0, 0.7, np.pi, 0.5]), "hvs": np.zeros((0, 4)), "posts": POSTS_XY.copy(),
+                   "divider": walls}
+    planner.reset(observation, 0)
+    planner.act(observation)
+    np.testing.assert_array_equal(seen[0], posts_with_walls(POSTS_XY, walls))

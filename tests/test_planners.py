@@ -367,7 +367,7 @@ def test_the_divider_reaches_the_shield_and_the_guidance_where_the_world_has_it(
     """With walls in the observation the shield is called with them and the guidance reads each
     wall as posts along it; without, the shield is called as before and the posts alone."""
     from highway_uturn.geometry import divider_segments
-    from planners.diffusion_planner import WALL_POST_SPACING, guidance_posts
+    from planners.base import WALL_POST_SPACING, posts_with_walls
 
     class Walls(_RecordingShield):
         def __call__(self, ego, hvs, posts, u_nom, **walls):
@@ -383,8 +383,8 @@ def test_the_divider_reaches_the_shield_and_the_guidance_where_the_world_has_it(
     np.testing.assert_array_equal(shield.walls["divider"], walls)
     planner.act(observation())
     assert shield.walls == {}
-    points = guidance_posts(POSTS_XY, walls)
+    points = posts_with_walls(POSTS_XY, walls)
     assert len(points) > len(POSTS_XY) and np.all(np.abs(points[:, 1]) < 1e-12)
     west = np.sort(points[(points[:, 0] <= 0.0)][:, 0])
     assert np.diff(west).max() <= WALL_POST_SPACING + 1e-9 and west.min() == -9.0
-    np.testing.assert_array_equal(guidance_posts(POSTS_XY, np.zeros((0, 2, 2))), POSTS_XY)
+    np.testing.assert_array_equal(posts_with_walls(POSTS_XY, np.zeros((0, 2, 2))), POSTS_XY)
