@@ -77,11 +77,13 @@ def waiting_run(seed: int, options: Mapping[str, Any], wait_x: float | None = No
     return np.array(evs), np.array(hvs), np.array(controls)
 
 
-def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray, posts: np.ndarray) -> int | None:
+def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray, posts: np.ndarray,
+                          divider: np.ndarray | None = None) -> int | None:
     """The first step of the wait ``evs (T+1, 4)`` (controls ``waits (T, 2)``, HVs ``hvs (T+1,
     M, 4)``) from which a scripted U-turn at one of :data:`CRUISE_SPEEDS` reaches and holds the
     target state before the episode ends with every control of the wait before it and of the
-    turn accepted by the backup-verified shield; ``None`` when there is none."""
+    turn accepted by the backup-verified shield (among ``posts (P, 2)`` and the ``divider``'s
+    walls ``(W, 2, 2)``); ``None`` when there is none."""
     from highway_uturn.constants import SUCCESS_HOLD_STEPS
     from highway_uturn.task import in_target_state
     from planners.scripted import UTurnFeedbackController
@@ -97,9 +99,10 @@ def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray, p
                 continue
             end = t0 + int(np.argmax(held == SUCCESS_HOLD_STEPS)) + SUCCESS_HOLD_STEPS  # success reached
             turning.reset()
-            if all(turning(states[k], hvs[t0 + k], posts, controls[k]).source == "proposed" for k in range(end - t0)):
+            if all(turning(states[k], hvs[t0 + k], posts, controls[k], divider).source == "proposed"
+                   for k in range(end - t0)):
                 return t0
-        if waiting(evs[t0], hvs[t0], posts, waits[t0]).source != "proposed":
+        if waiting(evs[t0], hvs[t0], posts, waits[t0], divider).source != "proposed":
             return None  # the wait itself is refused from here on
     return None
 
@@ -109,10 +112,13 @@ def explain_trial(seed: int, options: Mapping[str, Any], wait_points: Sequence[f
     """``missed_turn`` (with the earliest certified start) or ``no_certified_turn`` for the
     scenario of ``seed`` and ``options`` (module docstring)."""
     from highway_uturn.constants import DT, POSTS_XY
+    from highway_uturn.geometry import divider_segments
 
+    solid = dict(options).get("config", {}).get("divider") == "solid"
+    divider = divider_segments(POSTS_XY) if solid else None  # the world's walls (highway_uturn.env)
     for wait_x in wait_points:
         evs, hvs, waits = waiting_run(seed, options, wait_x)
-        step = earliest_backup_start(evs, hvs, waits, POSTS_XY)
+        step = earliest_backup_start(evs, hvs, waits, POSTS_XY, divider)
         if step is not None:
             return Explanation("missed_turn", round(step * DT, 3), "start" if wait_x is None else f"x = {wait_x:g}")
     return Explanation("no_certified_turn")
@@ -145,7 +151,10 @@ def explain_results(out: Path, grid: str = "default", wait_points: Sequence[floa
             found = Explanation("other", reason="the trial is not in the sidecar's plan (another master seed?)")
         else:
             trial = plan[(row["config"], row["trial"])]
-            found = explain_trial(trial.seed, trial.reset_options(grid), wait_points)
+            options = trial.reset_options(grid)
+            if settings.get("divider") is not None:  # the world the benchmark ran in
+                options["config"] = {**options.get("config", {}), "divider": settings["divider"]}
+            found = explain_trial(trial.seed, options, wait_points)
         record = {"planner": row["planner"], "config": row["config"], "trial": row["trial"], "seed": row["seed"],
                   "class": found.kind, "earliest_start_s": "" if found.earliest_start_s is None else found.earliest_start_s,
                   "wait": found.wait, "reason": found.reason}
