@@ -105,26 +105,33 @@ def wall_points(segments: np.ndarray, spacing: float) -> np.ndarray:
     return np.concatenate(points) if points else np.zeros((0, 2))
 
 
-def _segment_distance(point: tuple[Any, Any], segments: Any, xp: Any) -> Any:
-    """Distance (m) from ``point`` (``(px, py)``, each ``(...)``) to each of ``segments (S, 2,
-    2)``: ``(..., S)``."""
+def nearest_segment_points(px: Any, py: Any, segments: Any, xp: Any = np) -> tuple[Any, Any]:
+    """The point of each of ``segments (S, 2, 2)`` nearest to the points ``(px, py)`` (each
+    ``(...)``), as ``(qx, qy)``, each ``(..., S)`` (m); ``xp`` numpy or jax.numpy."""
     ax, ay = segments[:, 0, 0], segments[:, 0, 1]
     dx, dy = segments[:, 1, 0] - ax, segments[:, 1, 1] - ay
-    px, py = point[0][..., None] - ax, point[1][..., None] - ay
-    t = xp.clip((px * dx + py * dy) / xp.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
-    return xp.sqrt((px - t * dx) ** 2 + (py - t * dy) ** 2)
+    rx, ry = px[..., None] - ax, py[..., None] - ay
+    t = xp.clip((rx * dx + ry * dy) / xp.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+    return ax + t * dx, ay + t * dy
+
+
+def segment_distance(px: Any, py: Any, segments: Any, xp: Any = np) -> Any:
+    """Distance (m) from the points ``(px, py)`` (each ``(...)``) to each of ``segments (S, 2,
+    2)``: ``(..., S)``."""
+    qx, qy = nearest_segment_points(px, py, segments, xp)
+    return xp.sqrt((px[..., None] - qx) ** 2 + (py[..., None] - qy) ** 2)
 
 
 def divider_clearance_point(ego: Any, segments: Any, xp: Any = np) -> Any:
     """Paper's clearance to each wall ``(..., S)``: centre distance − 0.4 m, as to a post."""
-    return _segment_distance((ego[..., 0], ego[..., 1]), segments, xp) - POINT_MODEL_POST_RADIUS
+    return segment_distance(ego[..., 0], ego[..., 1], segments, xp) - POINT_MODEL_POST_RADIUS
 
 
 def divider_clearance_footprint(ego: Any, segments: Any, xp: Any = np) -> Any:
     """Dual-circle clearance to each wall ``(..., S)``: min over the EV's 2 circles of distance −
     0.4 m, as to a post (a wall is a post swept along its segment)."""
     front, rear = _centre_components(ego, xp)
-    return xp.minimum(_segment_distance(front, segments, xp), _segment_distance(rear, segments, xp)) \
+    return xp.minimum(segment_distance(*front, segments, xp), segment_distance(*rear, segments, xp)) \
         - FOOTPRINT_POST_RADIUS
 
 

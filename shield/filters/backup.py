@@ -55,7 +55,7 @@ from highway_uturn.constants import (
     POST_RADIUS,
     SPEED_MAX,
 )
-from highway_uturn.geometry import circle_centres
+from highway_uturn.geometry import circle_centres, segment_distance
 from highway_uturn.kinematics import held_control_flow
 from shield.filters.base import ShieldResult, intervened
 from shield.values.lane import DEFAULT_BAND, LaneBand, lane_sign
@@ -189,11 +189,7 @@ RUN_HORIZON = 1e4  # s: how long a straight run at top speed is followed (for ev
 
 def _wall_distance(px: jax.Array, py: jax.Array, walls: jax.Array) -> jax.Array:
     """Distance (m) from points ``(...)`` to the nearest of ``walls (W, 2, 2)`` (segments)."""
-    ax, ay = walls[:, 0, 0], walls[:, 0, 1]
-    dx, dy = walls[:, 1, 0] - ax, walls[:, 1, 1] - ay
-    rx, ry = px[..., None] - ax, py[..., None] - ay
-    t = jnp.clip((rx * dx + ry * dy) / jnp.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
-    return jnp.min(jnp.sqrt((rx - t * dx) ** 2 + (ry - t * dy) ** 2), axis=-1)
+    return jnp.min(segment_distance(px, py, walls, jnp), axis=-1)
 
 
 def _ray_wall_distance(px: jax.Array, py: jax.Array, cos: jax.Array, sin: jax.Array, walls: jax.Array) -> jax.Array:

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX
+from highway_uturn.geometry import nearest_segment_points
 from shield.filters.base import ShieldResult, intervened
 from shield.filters.constraints import constraint_terms, critical_constraint
 from shield.values.control import box_maximiser
@@ -419,9 +420,7 @@ class SafetyFilter:
 def nearest_wall_points(ego: np.ndarray, divider: Any) -> np.ndarray:
     """``(W, 2)``: the point of each wall of ``divider (W, 2, 2)`` nearest the EV's centre."""
     walls = np.asarray(divider, dtype=float).reshape(-1, 2, 2)
-    start, direction = walls[:, 0], walls[:, 1] - walls[:, 0]
-    t = np.clip(np.sum((ego[:2] - start) * direction, axis=1) / np.maximum(np.sum(direction**2, axis=1), 1e-12), 0, 1)
-    return start + t[:, None] * direction
+    return np.stack(nearest_segment_points(np.asarray(ego[0]), np.asarray(ego[1]), walls), axis=-1)
 
 
 def _checked_world(ego: Any, hvs: Any, posts: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
