@@ -24,7 +24,7 @@ from planners.base import PlanRecord, posts_with_walls, read_divider, read_obser
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import (DenoiseResult, DenoiseTrace, DiffusionConfig, cold_start, make_denoiser,
                                 to_normalised, warm_start)
-from shield.filters.base import Shield
+from shield.filters.base import Shield, call_shield
 
 
 def unicycle_rollout(x0: jax.Array, controls: jax.Array) -> jax.Array:
@@ -263,9 +263,7 @@ class DiffusionPlanner:
         shielded = None
         action = nominal[0].copy()
         if self.shield is not None:
-            # All posts: a shield picks the ones it needs; the walls only where the world has them.
-            walls = {"divider": divider} if len(divider) else {}
-            shielded = self.shield(ego, hvs, posts, action, **walls)
+            shielded = call_shield(self.shield, ego, hvs, posts, action, divider)  # all posts: it picks its own
             action = np.asarray(shielded.control, dtype=float).copy()
         t_end = time.perf_counter()
         record = PlanRecord(

@@ -15,7 +15,7 @@ import gymnasium
 import numpy as np
 
 from highway_uturn.constants import EV_CONTROL_BOX
-from shield.filters.base import Shield
+from shield.filters.base import Shield, call_shield
 
 SHIELDS = ("backup", "cbvf")
 
@@ -40,16 +40,6 @@ def make_shield(name: str, grid: str = "default", game: str | None = None) -> Sh
 
         return SafetyFilter.from_value_functions(load_value_functions(grid, game="paper" if game is None else game))
     raise ValueError(f"unknown shield {name!r}; choose one of {SHIELDS} or pass a shield.Shield")
-
-
-def call_shield(shield: Shield, observation: Any, u_nom: Any) -> Any:
-    """``shield`` on the state of ``observation`` (a ``uturn-v0`` observation dict), with the
-    divider's walls where the world has them (so a shield written without walls still serves the
-    world of posts)."""
-    divider = observation.get("divider")
-    if divider is not None and np.size(divider):
-        return shield(observation["ego"], observation["hvs"], observation["posts"], u_nom, divider=divider)
-    return shield(observation["ego"], observation["hvs"], observation["posts"], u_nom)
 
 
 class ShieldWrapper(gymnasium.ActionWrapper, gymnasium.utils.RecordConstructorArgs):
@@ -90,7 +80,8 @@ class ShieldWrapper(gymnasium.ActionWrapper, gymnasium.utils.RecordConstructorAr
             raise ValueError("call reset() before step()")
         nominal = np.asarray(action, dtype=float).reshape(2)
         observation = self._observation
-        self._last = call_shield(self.shield, observation, self._physical(nominal))
+        self._last = call_shield(self.shield, observation["ego"], observation["hvs"], observation["posts"],
+                                 self._physical(nominal), observation.get("divider"))
         return self._in_action_units(np.asarray(self._last.control, dtype=float))
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:

@@ -63,3 +63,11 @@ class Shield(Protocol):
 
     def __call__(self, ego: Any, hvs: Any, posts: Any, u_nom: Any, divider: Any = None) -> ShieldResult:
         """The control to execute instead of ``u_nom (2,)`` at this state."""
+
+
+def call_shield(shield: Shield, ego: Any, hvs: Any, posts: Any, u_nom: Any, divider: Any = None) -> ShieldResult:
+    """``shield`` at this state, given the divider's walls only where there are some, so that a
+    shield written without the keyword still serves the world of posts alone."""
+    if divider is not None and np.size(divider):
+        return shield(ego, hvs, posts, u_nom, divider=divider)
+    return shield(ego, hvs, posts, u_nom)
