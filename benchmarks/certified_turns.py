@@ -122,8 +122,8 @@ def main() -> None:
         if args.certificate == "backup":
             starts = []
             for wait_x in args.wait_x:
-                evs, hvs, waits = waiting_run(trial.seed, trial.reset_options(args.grid), wait_x)
-                step = earliest_backup_start(evs, hvs, waits, POSTS_XY)
+                evs, hvs, waits, divider = waiting_run(trial.seed, trial.reset_options(args.grid), wait_x)
+                step = earliest_backup_start(evs, hvs, waits, POSTS_XY, divider)
                 starts.append(f"wait at {'start' if wait_x is None else f'x = {wait_x:g}'}: "
                               f"{'-' if step is None else f'{step * DT:.1f} s'}")
                 if step is not None:
@@ -131,7 +131,7 @@ def main() -> None:
             found = {0.0: step}
             text = "; ".join(starts)
         else:
-            evs, hvs, _ = waiting_run(trial.seed, trial.reset_options(args.grid))
+            evs, hvs, _, _ = waiting_run(trial.seed, trial.reset_options(args.grid))
             found = earliest_certified_start(vfs, evs, hvs, deltas)
             text = ", ".join(f"δ {d:g}: {'-' if s is None else f'{s * DT:.1f} s'}" for d, s in found.items())
         for delta, step in found.items():

@@ -47,9 +47,9 @@ class Explanation:
 
 
 def waiting_run(seed: int, options: Mapping[str, Any], wait_x: float | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """EV states ``(T+1, 4)`` while it brakes and waits, the HV states ``(T+1, M, 4)`` and the
-    EV's controls ``(T, 2)``. ``wait_x`` (m): first roll west at the start speed and brake so
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """EV states ``(T+1, 4)`` while it brakes and waits, the HV states ``(T+1, M, 4)``, the
+    EV's controls ``(T, 2)`` and the world's divider walls ``(W, 2, 2)`` (none with posts alone). ``wait_x`` (m): first roll west at the start speed and brake so
     as to stop near it (the braking law stops ``v / SPEED_GAIN`` further on); ``None``: brake
     at once."""
     import gymnasium
@@ -74,7 +74,7 @@ def waiting_run(seed: int, options: Mapping[str, Any], wait_x: float | None = No
             hvs.append(observation["hvs"])
     finally:
         env.close()
-    return np.array(evs), np.array(hvs), np.array(controls)
+    return np.array(evs), np.array(hvs), np.array(controls), np.array(observation["divider"])
 
 
 def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray, posts: np.ndarray,
@@ -112,12 +112,9 @@ def explain_trial(seed: int, options: Mapping[str, Any], wait_points: Sequence[f
     """``missed_turn`` (with the earliest certified start) or ``no_certified_turn`` for the
     scenario of ``seed`` and ``options`` (module docstring)."""
     from highway_uturn.constants import DT, POSTS_XY
-    from highway_uturn.geometry import divider_segments
 
-    solid = dict(options).get("config", {}).get("divider") == "solid"
-    divider = divider_segments(POSTS_XY) if solid else None  # the world's walls (highway_uturn.env)
     for wait_x in wait_points:
-        evs, hvs, waits = waiting_run(seed, options, wait_x)
+        evs, hvs, waits, divider = waiting_run(seed, options, wait_x)
         step = earliest_backup_start(evs, hvs, waits, POSTS_XY, divider)
         if step is not None:
             return Explanation("missed_turn", round(step * DT, 3), "start" if wait_x is None else f"x = {wait_x:g}")
@@ -129,7 +126,7 @@ def explain_results(out: Path, grid: str = "default", wait_points: Sequence[floa
     """Classify every non-success of the results in ``out`` into ``out/explain.csv`` (resuming
     one left unfinished) and return the counts per class."""
     from dualshield.results import ResultsFile, read_sidecar
-    from dualshield.trials import trial_plan
+    from dualshield.trials import trial_plan, with_env_config
 
     out = Path(out)
     rows = ResultsFile(out).read()
@@ -153,7 +150,7 @@ def explain_results(out: Path, grid: str = "default", wait_points: Sequence[floa
             trial = plan[(row["config"], row["trial"])]
             options = trial.reset_options(grid)
             if settings.get("divider") is not None:  # the world the benchmark ran in
-                options["config"] = {**options.get("config", {}), "divider": settings["divider"]}
+                options = with_env_config(options, divider=settings["divider"])
             found = explain_trial(trial.seed, options, wait_points)
         record = {"planner": row["planner"], "config": row["config"], "trial": row["trial"], "seed": row["seed"],
                   "class": found.kind, "earliest_start_s": "" if found.earliest_start_s is None else found.earliest_start_s,

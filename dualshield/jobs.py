@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from dualshield.results import ResultsFile, locked, parameter_column, trial_row, write_sidecar
-from dualshield.trials import ADVERSARIES, Trial
+from dualshield.trials import ADVERSARIES, Trial, with_env_config
 
 TABLE_FILE = "table.md"
 
@@ -156,7 +156,7 @@ def _run_trial(job: Job) -> dict[str, Any]:
         planners[name] = make_planner(trial.planner, params=params, **_WORKER["options"])
     options = trial.reset_options(_WORKER["options"].get("grid") or "default")
     if job.world:
-        options["config"] = {**options.get("config", {}), **dict(job.world)}
+        options = with_env_config(options, **dict(job.world))
     started = time.perf_counter()
     log = run_episode(planners[name], trial.seed, options)
     row = trial_row(trial, log.hv_modes, log.metrics(), time.perf_counter() - started)

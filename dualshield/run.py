@@ -98,7 +98,7 @@ def main(args: argparse.Namespace) -> int:
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.episode import run_episode
-    from dualshield.trials import scenario_options
+    from dualshield.trials import scenario_options, with_env_config
     from dualshield.video import FrameRecorder, write_video
     from planners.registry import make_planner
 
@@ -107,7 +107,7 @@ def main(args: argparse.Namespace) -> int:
     else:
         seed, options = (0 if args.seed is None else args.seed), scenario_options(args.hv_modes, args.grid)
     if args.divider is not None:
-        options["config"] = {**options.get("config", {}), "divider": args.divider}
+        options = with_env_config(options, divider=args.divider)
     planner = make_planner(args.planner, grid=args.grid, game=args.game, t_hj=args.t_hj, n_samples=args.samples)
     env = gymnasium.make("uturn-v0", render_mode="rgb_array")
     recorder = FrameRecorder(_contours(env, args) if args.contours else None)
@@ -136,14 +136,12 @@ def main(args: argparse.Namespace) -> int:
 def _contours(env, args: argparse.Namespace):
     """The frame recorder's value field of ``--game`` on ``--grid``, over the rendered view."""
     from dualshield.video import value_field
+    from highway_uturn.rendering import Camera
     from shield import load_value_functions
 
-    config = env.unwrapped.config
-    half_width = config["screen_width"] / config["scaling"] / 2
-    half_height = config["screen_height"] / config["scaling"] / 2
-    cx, cy = config["camera_center"]
+    x_min, x_max, y_min, y_max = Camera.from_config(env.unwrapped.config).extent
     vfs = load_value_functions(args.grid, game=args.game, t_hj=args.t_hj)
-    return value_field(vfs, (cx - half_width, cx + half_width), (cy - half_height, cy + half_height))
+    return value_field(vfs, (x_min, x_max), (y_min, y_max))
 
 
 def _trial_scenario(config: int, trial: int, master_seed: int, grid: str) -> tuple[int, dict]:

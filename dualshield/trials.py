@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 import gymnasium
 import numpy as np
@@ -54,6 +54,12 @@ class Trial:
         """``env.reset`` options of this trial (the worst-case adversary plays on ``grid``)."""
         modes = None if self.suite == PAPER_SUITE else [self.suite] * HV_COUNT
         return {"hv_speeds": list(self.hv_speeds), "hv_x": list(self.hv_x), **scenario_options(modes, grid)}
+
+
+def with_env_config(options: Mapping[str, Any], **config: Any) -> dict[str, Any]:
+    """``env.reset`` ``options`` with ``config`` merged into their ``"config"`` (the world's
+    settings, e.g. ``divider="solid"``); the others as they are."""
+    return {**options, "config": {**options.get("config", {}), **config}}
 
 
 def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[str, Any]:
