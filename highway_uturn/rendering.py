@@ -153,6 +153,21 @@ class Camera:
     width: int
     height: int
 
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> "Camera":
+        """The camera of a ``uturn-v0`` config (``camera_center``, ``scaling``, the frame size)."""
+        return cls(center=(float(config["camera_center"][0]), float(config["camera_center"][1])),
+                   scaling=float(config["scaling"]), width=int(config["screen_width"]),
+                   height=int(config["screen_height"]))
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """The frame's world extent ``(x_min, x_max, y_min, y_max)`` (m), as matplotlib's
+        ``imshow(extent=...)`` takes it."""
+        half_width, half_height = self.width / 2 / self.scaling, self.height / 2 / self.scaling
+        cx, cy = self.center
+        return cx - half_width, cx + half_width, cy - half_height, cy + half_height
+
     def to_px(self, xy: np.ndarray) -> np.ndarray:
         """``(..., 2)`` world points (m) to float pixel coordinates (x right, y down)."""
         xy = np.asarray(xy, dtype=float)
@@ -182,13 +197,7 @@ class UTurnRenderer:
 
     @classmethod
     def from_config(cls, config: Mapping[str, Any]) -> UTurnRenderer:
-        camera = Camera(
-            center=(float(config["camera_center"][0]), float(config["camera_center"][1])),
-            scaling=float(config["scaling"]),
-            width=int(config["screen_width"]),
-            height=int(config["screen_height"]),
-        )
-        return cls(camera, show_hud=bool(config.get("show_hud", True)))
+        return cls(Camera.from_config(config), show_hud=bool(config.get("show_hud", True)))
 
     # --- the frame ---------------------------------------------------------------------
     def render(
