@@ -44,6 +44,15 @@ def _instance(rng, k):
     return rows, rhs, u_nom
 
 
+def _assert_exact(solution, rows, rhs, u_nom):
+    """``solution`` is solved and equals the independent exact solve, which it returns."""
+    assert solution.solved, solution.status
+    z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
+    np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-7)
+    np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-8, rtol=1e-9)
+    return z_exact
+
+
 @pytest.mark.parametrize("k", [1, 3, 5])
 def test_piqp_matches_exact_solver(k):
     rng = np.random.default_rng(k)
@@ -52,10 +61,7 @@ def test_piqp_matches_exact_solver(k):
     for _ in range(150):
         rows, rhs, u_nom = _instance(rng, k)
         solution = qp.solve(rows, rhs, u_nom)
-        assert solution.solved, solution.status
-        z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
-        np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-7)
-        np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-8, rtol=1e-9)
+        z_exact = _assert_exact(solution, rows, rhs, u_nom)
         # PIQP's own answer is kept exactly when it needs no slack, and polished otherwise
         if solution.z[2] <= POLISH_ABOVE_SLACK:
             assert solution.polish == "none"
@@ -134,11 +140,7 @@ def test_iteration_limit_answers_match_exact_solver(k):
     qp = CBVFQP(DEFAULT_C_EPS, max_iter=2)
     for _ in range(40):
         rows, rhs, u_nom = _instance(rng, k)
-        solution = qp.solve(rows, rhs, u_nom)
-        assert solution.solved, solution.status
-        z_exact = exact_qp(u_nom, rows, rhs, LOW, HIGH, DEFAULT_C_EPS)
-        np.testing.assert_allclose(solution.z[:2], z_exact[:2], atol=1e-7)
-        np.testing.assert_allclose(solution.z[2], z_exact[2], atol=1e-8, rtol=1e-9)
+        _assert_exact(qp.solve(rows, rhs, u_nom), rows, rhs, u_nom)
 
 
 def test_unsolved_only_when_the_exact_solve_fails_too(monkeypatch):
