@@ -21,6 +21,7 @@ approach from the west. See ``docs/environment.md`` for the full description; in
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from collections.abc import Mapping, Sequence
@@ -131,9 +132,7 @@ class UTurnEnv(AbstractEnv):
     def divider(self) -> np.ndarray:
         """The divider's walls ``(S, 2, 2)`` (m): the rows of posts joined in the ``"solid"``
         world, none (``(0, 2, 2)``) in the ``"posts"`` one."""
-        if self.config["divider"] == "solid":
-            return geometry.divider_segments(POSTS_XY)
-        return np.zeros((0, 2, 2))
+        return _divider_walls(self.config["divider"])
 
     @property
     def substeps(self) -> int:
@@ -411,6 +410,14 @@ def make_env(config: dict | None = None, render_mode: str | None = None, **kwarg
     """
     check_render_mode(render_mode)
     return UTurnEnv(config=config, render_mode=render_mode, **kwargs)
+
+
+@functools.lru_cache(maxsize=None)
+def _divider_walls(divider: str) -> np.ndarray:
+    """The walls ``(S, 2, 2)`` of ``config["divider"]``, read-only (every step reads them)."""
+    walls = geometry.divider_segments(POSTS_XY) if divider == "solid" else np.zeros((0, 2, 2))
+    walls.setflags(write=False)
+    return walls
 
 
 def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
