@@ -154,14 +154,14 @@ def run_benchmark(
         "master_seed": master_seed,
         "planner_options": planner_options,
     }
-    world: tuple[tuple[str, Any], ...] = ()
-    if divider is not None:
-        from highway_uturn.constants import DIVIDER_MODES
+    from highway_uturn.constants import DIVIDER_MODES
+    from highway_uturn.env import UTurnEnv
 
-        if divider not in DIVIDER_MODES:
-            raise ValueError(f"divider must be one of {DIVIDER_MODES}, got {divider!r}")
-        settings["divider"] = divider
-        world = (("divider", divider),)
+    divider = UTurnEnv.default_config()["divider"] if divider is None else divider
+    if divider not in DIVIDER_MODES:
+        raise ValueError(f"divider must be one of {DIVIDER_MODES}, got {divider!r}")
+    settings["divider"] = divider  # recorded, so that explain replays the same world
+    world: tuple[tuple[str, Any], ...] = (("divider", divider),)
     plan = trial_plan(planners, configs, trials, master_seed, suite)
     return run_jobs(
         [Job(trial, world=world) for trial in plan], out, settings, planner_options, workers=workers,

@@ -33,6 +33,7 @@ from dualshield.results import EXPLAIN_COLUMNS, EXPLAIN_FILE, count_classes, rea
 
 WAIT_POINTS: tuple[float | None, ...] = (None, 1.5, 1.0)  # None: brake at the start; else x (m) to roll west to
 CRUISE_SPEEDS = (0.5, 1.0, 1.5, 2.0, 3.0)  # m/s after the turn: the goal's 0.5 and faster
+LEGACY_DIVIDER = "posts"  # the world of a results file that does not record its divider (before issue 32)
 
 
 @dataclass(frozen=True)
@@ -149,8 +150,8 @@ def explain_results(out: Path, grid: str = "default", wait_points: Sequence[floa
         else:
             trial = plan[(row["config"], row["trial"])]
             options = trial.reset_options(grid)
-            if settings.get("divider") is not None:  # the world the benchmark ran in
-                options = with_env_config(options, divider=settings["divider"])
+            # The world the benchmark ran in; results without the key predate the solid default.
+            options = with_env_config(options, divider=settings.get("divider", LEGACY_DIVIDER))
             found = explain_trial(trial.seed, options, wait_points)
         record = {"planner": row["planner"], "config": row["config"], "trial": row["trial"], "seed": row["seed"],
                   "class": found.kind, "earliest_start_s": "" if found.earliest_start_s is None else found.earliest_start_s,

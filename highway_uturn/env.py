@@ -48,15 +48,13 @@ from highway_uturn.constants import (
     SPEED_MAX,
     SPEED_MIN,
     VEHICLE_LENGTH,
-    Y_MAX,
-    Y_MIN,
 )
 from highway_uturn.kinematics import wrap_angle
 from highway_uturn.rendering import Polyline, ScalarField, UTurnRenderer
 from highway_uturn.road import LOWER_LANE_INDEX, UTurnRoad, make_divider, make_network, make_posts
 from highway_uturn.spaces import UnicycleAction, UTurnObservation
-from highway_uturn.task import completion_time, in_target_state, success_onset
-from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, half_extent, make_hv, plan_period
+from highway_uturn.task import completion_time, in_target_state, off_road, success_onset
+from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, make_hv, plan_period
 
 OPTION_KEYS = ("hv_speeds", "hv_x", "hv_modes", "hv_policies", "ev_state", "config")
 REWARD_KEYS = ("progress_reward", "target_reward", "collision_reward", "off_road_reward")
@@ -94,9 +92,8 @@ class UTurnEnv(AbstractEnv):
                 "policy_frequency": round(1 / DT),
                 "episode_steps": EPISODE_STEPS,
                 # "solid": adjacent posts of each row joined by a wall (the opening the only way
-                # across); "posts": the posts alone, 1 m apart (the permissive world). The default
-                # becomes "solid" once every planner sees the divider (issue 32).
-                "divider": "posts",
+                # across); "posts": the posts alone, 1 m apart (the permissive world).
+                "divider": "solid",
                 # Defaults for the HVs, overridden by reset options; None = drawn per reset.
                 "hv_modes": None,
                 "hv_policies": None,
@@ -226,6 +223,7 @@ class UTurnEnv(AbstractEnv):
         self._step_count = 0
         self._in_target = [bool(in_target_state(ev.state))]
         self._onset: int | None = None
+        self._left_road = False
         self._collided_with: str | None = None
         self._hv_collisions: list[str] = []
         self._last_control = np.zeros(2)
@@ -246,6 +244,7 @@ class UTurnEnv(AbstractEnv):
         self.time = self._step_count * DT
         ev_state = self.vehicle.state
         self._in_target.append(bool(in_target_state(ev_state)))
+        self._left_road = self._left_road or self._off_road()
         if self._onset is None:
             self._onset = success_onset(self._in_target)
         self._last_rewards = self._rewards_from(potential_before, ev_state)
@@ -296,9 +295,7 @@ class UTurnEnv(AbstractEnv):
 
     def _off_road(self) -> bool:
         """Whether a corner of the EV's rectangle is outside ``[Y_MIN, Y_MAX]``."""
-        ev = self.vehicle
-        reach = half_extent(ev.LENGTH, ev.WIDTH, ev.heading)
-        return bool(ev.position[1] + reach > Y_MAX or ev.position[1] - reach < Y_MIN)
+        return bool(off_road(self.vehicle.state))
 
     def _is_terminated(self) -> bool:
         return self._collided_with is not None
@@ -319,8 +316,9 @@ class UTurnEnv(AbstractEnv):
 
     @property
     def success(self) -> bool:
-        """The paper's success over the episode so far: 5 steps in the target state, no collision."""
-        return self._onset is not None and self._collided_with is None
+        """The paper's success over the episode so far: 5 steps in the target state, no collision,
+        and (ours) the road never left."""
+        return self._onset is not None and self._collided_with is None and not self._left_road
 
     def _info(self, obs: dict, action: Any = None) -> dict:
         ev_state = obs["ego"]

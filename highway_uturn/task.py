@@ -1,7 +1,9 @@
 """The task's success criterion (paper §IV-C, spec §6), shared by the environment and the metrics.
 
 The EV succeeds when it enters the target lane-keeping state and stays in it for
-``SUCCESS_HOLD_STEPS`` consecutive steps; the completion time is the onset of that period.
+``SUCCESS_HOLD_STEPS`` consecutive steps, without a collision and without having left the road
+(a corner of its rectangle beyond ``[Y_MIN, Y_MAX]``); the completion time is the onset of that
+period.
 """
 
 from __future__ import annotations
@@ -15,6 +17,10 @@ from highway_uturn.constants import (
     SUCCESS_HOLD_STEPS,
     SUCCESS_LATERAL_TOL,
     SUCCESS_MIN_SPEED,
+    VEHICLE_LENGTH,
+    VEHICLE_WIDTH,
+    Y_MAX,
+    Y_MIN,
 )
 from highway_uturn.kinematics import wrap_angle
 
@@ -51,3 +57,11 @@ def success_onset(in_target: np.ndarray, hold_steps: int = SUCCESS_HOLD_STEPS) -
 def completion_time(onset: int | None, dt: float = DT) -> float:
     """Completion time (s) of a success onset index, NaN when there is none."""
     return float("nan") if onset is None else onset * dt
+
+
+def off_road(state: np.ndarray) -> np.ndarray:
+    """Whether a corner of the EV's rectangle at states ``(..., 4)`` is outside ``[Y_MIN, Y_MAX]``
+    (bool ``(...)``)."""
+    state = np.asarray(state, dtype=float)
+    reach = VEHICLE_LENGTH / 2 * np.abs(np.sin(state[..., 2])) + VEHICLE_WIDTH / 2 * np.abs(np.cos(state[..., 2]))
+    return (state[..., 1] + reach > Y_MAX) | (state[..., 1] - reach < Y_MIN)

@@ -21,6 +21,7 @@ from highway_uturn.constants import DT, EV_CONTROL_BOX, SPEED_MAX, SPEED_MIN
 from highway_uturn.geometry import nearest_posts
 from highway_uturn.kinematics import clip_control, effective_acceleration, speed_after, unicycle_flow, wrap_angle
 from planners.base import PlanRecord, posts_with_walls, read_divider, read_observation
+from planners.commit import CommitSettings, TurnCommitment, rollouts
 from planners.costs import CostWeights, Scene, WorldValuesFn, make_cost, predict_constant_velocity
 from planners.diffusion import (DenoiseResult, DenoiseTrace, DiffusionConfig, cold_start, make_denoiser,
                                 to_normalised, warm_start)
@@ -70,12 +71,17 @@ class PlannerOptions:
         proposal_speeds: cruise speeds (m/s) of the scripted U-turns started now that every
             denoising step costs as fixed candidates, with braking to a stop
             (:func:`planners.scripted.uturn_proposals`); ``()`` none.
+        commit: execute the proposals through the turn commitment stage
+            (:mod:`planners.commit`: wait until the shield certifies a turn's look-ahead, then
+            take it) instead of the diffusion's plan; ``None``: the diffusion's plan. Needs
+            proposals and a backup-verified shield.
     """
 
     guidance_posts: int = 4
     post_field_spacing: float = 0.2
     post_field_headings: int = 32
     proposal_speeds: tuple[float, ...] = ()
+    commit: CommitSettings | None = None
 
     def __post_init__(self) -> None:
         if self.guidance_posts < 0:
@@ -84,6 +90,8 @@ class PlannerOptions:
         if not all(SPEED_MIN < c <= SPEED_MAX for c in speeds):
             raise ValueError(f"proposal_speeds must lie in ({SPEED_MIN}, {SPEED_MAX}] m/s, got {self.proposal_speeds}")
         object.__setattr__(self, "proposal_speeds", speeds)
+        if self.commit is not None and not speeds:
+            raise ValueError("commit needs proposal_speeds: the turns it commits to")
         if not self.post_field_spacing > 0 or self.post_field_headings < 4:
             raise ValueError(
                 f"need post_field_spacing > 0 and post_field_headings >= 4, got "
@@ -144,6 +152,8 @@ class DiffusionPlanner:
             from planners.scripted import jitted_uturn_proposals
 
             self._proposals = jitted_uturn_proposals(config.horizon, options.proposal_speeds)
+        self.commitment = None if options.commit is None else TurnCommitment(shield, options.commit)
+        self._rollouts = rollouts(unicycle_rollout)
         self._key: jax.Array | None = None
         self._z_prev: jax.Array | None = None
         self._post_field: tuple[bytes, Any] | None = None  # (posts it was built for, field)
@@ -155,6 +165,8 @@ class DiffusionPlanner:
         self._z_prev = None
         if self.shield is not None:
             self.shield.reset()
+        if self.commitment is not None:
+            self.commitment.reset()
 
     def scene(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray) -> Scene:
         """The cost's view of the world: constant-velocity HVs, the posts (nearest ones, or all
@@ -260,15 +272,25 @@ class DiffusionPlanner:
         t_plan = time.perf_counter()
 
         nominal = np.asarray(result.controls, dtype=float)
+        states = np.asarray(result.states, dtype=float)
+        info: dict[str, Any] = {}
+        if self.commitment is not None:
+            proposal_states = np.asarray(self._rollouts(jnp.asarray(ego, jnp.float32), proposals))
+            row = self.commitment.choose(ego, hvs, posts, divider, proposal_states, states)
+            if row is not None:
+                nominal, states = np.asarray(proposals[row], dtype=float), proposal_states[row].astype(float)
+            info["commit_row"] = -1 if row is None else row  # -1: the diffusion's plan
         shielded = None
         action = nominal[0].copy()
         if self.shield is not None:
             shielded = call_shield(self.shield, ego, hvs, posts, action, divider)  # all posts: it picks its own
             action = np.asarray(shielded.control, dtype=float).copy()
+            if self.commitment is not None:
+                self.commitment.shielded(ego, shielded.source == "proposed")
         t_end = time.perf_counter()
         record = PlanRecord(
             nominal_controls=nominal,
-            nominal_states=np.asarray(result.states, dtype=float),
+            nominal_states=states,
             candidate_states=np.asarray(result.candidate_states, dtype=float),
             executed_control=action.copy(),
             shield=shielded,
@@ -279,6 +301,7 @@ class DiffusionPlanner:
                 "nominal_safety_margin": float(result.safety),
                 "step_cost": np.asarray(result.step_cost)[:n_steps],
                 "step_unsafe_share": np.asarray(result.step_unsafe_share)[:n_steps],
+                **info,
             },
         )
         return action, record

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from planners.commit import CommitSettings
 from planners.costs import CostWeights, WorldValuesFn
 from planners.diffusion import DiffusionConfig
 from planners.diffusion_planner import DiffusionPlanner, PlannerOptions
@@ -35,16 +36,23 @@ class Guidance:
             (:func:`planners.scripted.uturn_proposals`); ``()`` none (the paper's). Ours: behind
             a sound certificate the EV must wait and then take a gap within a step or two, and
             a sampler around a turn-now or wait-now guess finds neither reliably.
+        commit_lookahead, commit_stride: the turn commitment stage (:mod:`planners.commit`):
+            the EV waits until the shield certifies every ``commit_stride``-th state of a
+            proposal's first ``commit_lookahead`` steps (HVs at constant velocity), then takes
+            that turn; 0: off (the diffusion's plan is executed; the paper's).
     """
 
     post_field_spacing: float = 0.2
     post_field_headings: int = 32
     proposal_speeds: tuple[float, ...] = ()
+    commit_lookahead: int = 0
+    commit_stride: int = 4
 
     def options(self) -> PlannerOptions:
         """The diffusion planner's options for this guidance (checked there)."""
-        return PlannerOptions(post_field_spacing=self.post_field_spacing,
-                              post_field_headings=self.post_field_headings, proposal_speeds=self.proposal_speeds)
+        commit = CommitSettings(self.commit_lookahead, self.commit_stride) if self.commit_lookahead else None
+        return PlannerOptions(post_field_spacing=self.post_field_spacing, post_field_headings=self.post_field_headings,
+                              proposal_speeds=self.proposal_speeds, commit=commit)
 
 
 @dataclass(frozen=True)
@@ -129,7 +137,7 @@ LANE = DualShieldSettings(
     "lane",
     weights=CostWeights(gamma=100.0, safety_threshold=games.GAMES["lane"].value_margin, gamma_opening=50.0,
                         gamma_edge=50.0),
-    guidance=Guidance(proposal_speeds=(0.5, 1.0, 2.0, 3.0)),
+    guidance=Guidance(proposal_speeds=(0.5, 1.0, 2.0, 3.0), commit_lookahead=20, commit_stride=2),
     shield=BackupSettings(),
 )
 

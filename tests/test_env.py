@@ -161,7 +161,7 @@ def test_spaces_and_first_observation(env):
     assert env.action_space.high.tolist() == list(EV_CONTROL_BOX.high)
     assert set(obs) == {"ego", "hvs", "posts", "divider"}
     assert obs["ego"].shape == (4,) and obs["hvs"].shape == (HV_COUNT, 4) and obs["posts"].shape == (20, 2)
-    assert obs["divider"].shape == (0, 2, 2)  # the default world has the posts alone
+    assert obs["divider"].shape == (2, 2, 2)  # the default world: each post row joined by one wall
     assert all(a.dtype == np.float64 for a in obs.values())
     assert obs in env.observation_space
     expected_ev = EV_INITIAL_STATE.copy()

@@ -378,11 +378,14 @@ class BackupShield:
                 jnp.asarray(np.asarray(hvs, np.float32).reshape(-1, 4)),
                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), _walls(divider))
 
-    def certified(self, egos: Any, hvs: Any, posts: Any, divider: Any = None) -> np.ndarray:
-        """``(B,)``: whether some library manoeuvre is verified from each of ``egos (B, 4)``
-        among ``hvs (B, H, 4)``, ``posts (P, 2)`` and the ``divider``'s walls (the certificate's set)."""
+    def certified(self, egos: Any, hvs: Any, posts: Any, divider: Any = None,
+                  library: BackupLibrary | None = None) -> np.ndarray:
+        """``(B,)``: whether some manoeuvre of ``library`` (default: the shield's) is verified
+        from each of ``egos (B, 4)`` among ``hvs (B, H, 4)``, ``posts (P, 2)`` and the
+        ``divider``'s walls (the certificate's set)."""
+        library = self.library if library is None else library
         slack = certified_slack(jnp.asarray(np.asarray(egos, np.float32).reshape(-1, 4)),
-                                jnp.asarray(self.library.controls),
+                                jnp.asarray(library.controls),
                                 jnp.asarray(np.asarray(hvs, np.float32).reshape(len(egos), -1, 4)),
                                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps,
                                 _walls(divider))
