@@ -82,11 +82,11 @@ def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray, p
                           divider: np.ndarray | None = None) -> int | None:
     """The first step of the wait ``evs (T+1, 4)`` (controls ``waits (T, 2)``, HVs ``hvs (T+1,
     M, 4)``) from which a scripted U-turn at one of :data:`CRUISE_SPEEDS` reaches and holds the
-    target state before the episode ends with every control of the wait before it and of the
+    target state before the episode ends, on the road, with every control of the wait before it and of the
     turn accepted by the backup-verified shield (among ``posts (P, 2)`` and the ``divider``'s
     walls ``(W, 2, 2)``); ``None`` when there is none."""
     from highway_uturn.constants import SUCCESS_HOLD_STEPS
-    from highway_uturn.task import in_target_state
+    from highway_uturn.task import in_target_state, off_road
     from planners.scripted import UTurnFeedbackController
     from shield.filters.backup import BackupShield
 
@@ -99,6 +99,8 @@ def earliest_backup_start(evs: np.ndarray, hvs: np.ndarray, waits: np.ndarray, p
             if not (held == SUCCESS_HOLD_STEPS).any():
                 continue
             end = t0 + int(np.argmax(held == SUCCESS_HOLD_STEPS)) + SUCCESS_HOLD_STEPS  # success reached
+            if off_road(states[: end - t0 + 1]).any():
+                continue  # a run that leaves the road is no success
             turning.reset()
             if all(turning(states[k], hvs[t0 + k], posts, controls[k], divider).source == "proposed"
                    for k in range(end - t0)):

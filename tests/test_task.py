@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from highway_uturn.constants import DT, GOAL_STATE
-from highway_uturn.task import completion_time, in_target_state, success_onset
+from highway_uturn.constants import DT, GOAL_STATE, VEHICLE_LENGTH, VEHICLE_WIDTH, Y_MAX, Y_MIN
+from highway_uturn.task import completion_time, in_target_state, off_road, success_onset
 
 
 def test_target_state_tolerances():
@@ -43,3 +43,15 @@ def test_trajectory_that_merges_succeeds_at_its_onset():
 def test_hold_steps_must_be_positive():
     with pytest.raises(ValueError):
         success_onset([True], hold_steps=0)
+
+
+def test_off_road_is_any_corner_of_the_rectangle_beyond_the_road():
+    facing_west = Y_MAX - VEHICLE_WIDTH / 2  # the long side along the edge, touching it
+    states = np.array([
+        [0.0, facing_west - 1e-6, math.pi, 1.0],
+        [0.0, facing_west + 1e-6, math.pi, 1.0],
+        [0.0, Y_MIN + VEHICLE_WIDTH / 2 + 0.01, math.pi / 2, 1.0],  # facing north: the length reaches down
+        [0.0, Y_MIN + VEHICLE_LENGTH / 2 + 0.01, -math.pi / 2, 1.0],
+    ])
+    assert off_road(states).tolist() == [False, True, True, False]
+    assert off_road(states[0]).shape == ()
