@@ -22,7 +22,8 @@ Zero unsafe rollouts in ``n`` independent ones bound the violation rate ``p`` by
 ``1 − 1e-6``). Posts are not part of this check (one HV, no posts).
 
 :func:`reckless_nominal` is the nominal of the other check of the shield on its own
-(``benchmarks/reckless_shield.py``): one that crashes without it.
+(``benchmarks/reckless_shield.py``): one that crashes without it; :func:`lane_leaving_hv` is
+that check's HV that breaks the shield's model by leaving its lane.
 """
 
 from __future__ import annotations
@@ -99,6 +100,22 @@ def reckless_nominal(observation: dict) -> np.ndarray:
         return np.array([EV_CONTROL_BOX.w_max, 0.5])
     w = 2.0 * (GOAL_STATE[1] - y) - 2.0 * wrap_angle(theta)
     return np.array([np.clip(w, EV_CONTROL_BOX.w_min, EV_CONTROL_BOX.w_max), EV_CONTROL_BOX.a_max])
+
+
+LANE_LEAVING_TARGET_Y = -0.25  # m: hugging the divider, the body's edge 5 cm short of the centre line
+
+
+def lane_leaving_hv(hv_state: np.ndarray, ev_state: np.ndarray) -> tuple[float, float]:
+    """An HV caller policy (``uturn-v0``'s ``hv_policies``) that breaks the lane model: it keeps
+    its speed and steers for :data:`LANE_LEAVING_TARGET_Y` with too little heading damping, so it
+    overshoots onto the centre line, out of its band for a few seconds (at 1–2 m/s), and then
+    hugs the divider (``(w_h, a_h)``, clipped by the env to the HV box)."""
+    _, y, theta, _ = hv_state
+    w = 2.0 * (LANE_LEAVING_TARGET_Y - y) - wrap_angle(theta)
+    return float(np.clip(w, HV_CONTROL_BOX.w_min, HV_CONTROL_BOX.w_max)), 0.0
+
+
+lane_leaving_hv.name = "lane_leaving"
 
 
 def sample_states(vf: Any, n: int, delta: float, rng: np.random.Generator,

@@ -52,7 +52,9 @@ class ShieldWrapper(gymnasium.ActionWrapper, gymnasium.utils.RecordConstructorAr
         grid, game: the value functions of the ``"cbvf"`` shield.
 
     ``info`` of every step adds ``nominal_action`` and ``executed_action`` (in the action space's
-    units), ``shield_intervened``, ``shield_certified``, ``shield_slack``, ``shield_source``
+    units), ``shield_intervened``, ``shield_certified``, ``shield_slack``, ``shield_source``,
+    ``shield_hvs_out_of_lane`` (the indices of the HVs outside the shield's model,
+    ``ShieldResult.out_of_model``: a tuple, empty while every HV keeps its lane band)
     (:class:`shield.ShieldResult`) and ``cost``.
     """
 
@@ -97,6 +99,7 @@ class ShieldWrapper(gymnasium.ActionWrapper, gymnasium.utils.RecordConstructorAr
             "shield_certified": bool(result.certified),
             "shield_slack": float(result.slack),
             "shield_source": result.source,
+            "shield_hvs_out_of_lane": tuple(result.out_of_model),
             "cost": float(bool(info.get("collision", False))),
         }
         return observation, reward, terminated, truncated, info

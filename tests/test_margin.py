@@ -37,7 +37,7 @@ def test_samples_respect_the_margin(tiny_lane_value_functions):
 class _Blind:
     """A shield that passes the nominal through: no certificate at all."""
 
-    def __call__(self, ego, hvs, posts, u_nom):
+    def __call__(self, ego, hvs, posts, u_nom, divider=None):
         return type("R", (), {"control": np.asarray(u_nom, float)})()
 
 
@@ -50,7 +50,7 @@ def test_rollouts_detect_a_collision_and_the_shield_avoids_it(tiny_lane_value_fu
     ego, hv = np.array([6.0, LOWER_LANE_Y, math.pi, 3.0]), np.array([0.0, LOWER_LANE_Y, 0.0, 3.0])
 
     class _Throttle(_Blind):
-        def __call__(self, ego, hvs, posts, u_nom):
+        def __call__(self, ego, hvs, posts, u_nom, divider=None):
             return super().__call__(ego, hvs, posts, np.array([0.0, 1.0]))
 
     collided, clearance = rollout(_Throttle(), policy, ego, hv, 30, np.random.default_rng(0))

@@ -164,7 +164,7 @@ class _RecordingShield:
     def reset(self):
         self.resets += 1
 
-    def __call__(self, ego, hvs, posts, u_nom):
+    def __call__(self, ego, hvs, posts, u_nom, divider=None):
         self.calls.append((ego, hvs, posts, u_nom))
         return ShieldResult(np.array([0.0, -1.0]), np.asarray(u_nom), True, True, 0.0, "stand-in")
 

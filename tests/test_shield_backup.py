@@ -11,8 +11,8 @@ from highway_uturn.constants import (DT, EV_CONTROL_BOX, HV_CONTROL_BOX, LANE_WI
                                      VEHICLE_LENGTH, VEHICLE_WIDTH)
 from highway_uturn.geometry import hv_clearance_footprint, post_clearance_footprint
 from highway_uturn.kinematics import held_control_flow, unicycle_step
-from shield.filters.backup import BackupLibrary, BackupShield, braking_travel, throttle_travel
-from shield.values.lane import DEFAULT_BAND
+from shield.filters.backup import BackupLibrary, BackupShield, _fan_distance, braking_travel, throttle_travel
+from shield.values.lane import DEFAULT_BAND, out_of_band
 
 SMALL_LIBRARY = BackupLibrary.braking(holds=50, lead_holds=(0, 3, 8), n_yaw_rates=5)
 NO_POSTS = np.zeros((0, 2))
@@ -393,3 +393,60 @@ def test_a_straight_run_is_checked_against_the_walls_for_ever():
     assert got[0] == 0.0  # south across the west wall
     assert got[1] == pytest.approx(1.0, abs=1e-6)  # east along it, 1 m off
     assert got[2] == pytest.approx(0.5, abs=1e-6)  # west from beyond the east wall's end: 0.5 m off
+
+
+def test_out_of_band_names_the_hvs_outside_their_lane_band():
+    """Centre, heading and body each take an HV out of its band; either lane, either direction."""
+    edge = LOWER_LANE_Y + DEFAULT_BAND.offset
+    hvs = np.array([
+        [0.0, LOWER_LANE_Y, 0.0, 1.0],  # lane centre, eastbound: in
+        [0.0, -LOWER_LANE_Y, math.pi, 1.0],  # the upper lane's centre, westbound: in
+        [0.0, edge, 0.0, 1.0],  # on the band's edge: in
+        [0.0, edge + 0.05, 0.0, 1.0],  # past it
+        [0.0, LOWER_LANE_Y, DEFAULT_BAND.heading + 0.05, 1.0],  # turned too far
+        [0.0, edge - 0.01, 0.2, 1.0],  # centre in, a circle across the centre line
+        [0.0, 0.1, 0.0, 1.0],  # across the centre line, heading against the upper lane
+    ])
+    np.testing.assert_array_equal(out_of_band(hvs, DEFAULT_BAND, np), [False, False, False, True, True, True, True])
+    np.testing.assert_array_equal(np.asarray(out_of_band(jnp.asarray(hvs, jnp.float32))),
+                                  out_of_band(hvs, DEFAULT_BAND, np))
+
+
+def test_every_place_an_hv_can_reach_lies_in_its_fan():
+    """The out-of-band model: random bang-bang yaw rates and accelerations from the HV box keep
+    the HV's centre inside the fan of :func:`_fan_distance` at every sampled time."""
+    rng = np.random.default_rng(3)
+    for v0 in (0.0, 1.5, 3.8):
+        hv = np.array([1.0, -0.2, 0.4, v0])
+        state, t = hv.copy(), 0.0
+        for _ in range(30):
+            control = np.array([rng.choice([HV_CONTROL_BOX.w_min, HV_CONTROL_BOX.w_max]),
+                                rng.choice([HV_CONTROL_BOX.a_min, HV_CONTROL_BOX.a_max])])
+            for j in range(1, 5):
+                at = held_control_flow(state, control, DT * j / 4, box=HV_CONTROL_BOX)
+                distance = _fan_distance(jnp.float32(at[0]), jnp.float32(at[1]), jnp.asarray(hv, jnp.float32),
+                                         jnp.float32(t + DT * j / 4))
+                assert float(distance) <= 1e-4
+            state, t = at, t + DT
+    # and it is a fan, not a disc: the place the HV left is out of it once it has moved on
+    assert float(_fan_distance(jnp.float32(-1.0), jnp.float32(-0.2 - 2 * math.tan(0.4)),
+                               jnp.asarray([1.0, -0.2, 0.4, 1.0], jnp.float32), jnp.float32(1.0))) > 0.5
+
+
+def test_an_hv_out_of_its_band_is_flagged_and_verified_against_by_its_fan():
+    """An HV that has left its lane and points at the waiting EV: the shield names it in
+    ``out_of_model``, certifies nothing, and refuses the rest the in-lane model would accept."""
+    shield = BackupShield(SMALL_LIBRARY)
+    ego = np.array([0.0, 0.6, math.pi, 0.0])  # at rest in the upper lane, out of every in-lane HV's reach
+    in_lane = np.array([[-3.0, LOWER_LANE_Y, 0.0, 2.0]])
+    result = shield(ego, in_lane, NO_POSTS, [0.0, 0.0])
+    assert result.certified and result.out_of_model == ()
+    crossing = np.array([[-3.0, -0.1, 0.35, 2.0]])  # its body across the centre line, heading at the EV
+    assert shield.out_of_model(crossing).tolist() == [True]
+    rest = np.zeros((1, SMALL_LIBRARY.controls.shape[1], 2), np.float32)
+    assert shield.slack(ego, crossing, NO_POSTS, rest, outside=[False])[0] >= 0  # the in-lane model would pass it
+    assert shield.slack(ego, crossing, NO_POSTS, rest)[0] < 0
+    shield.reset()
+    flagged = shield(ego, crossing, NO_POSTS, [0.0, 0.0])
+    assert flagged.out_of_model == (0,) and not flagged.certified
+    assert not shield.certified(ego[None], crossing[None], NO_POSTS)[0]

@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
-from dualshield.margin import reckless_nominal
+from dualshield.margin import lane_leaving_hv, reckless_nominal
 from highway_uturn.constants import EV_CONTROL_BOX
 from shield import BackupShield, ShieldResult, ShieldWrapper, make_shield
 
@@ -48,7 +48,7 @@ def test_cost_is_one_on_the_collision_step():
         def reset(self):
             pass
 
-        def __call__(self, ego, hvs, posts, u_nom):
+        def __call__(self, ego, hvs, posts, u_nom, divider=None):
             return ShieldResult(np.asarray(u_nom, float), np.asarray(u_nom, float), False, False, -1.0, "blind")
 
     env = ShieldWrapper(gymnasium.make("uturn-v0"), shield=Blind())
@@ -63,9 +63,9 @@ def test_normalised_actions_reach_the_shield_in_physical_units_and_leave_it_norm
     seen = []
 
     class Recording(BackupShield):
-        def __call__(self, ego, hvs, posts, u_nom):
+        def __call__(self, ego, hvs, posts, u_nom, divider=None):
             seen.append(np.asarray(u_nom, float))
-            return super().__call__(ego, hvs, posts, u_nom)
+            return super().__call__(ego, hvs, posts, u_nom, divider)
 
     env = ShieldWrapper(gymnasium.make("uturn-v0", config={"action": {"type": "UnicycleAction", "normalized": True}}),
                         shield=Recording())
@@ -133,5 +133,24 @@ def test_the_backup_shield_keeps_a_reckless_policy_off_the_solid_divider():
             info, _, infos = _episode(env, reckless_nominal, seed=seed)
             assert not info["collision"], info["collided_with"]
             assert min(float(i["clearance_divider_footprint"].min()) for i in infos) > 0
+    finally:
+        env.close()
+
+
+def test_the_wrapper_flags_an_hv_that_leaves_its_lane():
+    """``lane_leaving_hv`` overshoots onto the centre line: ``info`` names it while it is out
+    of its band, and the shield's control is then not certified."""
+    env = ShieldWrapper(gymnasium.make("uturn-v0"))
+    try:
+        env.reset(seed=0, options={"hv_policies": [lane_leaving_hv, None], "hv_speeds": [2.0, 1.0]})
+        flags, certified = [], []
+        for _ in range(40):
+            _, _, terminated, truncated, info = env.step(np.zeros(2))
+            flags.append(info["shield_hvs_out_of_lane"])
+            certified.append(info["shield_certified"])
+            if terminated or truncated:
+                break
+        assert flags[0] == () and (0,) in flags
+        assert all(not c for f, c in zip(flags, certified) if f)
     finally:
         env.close()

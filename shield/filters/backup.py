@@ -30,6 +30,10 @@ control barrier functions (Gurriet et al., 2020) and gatekeeper (Agrawal & Panag
 HVs are taken jointly, so an EV squeezed between a braking leader and an accelerating follower
 is seen, which the minimum of single-HV values is not.
 
+An HV outside its band breaks the model: the shield names it (``ShieldResult.out_of_model``)
+and verifies against the fan its centre can reach under the HV control box alone
+(:func:`_fan_distance`) over the manoeuvre's horizon, without certifying (docs/shield_filter.md).
+
 Coordinates: world states ``(..., 4)`` ``[px, py, θ, v]``, posts ``(P, 2)``; m, rad, m/s.
 """
 
@@ -58,7 +62,7 @@ from highway_uturn.constants import (
 from highway_uturn.geometry import circle_centres, segment_distance
 from highway_uturn.kinematics import held_control_flow
 from shield.filters.base import ShieldResult, intervened
-from shield.values.lane import DEFAULT_BAND, LaneBand, lane_sign
+from shield.values.lane import DEFAULT_BAND, LaneBand, lane_sign, out_of_band
 
 MARGIN = 0.05  # m: the dual circles miss the rectangles' corners by up to 2 cm per vehicle
 SUBSTEPS = 8  # sub-intervals per hold: the circles stray at most 2.7 cm from a sub-interval's middle
@@ -222,9 +226,31 @@ def _hv_interval(hv: jax.Array, t: jax.Array, band: LaneBand) -> tuple[jax.Array
     return sign, x0 + math.cos(band.heading) * braking_travel(hv[3], t), x0 + throttle_travel(hv[3], t)
 
 
-def _stop_slack(rest: tuple, end_time: float, hvs: jax.Array, margin: float, band: LaneBand) -> jax.Array:
+def _fan_distance(cx: jax.Array, cy: jax.Array, hv: jax.Array, t: jax.Array) -> jax.Array:
+    """Distance (m) from the points ``(cx, cy)`` to every place the centre of the HV ``hv (4,)``
+    can reach by ``t`` (s) under its control box alone, in no lane: a fan about its heading,
+    half-angle ``ω_max t`` (a displacement whose direction turned by at most that lies inside
+    it, while the fan is convex), radius its full-throttle travel; a disc once the fan would
+    open past a half-plane."""
+    dx, dy = cx - hv[0], cy - hv[1]
+    cos, sin = jnp.cos(hv[2]), jnp.sin(hv[2])
+    along, across = dx * cos + dy * sin, jnp.abs(dy * cos - dx * sin)
+    radius = throttle_travel(hv[3], t)
+    half_angle = HV_CONTROL_BOX.w_max * t
+    centre = jnp.hypot(along, across)
+    inside = jnp.maximum(centre - radius, 0.0)
+    edge_cos, edge_sin = jnp.cos(half_angle), jnp.sin(half_angle)
+    foot = jnp.clip(along * edge_cos + across * edge_sin, 0.0, radius)  # nearest point of the fan's edge
+    beside = jnp.hypot(along - foot * edge_cos, across - foot * edge_sin)
+    in_fan = (jnp.arctan2(across, along) <= half_angle) | (half_angle >= math.pi / 2)
+    return jnp.where(in_fan, inside, beside)
+
+
+def _stop_slack(rest: tuple, end_time: float, hvs: jax.Array, outside: jax.Array, margin: float, band: LaneBand
+                ) -> jax.Array:
     """``(C,)``: at rest at ``end_time`` with the circles ``rest`` for ever: clear of every HV
-    across its band, or behind the least it can have progressed (an HV never reverses)."""
+    across its band, or behind the least it can have progressed (an HV never reverses); no
+    condition from the HVs ``outside (H,)`` their bands (verified over the horizon only)."""
     reach, far, gap = band.circle_reach, CIRCLE_OFFSET, FOOTPRINT_HV_RADIUS + margin
     slack = jnp.full(rest[0][0].shape, jnp.inf, jnp.float32)
     for i in range(hvs.shape[0]):
@@ -232,16 +258,17 @@ def _stop_slack(rest: tuple, end_time: float, hvs: jax.Array, margin: float, ban
         for cx, cy in rest:
             across = jnp.maximum(LOWER_LANE_Y - reach - sign * cy, sign * cy - LOWER_LANE_Y - reach) - gap
             behind = low - far - gap - sign * cx
-            slack = jnp.minimum(slack, jnp.maximum(across, behind))
+            slack = jnp.minimum(slack, jnp.where(outside[i], jnp.inf, jnp.maximum(across, behind)))
     return slack
 
 
-def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, posts: jax.Array, walls: jax.Array,
-               margin: float, band: LaneBand) -> jax.Array:
-    """``(C,)``: at top speed at ``end_time``, then straight on at it for ever: against each HV,
-    while the circles are within its band's lateral reach, either ahead of the farthest it can
-    have got (which gains at most top speed) or behind the least it can have got (which never
-    decreases); clear of every post along the ray."""
+def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, outside: jax.Array, posts: jax.Array,
+               walls: jax.Array, margin: float, band: LaneBand) -> jax.Array:
+    """``(C,)``: at top speed at ``end_time``, then straight on at it for ever: against each HV
+    in its band, while the circles are within the band's lateral reach, either ahead of the
+    farthest it can have got (which gains at most top speed) or behind the least it can have
+    got (which never decreases), and nothing against the HVs ``outside (H,)`` their bands
+    (verified over the horizon only); clear of every post along the ray."""
     reach, far, gap = band.circle_reach, CIRCLE_OFFSET, FOOTPRINT_HV_RADIUS + margin
     cos, sin = jnp.cos(end[:, 2]), jnp.sin(end[:, 2])
     slack = jnp.full(end.shape[:1], jnp.inf, jnp.float32)
@@ -267,7 +294,7 @@ def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, pos
                 return low - far - gap - (x + along * t)
 
             clear = jnp.maximum(jnp.minimum(ahead(t_in), ahead(t_out)), jnp.minimum(behind(t_in), behind(t_out)))
-            slack = jnp.minimum(slack, jnp.where(meets, clear, jnp.inf))
+            slack = jnp.minimum(slack, jnp.where(meets & ~outside[i], clear, jnp.inf))
     if posts.shape[0]:
         for cx, cy in rest:
             dx, dy = posts[None, :, 0] - cx[:, None], posts[None, :, 1] - cy[:, None]  # (C, P)
@@ -282,23 +309,28 @@ def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, pos
 
 @partial(jax.jit, static_argnames=("substeps", "band"))
 def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
-           substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND, walls: jax.Array | None = None) -> jax.Array:
+           substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND, walls: jax.Array | None = None,
+           outside: jax.Array | None = None) -> jax.Array:
     """``(C,)``: each manoeuvre's slack (m), ``≥ 0`` where it is verified (module docstring),
-    for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, in-lane HVs ``hvs (H, 4)``,
+    for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, HVs ``hvs (H, 4)``,
     ``posts (P, 2)`` and the divider's ``walls (W, 2, 2)`` (segments as thick as a post; none by
-    default). Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
-    must then be clear of every HV's band, or behind the HV: :func:`_stop_slack`), one that
-    ends at top speed runs straight on (:func:`_run_slack`); any other is ``-inf``."""
-    return verify_with_ends(ego, sequences, hvs, posts, margin, substeps, band, walls)[0]
+    default). ``outside (H,)`` bool: the HVs outside their bands, each covered by its reachable
+    disc over the ``K`` holds instead of its lane's rectangles (``None``: :func:`out_of_band`
+    of ``hvs``). Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
+    must then be clear of every in-band HV's band, or behind the HV: :func:`_stop_slack`), one
+    that ends at top speed runs straight on (:func:`_run_slack`); any other is ``-inf``."""
+    return verify_with_ends(ego, sequences, hvs, posts, margin, substeps, band, walls, outside)[0]
 
 
 @partial(jax.jit, static_argnames=("substeps", "band"))
 def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
-                     substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND, walls: jax.Array | None = None
-                     ) -> tuple[jax.Array, jax.Array]:
+                     substeps: int = SUBSTEPS, band: LaneBand = DEFAULT_BAND, walls: jax.Array | None = None,
+                     outside: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """:func:`verify`'s slack ``(C,)`` and the states ``(C, 4)`` the manoeuvres leave the EV in
     (the simulator's held-control flow, the motion the slack was computed on)."""
     walls = jnp.zeros((0, 2, 2), jnp.float32) if walls is None else walls
+    # A mask, not a Python branch: one compiled function serves every pattern of HVs out of band.
+    outside = out_of_band(hvs, band) if outside is None else jnp.asarray(outside, bool).reshape(hvs.shape[:1])
     (fx, fy, rx, ry), stray, (t0, t1), end = _ev_segments(ego, sequences, substeps)
     rest = circle_centres(end[:, 0], end[:, 1], end[:, 2], jnp)  # the circles at the end
     end_time = DT * sequences.shape[1]
@@ -309,7 +341,9 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
         sign, low, _ = _hv_interval(hvs[i], t0, band)
         _, _, high = _hv_interval(hvs[i], t1, band)
         for cx, cy in ((fx, fy), (rx, ry)):
-            gap = _box_distance(sign * cx, sign * cy, low - far, high + far, y_lo, y_hi)
+            in_lane = _box_distance(sign * cx, sign * cy, low - far, high + far, y_lo, y_hi)
+            anywhere = _fan_distance(cx, cy, hvs[i], t1) - far
+            gap = jnp.where(outside[i], anywhere, in_lane)
             slack = jnp.minimum(slack, gap - FOOTPRINT_HV_RADIUS - stray - margin)
     if posts.shape[0]:
         for cx, cy in ((fx, fy), (rx, ry)):
@@ -319,9 +353,9 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
     if walls.shape[0]:
         for cx, cy in ((fx, fy), (rx, ry)):
             slack = jnp.minimum(slack, _wall_distance(cx, cy, walls) - (CIRCLE_RADIUS + POST_RADIUS) - stray - margin)
-    stopped = jnp.where(end[:, 3] <= STOPPED, _stop_slack(rest, end_time, hvs, margin, band), -jnp.inf)
-    running = jnp.where(end[:, 3] >= SPEED_MAX - STOPPED, _run_slack(end, rest, end_time, hvs, posts, walls, margin, band),
-                        -jnp.inf)
+    stopped = jnp.where(end[:, 3] <= STOPPED, _stop_slack(rest, end_time, hvs, outside, margin, band), -jnp.inf)
+    running = jnp.where(end[:, 3] >= SPEED_MAX - STOPPED,
+                        _run_slack(end, rest, end_time, hvs, outside, posts, walls, margin, band), -jnp.inf)
     return jnp.minimum(jnp.min(slack, axis=1), jnp.maximum(stopped, running)), end
 
 
@@ -329,7 +363,8 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
 def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
                     substeps: int = SUBSTEPS, walls: jax.Array | None = None) -> jax.Array:
     """``(B,)``: the best slack over ``sequences (C, K, 2)`` from each of ``egos (B, 4)`` among
-    ``hvs (B, H, 4)``, ``posts (P, 2)`` and ``walls (W, 2, 2)``."""
+    ``hvs (B, H, 4)`` (those out of their bands by their discs: :func:`verify`), ``posts (P, 2)``
+    and ``walls (W, 2, 2)``."""
     per_state = jax.vmap(lambda e, h: jnp.max(verify(e, sequences, h, posts, margin, substeps, DEFAULT_BAND, walls)))
     return per_state(egos, hvs)
 
@@ -342,6 +377,11 @@ class BackupShield:
     A refused proposal is replaced by the verified braking manoeuvre from now that brings the
     EV to rest nearest to where it is, else the running one that ends nearest
     (:meth:`fallback_manoeuvre`): the EV waits where it stands instead of rolling on.
+
+    Each call checks the HVs against the model (:func:`shield.values.lane.out_of_band`) and
+    names those outside it in the result's ``out_of_model``; the verification covers them by
+    their reachable discs over the manoeuvre's horizon, and the result is then not
+    ``certified`` (the for-ever certificate does not hold against them).
     """
 
     library: BackupLibrary = field(default_factory=BackupLibrary.default)
@@ -360,52 +400,65 @@ class BackupShield:
         """Forget the stored manoeuvre (a new episode)."""
         self._plan, self._last = None, None
 
-    def slack(self, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any = None) -> np.ndarray:
-        """``(C,)``: :func:`verify` of ``sequences (C, K, 2)`` from ``ego``."""
-        ego, sequences, hvs, posts, walls = self._arrays(ego, hvs, posts, sequences, divider)
-        return np.asarray(verify(ego, sequences, hvs, posts, self.margin, self.substeps, DEFAULT_BAND, walls))
+    def slack(self, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any = None,
+              outside: Any = None) -> np.ndarray:
+        """``(C,)``: :func:`verify` of ``sequences (C, K, 2)`` from ``ego``; ``outside (H,)``: the
+        HVs out of their bands (``None``: :meth:`out_of_model`)."""
+        ego, sequences, hvs, posts, walls, outside = self._arrays(ego, hvs, posts, sequences, divider, outside)
+        return np.asarray(verify(ego, sequences, hvs, posts, self.margin, self.substeps, DEFAULT_BAND, walls, outside))
 
-    def slack_and_ends(self, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+    def slack_and_ends(self, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any = None,
+                       outside: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`slack` and the end states ``(C, 4)`` of ``sequences`` (:func:`verify_with_ends`)."""
-        ego, sequences, hvs, posts, walls = self._arrays(ego, hvs, posts, sequences, divider)
-        slack, ends = verify_with_ends(ego, sequences, hvs, posts, self.margin, self.substeps, DEFAULT_BAND, walls)
+        ego, sequences, hvs, posts, walls, outside = self._arrays(ego, hvs, posts, sequences, divider, outside)
+        slack, ends = verify_with_ends(ego, sequences, hvs, posts, self.margin, self.substeps, DEFAULT_BAND, walls,
+                                       outside)
         return np.asarray(slack), np.asarray(ends)
 
     @staticmethod
-    def _arrays(ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any) -> tuple[jax.Array, ...]:
-        return (jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32),
-                jnp.asarray(np.asarray(hvs, np.float32).reshape(-1, 4)),
-                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), _walls(divider))
+    def out_of_model(hvs: Any) -> np.ndarray:
+        """``(H,)`` bool: the HVs ``hvs (H, 4)`` outside their lane bands (as float32, the
+        precision the verification reads them in: :func:`shield.values.lane.out_of_band`)."""
+        return out_of_band(np.asarray(hvs, np.float32).reshape(-1, 4), DEFAULT_BAND, np)
+
+    @classmethod
+    def _arrays(cls, ego: Any, hvs: Any, posts: Any, sequences: Any, divider: Any, outside: Any
+                ) -> tuple[jax.Array, ...]:
+        hvs = np.asarray(hvs, np.float32).reshape(-1, 4)
+        outside = cls.out_of_model(hvs) if outside is None else np.asarray(outside, bool).reshape(len(hvs))
+        return (jnp.asarray(np.asarray(ego, np.float32)), jnp.asarray(sequences, jnp.float32), jnp.asarray(hvs),
+                jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), _walls(divider), jnp.asarray(outside))
 
     def certified(self, egos: Any, hvs: Any, posts: Any, divider: Any = None,
                   library: BackupLibrary | None = None) -> np.ndarray:
         """``(B,)``: whether some manoeuvre of ``library`` (default: the shield's) is verified
         from each of ``egos (B, 4)`` among ``hvs (B, H, 4)``, ``posts (P, 2)`` and the
-        ``divider``'s walls (the certificate's set)."""
+        ``divider``'s walls, every HV in its band (the certificate's set)."""
         library = self.library if library is None else library
+        hvs = np.asarray(hvs, np.float32).reshape(len(egos), -1, 4)
         slack = certified_slack(jnp.asarray(np.asarray(egos, np.float32).reshape(-1, 4)),
-                                jnp.asarray(library.controls),
-                                jnp.asarray(np.asarray(hvs, np.float32).reshape(len(egos), -1, 4)),
+                                jnp.asarray(library.controls), jnp.asarray(hvs),
                                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps,
                                 _walls(divider))
-        return np.asarray(slack) >= 0
+        return (np.asarray(slack) >= 0) & ~out_of_band(hvs, DEFAULT_BAND, np).any(axis=-1)
 
     def accepts(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None = None,
                 divider: Any = None) -> tuple[int | None, float]:
         """Whether ``control`` (one ``(2,)``, or ``(m, 2)`` held one after another) from ``ego``
-        has a verified library manoeuvre after it, against every in-lane motion of the HVs from
-        now: ``(index, slack)`` of manoeuvre ``hint`` if it is verified (the usual case, one
+        has a verified library manoeuvre after it, against every in-lane motion of the HVs in
+        their bands from now (and every motion of those out of them over the horizon):
+        ``(index, slack)`` of manoeuvre ``hint`` if it is verified (the usual case, one
         check), else of the first verified in library order; ``(None, best slack)`` if none is.
         The manoeuvre's last hold is dropped, so a single control is checked over the library's
         own length (the shield's step)."""
-        found, slack, _ = self._first_verified(ego, hvs, posts, control, hint, divider)
+        found, slack, _ = self._first_verified(ego, hvs, posts, control, hint, divider, self.out_of_model(hvs))
         return found, slack
 
-    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None, divider: Any = None
-                        ) -> tuple[int | None, float, np.ndarray | None]:
-        """:meth:`accepts`, plus the verified sequence ``(m + K − 1, 2)`` (the controls, then the
-        manoeuvre less its last hold), ``None`` when none is."""
+    def _first_verified(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None, divider: Any,
+                        outside: np.ndarray) -> tuple[int | None, float, np.ndarray | None]:
+        """:meth:`accepts` with the HVs ``outside (H,)`` their bands, plus the verified sequence
+        ``(m + K − 1, 2)`` (the controls, then the manoeuvre less its last hold), ``None`` when
+        none is."""
         controls = np.asarray(control, np.float32)
         if controls.shape[-1:] != (2,) or controls.ndim > 2:
             raise ValueError(f"control must have shape (2,) or (m, 2) of [w, a], got {controls.shape}")
@@ -413,11 +466,11 @@ class BackupShield:
         library = self.library.controls
         if hint is not None:  # most steps: the manoeuvre that worked last time still does
             after = np.concatenate([controls[None], library[hint, None, :-1]], axis=1)
-            slack = float(self.slack(ego, hvs, posts, after, divider)[0])
+            slack = float(self.slack(ego, hvs, posts, after, divider, outside)[0])
             if slack >= 0:
                 return hint, slack, after[0]
         after = np.concatenate([np.broadcast_to(controls, (len(library),) + controls.shape), library[:, :-1]], axis=1)
-        slack = self.slack(ego, hvs, posts, after, divider)
+        slack = self.slack(ego, hvs, posts, after, divider, outside)
         if slack.max() >= 0:
             first = int(np.argmax(slack >= 0))
             return first, float(slack[first]), after[first]
@@ -446,35 +499,41 @@ class BackupShield:
         nominal = np.asarray(u_nom, dtype=float).reshape(2)
         proposed = np.clip(nominal.astype(np.float32), EV_CONTROL_BOX.low, EV_CONTROL_BOX.high).astype(np.float32)
         library = self.library.controls
-        found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last, divider)
+        outside = self.out_of_model(hvs)
+        flagged = tuple(int(i) for i in np.flatnonzero(outside))
+        found, slack, after = self._first_verified(ego, hvs, posts, proposed, self._last, divider, outside)
         if found is not None:
-            return self._follow(nominal, after, "proposed", slack, found)
-        slack, ends = self.slack_and_ends(ego, hvs, posts, library, divider)
+            return self._follow(nominal, after, "proposed", slack, found, flagged)
+        slack, ends = self.slack_and_ends(ego, hvs, posts, library, divider, outside)
         if slack.max() >= 0:
             chosen = self.fallback_manoeuvre(ego, slack >= 0, ends)
-            return self._follow(nominal, library[chosen], "backup", float(slack[chosen]), chosen)
+            return self._follow(nominal, library[chosen], "backup", float(slack[chosen]), chosen, flagged)
         if self._plan is not None:
-            plan_slack = float(self.slack(ego, hvs, posts, self._plan[None], divider)[0])
-            # Only an HV that left its band (the model) can have broken the stored manoeuvre:
-            # it still clears the posts, and the proposal may not.
+            plan_slack = float(self.slack(ego, hvs, posts, self._plan[None], divider, outside)[0])
+            # Only an HV that left its band (the model), or one out of it whose disc covers the
+            # manoeuvre, can have broken the stored manoeuvre: it still clears the posts, and
+            # the proposal may not.
             holds = plan_slack >= 0
-            result = self._follow(nominal, self._plan, "plan" if holds else "unverified", plan_slack, None)
+            result = self._follow(nominal, self._plan, "plan" if holds else "unverified", plan_slack, None, flagged)
             return result if holds else replace(result, certified=False)
         self._last = None
         control = proposed.astype(float)
-        return ShieldResult(control, nominal, intervened(control, nominal), False, float(slack.max()), "unverified")
+        return ShieldResult(control, nominal, intervened(control, nominal), False, float(slack.max()), "unverified",
+                            out_of_model=flagged)
 
     def _follow(self, nominal: np.ndarray, sequence: np.ndarray, source: str, slack: float,
-                manoeuvre: int | None) -> ShieldResult:
+                manoeuvre: int | None, out_of_model: tuple[int, ...]) -> ShieldResult:
         """Execute the first control of ``sequence`` and store the rest, continued as
         :func:`verify` continues it (straight on, braking or at full throttle as it ended);
-        ``manoeuvre``: the library index behind it, tried first at the next step."""
+        ``manoeuvre``: the library index behind it, tried first at the next step. Certified
+        only with every HV in its band (``out_of_model`` empty)."""
         box = EV_CONTROL_BOX
         tail = np.array([0.0, box.a_max if sequence[-1, 1] > 0 else box.a_min], dtype=np.float32)
         self._plan = np.concatenate([sequence[1:], tail[None]], axis=0)
         self._last = manoeuvre
         control = np.asarray(sequence[0], dtype=float)
-        return ShieldResult(control, nominal, intervened(control, nominal), True, slack, source)
+        return ShieldResult(control, nominal, intervened(control, nominal), not out_of_model, slack, source,
+                            out_of_model=out_of_model)
 
 
 def _walls(divider: Any) -> jax.Array:

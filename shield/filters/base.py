@@ -30,7 +30,8 @@ class ShieldResult:
         nominal: ``(2,)`` the nominal control as given.
         intervened: whether ``control`` differs from ``nominal``.
         certified: whether the shield's certificate holds for ``control`` (the backup shield: a
-            verified manoeuvre follows it; the CBVF-QP: every constraint holds without slack).
+            verified manoeuvre follows it and every HV is in its lane band; the CBVF-QP: every
+            constraint holds without slack).
         slack: by how much it holds (negative: by how much it fails): the backup shield's
             clearance to spare in m, the CBVF-QP's smallest constraint margin in V/s.
         source: where ``control`` came from, in the shield's words (``"proposed"``,
@@ -38,6 +39,11 @@ class ShieldResult:
             ``"qp"``, ``"fallback"`` for the CBVF-QP).
         details: the shield's own diagnostics (the CBVF-QP's :class:`shield.filters.cbvf.FilterResult`),
             or ``None``.
+        out_of_model: the indices (rows of ``hvs``) of the HVs outside the model the certificate
+            assumes: the backup shield's HVs out of their lane bands
+            (:func:`shield.values.lane.out_of_band`), against which the control is verified only
+            over its manoeuvre's horizon, and then not ``certified``. The CBVF-QP leaves it
+            empty: it does not check its game's assumption.
     """
 
     control: np.ndarray
@@ -47,6 +53,7 @@ class ShieldResult:
     slack: float
     source: str
     details: Any = None
+    out_of_model: tuple[int, ...] = ()
 
 
 def intervened(control: Any, nominal: Any) -> bool:

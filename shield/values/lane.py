@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import jax.numpy as jnp
 from jax import Array
@@ -86,12 +87,31 @@ class LaneBand:
 
 
 DEFAULT_BAND = LaneBand()
+BAND_TOLERANCE = 1e-5  # m and rad: float32 rounding of a state on the band's edge (the shields' margins cover it)
 
 
 def lane_sign(other: Array) -> Array:
     """``(...)``: the direction of travel along x of the lane an HV ``other (..., 4)`` is in,
     ``+1`` in the lower half of the road (eastbound), ``−1`` in the upper half (westbound)."""
     return jnp.where(jnp.asarray(other)[..., 1] >= 0, -1.0, 1.0)
+
+
+def out_of_band(hvs: Any, band: LaneBand = DEFAULT_BAND, xp: Any = jnp) -> Any:
+    """``(...)`` bool: whether each HV ``hvs (..., 4)`` is outside its lane's band, the set the
+    lane model assumes it in: its centre more than ``band.offset`` (m) from its lane's centre,
+    its heading more than ``band.heading`` (rad) from the lane's direction, or one of its circle
+    centres more than :attr:`LaneBand.circle_reach` (m) from the lane's centre (its body across
+    the lane's edge), each by more than :data:`BAND_TOLERANCE`. The lane is the half of the road
+    the HV's centre is in (:func:`lane_sign`), so an HV across the centre line is out, heading
+    against its new lane. ``xp``: ``jnp`` (traceable) or ``np``."""
+    hvs = xp.asarray(hvs)
+    sign = xp.where(hvs[..., 1] >= 0, -1.0, 1.0)
+    lateral = xp.abs(sign * hvs[..., 1] - LOWER_LANE_Y)
+    turned = hvs[..., 2] + xp.where(sign < 0, math.pi, 0.0)
+    heading = xp.abs(xp.arctan2(xp.sin(turned), xp.cos(turned)))
+    circles = lateral + CIRCLE_OFFSET * xp.abs(xp.sin(turned))  # the farther circle's offset
+    return ((lateral > band.offset + BAND_TOLERANCE) | (heading > band.heading + BAND_TOLERANCE)
+            | (circles > band.circle_reach + BAND_TOLERANCE))
 
 
 def lane_state(ego: Array, other: Array) -> Array:
