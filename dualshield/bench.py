@@ -20,7 +20,7 @@ from typing import Any, Mapping
 from dualshield.cli import check_writable_directory, integer_at_least, positive_int, positive_number, seed_int
 from dualshield.figures import draw_figures
 from dualshield.metrics import format_table, table_row
-from dualshield.jobs import TABLE_FILE, Job, run_jobs
+from dualshield.jobs import BACKENDS, TABLE_FILE, Job, run_jobs
 from dualshield.results import (
     SIDECAR_FILE,
     ResultsFile,
@@ -63,7 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scenario configurations (HV speeds, positions)")
     parser.add_argument("--trials", type=positive_int, default=TABLE_I_TRIALS,
                         help="trials per configuration (behaviours, seeds)")
-    parser.add_argument("--workers", type=positive_int, default=2, help="parallel worker processes")
+    parser.add_argument("--workers", type=positive_int, default=2, help="parallel workers (processes or Ray actors)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="run the trials in a pool of processes here, or as Ray actors (pip install -e \".[ray]\")")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster's address ('auto': the one this machine belongs to); "
+                        "default: a local Ray of --workers CPUs")
     parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
@@ -107,6 +112,8 @@ def main(args: argparse.Namespace) -> int:
         planner_options=planner_options,
         fast_noise=True,  # the command line opts in (dualshield.cli)
         divider=args.divider,
+        backend=args.backend,
+        address=args.address,
     )
     print((args.out / TABLE_FILE).read_text(), end="")
     if args.figures:
@@ -128,9 +135,12 @@ def run_benchmark(
     progress: bool = True,
     fast_noise: bool = False,
     divider: str | None = None,
+    backend: str = "process",
+    address: str | None = None,
 ) -> Path:
     """Run (or resume) the benchmark into ``out`` and return the results file's path;
-    ``divider``: the world's (``uturn-v0``'s ``config["divider"]``; ``None``: its default).
+    ``divider``: the world's (``uturn-v0``'s ``config["divider"]``; ``None``: its default);
+    ``backend``, ``address``: where the trials run (:func:`dualshield.jobs.run_jobs`).
 
     Every argument is checked before anything is written. ``out`` is locked for the run
     (:func:`dualshield.results.locked`): a second benchmark on it raises
@@ -165,7 +175,7 @@ def run_benchmark(
     plan = trial_plan(planners, configs, trials, master_seed, suite)
     return run_jobs(
         [Job(trial, world=world) for trial in plan], out, settings, planner_options, workers=workers,
-        progress=progress, fast_noise=fast_noise, table=redraw_table,
+        progress=progress, fast_noise=fast_noise, table=redraw_table, backend=backend, address=address,
     )
 
 

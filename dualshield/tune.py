@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 from dualshield.cli import check_writable_directory, positive_int, positive_number, seed_int
 from dualshield.figures import draw_sweep
-from dualshield.jobs import TABLE_FILE, Job, run_jobs
+from dualshield.jobs import BACKENDS, TABLE_FILE, Job, run_jobs
 from dualshield.metrics import format_table, table_row
 from dualshield.results import Setting, setting_label, sweep_groups
 from dualshield.trials import (
@@ -125,7 +125,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_int, default=TUNING_SEED,
                         help=f"master seed of the tuning trials (default {TUNING_SEED}; Table I's {TABLE_I_SEED} is refused)")
     parser.add_argument("--force", action="store_true", help="tune on Table I's trials all the same")
-    parser.add_argument("--workers", type=positive_int, default=2, help="parallel worker processes")
+    parser.add_argument("--workers", type=positive_int, default=2, help="parallel workers (processes or Ray actors)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="run the trials in a pool of processes here, or as Ray actors (pip install -e \".[ray]\")")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster's address ('auto': the one this machine belongs to); "
+                        "default: a local Ray of --workers CPUs")
     parser.add_argument("--out", type=Path, default=None, help=f"results directory (default {DEFAULT_OUT}/<planner>)")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
@@ -160,6 +165,7 @@ def main(args: argparse.Namespace) -> int:
         args.planner, names, settings, args.configs, args.trials, args.workers, out,
         suite=parse_suite(args.hv_modes), master_seed=args.seed, planner_options=planner_options,
         fast_noise=True,  # the command line opts in (dualshield.cli)
+        backend=args.backend, address=args.address,
     )
     print((out / TABLE_FILE).read_text(), end="")
     return _draw(out) if args.figures else 0
@@ -184,10 +190,13 @@ def run_sweep(
     planner_options: Mapping[str, Any] | None = None,
     progress: bool = True,
     fast_noise: bool = False,
+    backend: str = "process",
+    address: str | None = None,
 ) -> Path:
     """Run (or resume) every setting of ``planner`` on the same ``configs × trials`` trials into
     ``out`` (trial-major: an early stop leaves the settings comparable); return the results
-    file's path. ``names`` and ``settings`` are :func:`sweep_settings`'s. The seed is not
+    file's path. ``names`` and ``settings`` are :func:`sweep_settings`'s; ``backend``,
+    ``address``: where the trials run (:func:`dualshield.jobs.run_jobs`). The seed is not
     checked here (:func:`check_tuning_seed` is the command line's)."""
     planner_options = dict(planner_options or {})
     record = {
@@ -203,7 +212,7 @@ def run_sweep(
     plan = trial_plan([planner], configs, trials, master_seed, suite)
     jobs = [Job(trial, setting) for trial in plan for setting in settings]
     return run_jobs(jobs, Path(out), record, planner_options, workers=workers, progress=progress,
-                    fast_noise=fast_noise, table=tuning_table)
+                    fast_noise=fast_noise, table=tuning_table, backend=backend, address=address)
 
 
 def tuning_table(out: Path, clearance: str = "paper") -> str:

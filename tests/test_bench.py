@@ -194,3 +194,67 @@ def test_a_second_bench_on_the_same_out_is_refused_and_a_kill_leaves_no_stale_lo
         holder.wait()
     assert main(argv) == 0
     assert len(ResultsFile(out).read()) == 1
+
+
+def test_ray_runs_the_same_rows_as_the_process_pool(tmp_path):
+    """A 2-trial sweep as Ray actors on a local ``ray.init(num_cpus=2)``: the rows of the
+    process pool's, all but the timings."""
+    ray = pytest.importorskip("ray")
+    pooled = tmp_path / "process"
+    run_benchmark(["scripted"], configs=1, trials=2, workers=2, out=pooled, progress=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        actors = tmp_path / "ray"
+        run_benchmark(["scripted"], configs=1, trials=2, workers=2, out=actors, progress=False, backend="ray")
+        assert ray.is_initialized()  # a Ray the caller started is the caller's to shut down
+    finally:
+        ray.shutdown()
+
+    def rows(out):
+        return sorted(tuple((k, repr(v)) for k, v in row.items() if k not in TIMING_COLUMNS)  # repr: nan == nan
+                      for row in ResultsFile(out).read())
+
+    assert len(rows(actors)) == 2 and rows(actors) == rows(pooled)
+
+
+def test_bad_backends_are_refused_before_anything_is_written(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "x"
+    with pytest.raises(ValueError, match="backend"):
+        run_benchmark(["scripted"], configs=1, trials=1, workers=1, out=out, progress=False, backend="dask")
+    with pytest.raises(ValueError, match="address"):
+        run_benchmark(["scripted"], configs=1, trials=1, workers=1, out=out, progress=False, address="auto")
+    monkeypatch.setitem(sys.modules, "ray", None)  # Ray not installed
+    assert main(["bench", "--planners", "scripted", "--configs", "1", "--trials", "1", "--backend", "ray",
+                 "--out", str(out)]) == 2
+    assert 'pip install -e ".[ray]"' in capsys.readouterr().err
+    assert not (out / RESULTS_FILE).exists()
+
+
+def test_an_unreachable_ray_cluster_is_one_line_and_no_rows(tmp_path, capsys):
+    pytest.importorskip("ray")
+    out = tmp_path / "x"
+    assert main(["bench", "--planners", "scripted", "--configs", "1", "--trials", "1", "--backend", "ray",
+                 "--address", "127.0.0.1:1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot start Ray at 127.0.0.1:1" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_the_value_functions_files_are_the_ones_loading_reads(tiny_value_functions, shield_cache_dir, tmp_path,
+                                                              monkeypatch):
+    """What Ray ships to its actors: the cache files ``load_value_functions`` reads, installed
+    into a node's empty cache and loaded there without a solve."""
+    from shield import load_value_functions
+    from shield.values.cache import value_function_files
+    from shield.values.paths import ENV_VAR
+
+    paths = value_function_files("tiny", "paper", cache_dir=shield_cache_dir)
+    assert [p.name.split("-")[0] for p in paths] == ["hv", "post"] and all(p.exists() for p in paths)
+    node = tmp_path / "node-cache"
+    monkeypatch.setenv(ENV_VAR, str(node))
+    jobs._install_cache_files({p.name: p.read_bytes() for p in paths})
+    assert sorted(p.name for p in node.iterdir()) == sorted(p.name for p in paths)
+    monkeypatch.setattr("shield.values.precompute.solve", lambda *a, **k: pytest.fail("solved again"))
+    loaded = load_value_functions("tiny", "footprint", progress=False, game="paper")
+    assert loaded.hv.metadata["path"] == str(node / paths[0].name)
+    assert loaded.hv.metadata["created"] == tiny_value_functions.hv.metadata["created"]  # the same solve

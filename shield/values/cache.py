@@ -227,11 +227,7 @@ def load_or_compute(
         raise ValueError(f"on_corrupt must be 'recompute' or 'raise', got {on_corrupt!r}")
     preset = GridPreset.from_name(preset) if isinstance(preset, str) else preset
     grid = getattr(preset, game)
-    if solver == "discrete" and (tuple(ev_box) != tuple(EV_CONTROL_BOX) or tuple(hv_box) != tuple(HV_CONTROL_BOX)):
-        raise ValueError("the discrete lane game is built for the scenario's control boxes only")
-    key = cache_key(game, grid, failure, t_hj, ev_box, hv_box, solver)
-    if solver == "discrete" and failure != "footprint":
-        raise ValueError(f"the lane game has the footprint failure set only, got {failure!r}")
+    key = _key(game, grid, failure, t_hj, ev_box, hv_box, solver)
 
     def compute() -> tuple[np.ndarray, dict[str, Any]]:
         if solver == "discrete":
@@ -248,6 +244,34 @@ def load_or_compute(
     values, metadata = load_or_solve(cache_path(key, preset.name, cache_dir), key, compute, force, on_corrupt)
     k = default_packed_axes(grid) if packed_axes is None else packed_axes
     return ValueFunction.from_lattice(values, grid, metadata, packed_axes=k)
+
+
+def _key(game: str, grid: GameGrid, failure: str, t_hj: float | None, ev_box: ControlBox, hv_box: ControlBox,
+         solver: str) -> dict[str, Any]:
+    if solver == "discrete" and (tuple(ev_box) != tuple(EV_CONTROL_BOX) or tuple(hv_box) != tuple(HV_CONTROL_BOX)):
+        raise ValueError("the discrete lane game is built for the scenario's control boxes only")
+    if solver == "discrete" and failure != "footprint":
+        raise ValueError(f"the lane game has the footprint failure set only, got {failure!r}")
+    return cache_key(game, grid, failure, t_hj, ev_box, hv_box, solver)
+
+
+def value_function_files(preset: str = "default", game: str = DEFAULT_GAME, t_hj: float | None = None,
+                         failure: str = "footprint", cache_dir: str | os.PathLike | None = None) -> list[Path]:
+    """The cache files that :func:`load_value_functions` with these arguments reads (the EV–HV
+    game's, then the post game's), whether or not they exist yet: what to copy to a machine
+    that should not solve them again."""
+    from shield.values.precompute import T_HJ, check_horizon
+
+    check_setting(game, t_hj)
+    grids = GridPreset.from_name(preset)
+    paths = []
+    for name, solver, converged in ((GAMES[game].hv, GAMES[game].solver, GAMES[game].converged),
+                                    ("post", "hj", GAMES[game].converged)):
+        converged = converged or name == "lane"
+        horizon = None if converged else (T_HJ if t_hj is None else check_horizon(t_hj))
+        key = _key(name, getattr(grids, name), failure, horizon, EV_CONTROL_BOX, HV_CONTROL_BOX, solver)
+        paths.append(cache_path(key, grids.name, cache_dir))
+    return paths
 
 
 def load_or_solve(path: Path, key: dict[str, Any], compute: Callable[[], tuple[np.ndarray, dict[str, Any]]],
