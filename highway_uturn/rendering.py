@@ -239,7 +239,8 @@ class UTurnRenderer:
                 elif line_type == LineType.STRIPED:
                     for start in np.arange(0.0, lane.length, STRIPE_SPACING):
                         self._draw_marking(background, lane, start, min(start + STRIPE_LENGTH, lane.length), lateral)
-        for thing in env.road.objects:
+        # The walls first, so that the posts they join stay drawn as posts.
+        for thing in sorted(env.road.objects, key=lambda thing: not hasattr(thing, "segment")):
             if hasattr(thing, "segment"):  # a wall of the divider: its rectangle
                 corners = cam.to_int_px(thing.polygon()[:-1])
                 pygame.draw.polygon(background, POST, corners)
