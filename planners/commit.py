@@ -9,10 +9,11 @@ instead. At every step before the turn it rolls out the scripted U-turns started
 (:func:`planners.scripted.uturn_proposals`) and the HVs at the accelerations they were seen to
 drive at over the last step (an adversarial HV is predicted flooring it), and takes the
 first turn from whose every look-ahead state the shield has a verified manoeuvre; while none
-has, the EV brakes and waits where it is. The step it commits it executes that turn; from the
-next step on the diffusion's plan drives (warm-started around the turn, with the proposals
-among its candidates), and the committed turn's tracking law stands in wherever that plan
-would leave the road or not reach the target lane. A turn the shield refuses before the EV
+has, the EV brakes and waits where it is. Once committed it drives that turn's tracking law
+until the EV is across the centre line (a plan that strays from the certified turn there is
+what the shield refuses); from then on the diffusion's plan drives (warm-started around the
+turn, with the proposals among its candidates), and the committed turn's tracking law stands
+in wherever that plan would leave the road or not reach the target lane. A turn the shield refuses before the EV
 crosses the centre line (an HV did not keep its predicted acceleration) is given up, and the
 EV waits again.
 
@@ -98,14 +99,16 @@ class TurnCommitment:
     def choose(self, ego: np.ndarray, hvs: np.ndarray, posts: np.ndarray, divider: np.ndarray,
                proposal_states: np.ndarray, plan_states: np.ndarray) -> int | None:
         """What to execute: ``None`` for the diffusion's plan (states ``plan_states (N + 1, 4)``)
-        once the EV has turned and that plan is drivable (:func:`drivable`), else a proposal
+        once the EV is across the centre line of a committed turn and that plan is drivable
+        (:func:`drivable`), else a proposal
         row: the committed turn, else the first drivable turn certified along its look-ahead
         against the HVs at their observed accelerations (which is then committed to), else 0
         (wait). ``proposal_states (1 + S, N + 1, 4)``: the proposals' rollouts from ``ego``."""
         hvs = np.asarray(hvs, dtype=float).reshape(-1, 4)
         previous, self._hvs = self._hvs, hvs
         if self._turn is not None:
-            return None if drivable(plan_states[None])[0] else self._turn
+            across = ego[1] < CENTRE_LINE_Y  # until then the certified turn drives, not a plan that strays from it
+            return None if across and drivable(plan_states[None])[0] else self._turn
         if previous is None or previous.shape != hvs.shape:
             return 0  # no acceleration seen yet: wait a step
         steps = np.arange(self.settings.stride, min(self.settings.lookahead, proposal_states.shape[1] - 1) + 1,

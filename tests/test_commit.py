@@ -55,9 +55,12 @@ def test_it_waits_a_step_then_commits_to_a_turn_through_an_empty_gap_and_keeps_i
     far = np.stack([_hv(-20.0, 0.5), _hv(-24.0, 0.5)])
     assert commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[0]) == 0  # no acceleration seen yet
     assert commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[0]) == 1 == commitment.turn
-    # Committed: the diffusion's plan drives where it is drivable, the committed turn where not.
-    assert commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[2]) is None
-    assert commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[0]) == 1
+    # Committed: the turn drives until the EV is across the centre line, however drivable the
+    # diffusion's plan; beyond it the plan drives where it is drivable, the committed turn where not.
+    assert commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[2]) == 1
+    across = np.array([2.5, -0.2, -0.5, 1.0])
+    assert commitment.choose(across, far, POSTS_XY, None, states, states[2]) is None
+    assert commitment.choose(across, far, POSTS_XY, None, states, states[0]) == 1
     commitment.reset()
     assert commitment.turn is None and commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[0]) == 0
 
