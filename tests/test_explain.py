@@ -60,7 +60,8 @@ def test_explain_needs_a_results_file(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_a_turn_certified_at_once_is_a_missed_turn():
-    """Cooperative HVs far west of the opening: the scripted U-turn from the start is certified
-    at every step, so a planner that stalled here missed it."""
-    options = {"hv_modes": ["cooperative", "cooperative"], "hv_speeds": [1.0, 1.0], "hv_x": [-3.0, -8.0]}
+    """Slow cooperative HVs far west of the opening: the scripted U-turn from the start is
+    certified at every step, so a planner that stalled here missed it. (At 1 m/s from 5 m west
+    the leader could still floor it into the turn: no turn is certified before it passes.)"""
+    options = {"hv_modes": ["cooperative", "cooperative"], "hv_speeds": [0.5, 0.5], "hv_x": [-6.0, -9.0]}
     assert explain_trial(0, options, (None,)) == Explanation("missed_turn", 0.0, "start")
