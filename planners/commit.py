@@ -12,8 +12,9 @@ first turn from whose every look-ahead state the shield has a verified manoeuvre
 has, the EV brakes and waits where it is. Once committed it drives that turn's tracking law
 until the EV is across the centre line (a plan that strays from the certified turn there is
 what the shield refuses); from then on the diffusion's plan drives (warm-started around the
-turn, with the proposals among its candidates), and the committed turn's tracking law stands
-in wherever that plan would leave the road or not reach the target lane. A turn the shield refuses before the EV
+turn, with the proposals among its candidates) wherever it stays on the road and reaches the
+target lane no later than the committed turn's tracking law would, and that law where not
+(a receding plan that always arrives at the end of its horizon never arrives). A turn the shield refuses before the EV
 crosses the centre line (an HV did not keep its predicted acceleration) is given up, and the
 EV waits again.
 
@@ -100,7 +101,7 @@ class TurnCommitment:
                proposal_states: np.ndarray, plan_states: np.ndarray) -> int | None:
         """What to execute: ``None`` for the diffusion's plan (states ``plan_states (N + 1, 4)``)
         once the EV is across the centre line of a committed turn and that plan is drivable
-        (:func:`drivable`), else a proposal
+        (:func:`drivable`) and arrives no later than the turn (:func:`arrival`), else a proposal
         row: the committed turn, else the first drivable turn certified along its look-ahead
         against the HVs at their observed accelerations (which is then committed to), else 0
         (wait). ``proposal_states (1 + S, N + 1, 4)``: the proposals' rollouts from ``ego``."""
@@ -108,7 +109,8 @@ class TurnCommitment:
         previous, self._hvs = self._hvs, hvs
         if self._turn is not None:
             across = ego[1] < CENTRE_LINE_Y  # until then the certified turn drives, not a plan that strays from it
-            return None if across and drivable(plan_states[None])[0] else self._turn
+            sooner = arrival(plan_states[None])[0] <= arrival(np.asarray(proposal_states)[self._turn][None])[0]
+            return None if across and drivable(plan_states[None])[0] and sooner else self._turn
         if previous is None or previous.shape != hvs.shape:
             return 0  # no acceleration seen yet: wait a step
         steps = np.arange(self.settings.stride, min(self.settings.lookahead, proposal_states.shape[1] - 1) + 1,
@@ -129,6 +131,13 @@ def drivable(rollouts: np.ndarray) -> np.ndarray:
     """``(C,)``: whether each of ``rollouts (C, N + 1, 4)`` stays on the road and reaches the
     target lane-keeping state (the shield knows no road edges)."""
     return ~off_road(rollouts).any(axis=1) & in_target_state(rollouts).any(axis=1)
+
+
+def arrival(rollouts: np.ndarray) -> np.ndarray:
+    """``(C,)``: the first step at which each of ``rollouts (C, N + 1, 4)`` is in the target
+    lane-keeping state, ``N + 1`` for one that never is."""
+    reached = in_target_state(rollouts)
+    return np.where(reached.any(axis=1), reached.argmax(axis=1), rollouts.shape[1])
 
 
 def predicted_hvs(hvs: np.ndarray, accelerations: np.ndarray, times: np.ndarray) -> np.ndarray:

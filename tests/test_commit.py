@@ -7,7 +7,7 @@ import pytest
 
 from highway_uturn.constants import DT, LOWER_LANE_Y, POSTS_XY, SPEED_MAX
 from highway_uturn.task import off_road
-from planners.commit import CommitSettings, TurnCommitment, drivable, predicted_hvs
+from planners.commit import CommitSettings, TurnCommitment, arrival, drivable, predicted_hvs
 from planners.scripted import jitted_uturn_proposals
 from shield.filters.backup import BackupShield, throttle_travel
 
@@ -44,6 +44,7 @@ def test_drivable_rollouts_stay_on_the_road_and_reach_the_lane():
     states = _rollouts(WAITING_EV)
     assert not drivable(states[:1])[0]  # waiting reaches no target state
     assert drivable(states[1:]).all()
+    assert arrival(states[:1])[0] == states.shape[1] and 0 < arrival(states[1:2])[0] < states.shape[1]
     off = states[1:2].copy()
     off[0, 10, 1] = -1.45  # a corner beyond the road's edge
     assert off_road(off[0, 10]) and not drivable(off)[0]
@@ -61,6 +62,9 @@ def test_it_waits_a_step_then_commits_to_a_turn_through_an_empty_gap_and_keeps_i
     across = np.array([2.5, -0.2, -0.5, 1.0])
     assert commitment.choose(across, far, POSTS_XY, None, states, states[2]) is None
     assert commitment.choose(across, far, POSTS_XY, None, states, states[0]) == 1
+    late = states[1].copy()
+    late[: arrival(states[1:2])[0] + 1] = states[1, 0]  # drivable, but arrives after the committed turn
+    assert drivable(late[None])[0] and commitment.choose(across, far, POSTS_XY, None, states, late) == 1
     commitment.reset()
     assert commitment.turn is None and commitment.choose(WAITING_EV, far, POSTS_XY, None, states, states[0]) == 0
 
