@@ -30,10 +30,11 @@ def episode(trial, shield=None):
         for _ in range(100):
             control = reckless_nominal(obs)
             if shield is not None:
-                control = shield(obs["ego"], obs["hvs"], obs["posts"], control).control
+                control = shield(obs["ego"], obs["hvs"], obs["posts"], control, divider=obs["divider"]).control
             obs, _, terminated, truncated, info = env.step(control)
             clearance = min(clearance, float(np.min(info["clearance_hv_footprint"])))
-            to_posts = min(to_posts, float(np.min(info["clearance_post_footprint"])))
+            to_posts = min(to_posts, float(np.min(info["clearance_post_footprint"])),
+                           float(np.min(info["clearance_divider_footprint"], initial=np.inf)))
             if terminated or truncated:
                 break
         return info["collision"], clearance, to_posts
@@ -54,12 +55,12 @@ def test_lane_shield_saves_a_reckless_nominal(default_lane_value_functions, suit
 @pytest.mark.parametrize("suite", ["paper", "worst_case_lane"])
 def test_the_backup_shield_saves_a_reckless_nominal(default_lane_value_functions, suite):
     """The backup-verified shield on its own (no value function): the reckless nominal never
-    touches an HV or a post, and every control it executes is verified."""
+    touches an HV, a post or a wall of the divider, and every control it executes is verified."""
     from shield.filters.backup import BackupShield
 
     class Recorded(BackupShield):
-        def __call__(self, *args):
-            result = super().__call__(*args)
+        def __call__(self, *args, **kwargs):
+            result = super().__call__(*args, **kwargs)
             assert result.certified, result
             return result
 
