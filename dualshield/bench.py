@@ -20,7 +20,7 @@ from typing import Any, Mapping
 from dualshield.cli import check_writable_directory, integer_at_least, positive_int, positive_number, seed_int
 from dualshield.figures import draw_figures
 from dualshield.metrics import format_table, table_row
-from dualshield.jobs import BACKENDS, TABLE_FILE, Job, run_jobs
+from dualshield.jobs import TABLE_FILE, Job, add_worker_arguments, run_jobs
 from dualshield.results import (
     SIDECAR_FILE,
     ResultsFile,
@@ -63,12 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scenario configurations (HV speeds, positions)")
     parser.add_argument("--trials", type=positive_int, default=TABLE_I_TRIALS,
                         help="trials per configuration (behaviours, seeds)")
-    parser.add_argument("--workers", type=positive_int, default=2, help="parallel workers (processes or Ray actors)")
-    parser.add_argument("--backend", choices=BACKENDS, default="process",
-                        help="run the trials in a pool of processes here, or as Ray actors (pip install -e \".[ray]\")")
-    parser.add_argument("--address", default=None,
-                        help="with --backend ray: the cluster's address ('auto': the one this machine belongs to); "
-                        "default: a local Ray of --workers CPUs")
+    add_worker_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")

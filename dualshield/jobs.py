@@ -12,6 +12,7 @@ the timings)."""
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import time
@@ -22,6 +23,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Mapping
 
+from dualshield.cli import positive_int
 from dualshield.results import ResultsFile, locked, parameter_column, trial_row, write_sidecar
 from dualshield.trials import ADVERSARIES, Trial, with_env_config
 
@@ -124,6 +126,16 @@ def run_jobs(
         bar.close()
         (out / TABLE_FILE).write_text(table(out) + "\n")
     return results.path
+
+
+def add_worker_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--workers``, ``--backend`` and ``--address``: where a command's trials run (bench, tune)."""
+    parser.add_argument("--workers", type=positive_int, default=2, help="parallel workers (processes or Ray actors)")
+    parser.add_argument("--backend", choices=BACKENDS, default="process",
+                        help="run the trials in a pool of processes here, or as Ray actors (pip install -e \".[ray]\")")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster's address ('auto': the one this machine belongs to); "
+                        "default: a local Ray of --workers CPUs")
 
 
 def check_backend(backend: str, address: str | None) -> None:

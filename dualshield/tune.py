@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 from dualshield.cli import check_writable_directory, positive_int, positive_number, seed_int
 from dualshield.figures import draw_sweep
-from dualshield.jobs import BACKENDS, TABLE_FILE, Job, run_jobs
+from dualshield.jobs import TABLE_FILE, Job, add_worker_arguments, run_jobs
 from dualshield.metrics import format_table, table_row
 from dualshield.results import Setting, setting_label, sweep_groups
 from dualshield.trials import (
@@ -125,12 +125,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_int, default=TUNING_SEED,
                         help=f"master seed of the tuning trials (default {TUNING_SEED}; Table I's {TABLE_I_SEED} is refused)")
     parser.add_argument("--force", action="store_true", help="tune on Table I's trials all the same")
-    parser.add_argument("--workers", type=positive_int, default=2, help="parallel workers (processes or Ray actors)")
-    parser.add_argument("--backend", choices=BACKENDS, default="process",
-                        help="run the trials in a pool of processes here, or as Ray actors (pip install -e \".[ray]\")")
-    parser.add_argument("--address", default=None,
-                        help="with --backend ray: the cluster's address ('auto': the one this machine belongs to); "
-                        "default: a local Ray of --workers CPUs")
+    add_worker_arguments(parser)
     parser.add_argument("--out", type=Path, default=None, help=f"results directory (default {DEFAULT_OUT}/<planner>)")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
