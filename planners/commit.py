@@ -8,8 +8,9 @@ past the opening, where no turn through it can start. :class:`TurnCommitment` as
 instead. At every step before the turn it rolls out the scripted U-turns started now
 (:func:`planners.scripted.uturn_proposals`) and the HVs at the accelerations they were seen to
 drive at over the last step (an adversarial HV is predicted flooring it), and takes the
-first turn from whose every look-ahead state the shield has a verified manoeuvre; while none
-has, the EV brakes and waits where it is. Once committed it drives that turn's tracking law
+first turn from whose every look-ahead state the shield has a verified manoeuvre (the question
+it asks of every executed control: an HV out of its lane band is covered by its fan over the
+manoeuvre, it does not veto the turn for ever); while none has, the EV brakes and waits where it is. Once committed it drives that turn's tracking law
 until the EV is across the centre line (a plan that strays from the certified turn there is
 what the shield refuses); from then on the diffusion's plan drives (warm-started around the
 turn, with the proposals among its candidates) wherever it stays on the road and reaches the
@@ -119,7 +120,7 @@ class TurnCommitment:
         future = predicted_hvs(hvs, (hvs[:, 3] - previous[:, 3]) / DT, DT * steps)  # (L, M, 4)
         others = np.broadcast_to(future[None], turns.shape[:2] + future.shape[1:])
         certified = self.shield.certified(turns.reshape(-1, 4), others.reshape(-1, *future.shape[1:]), posts, divider,
-                                          library=self.library).reshape(turns.shape[:2])
+                                          library=self.library, for_ever=False).reshape(turns.shape[:2])
         along = np.flatnonzero(certified.all(axis=1) & drivable(np.asarray(proposal_states)[1:]))
         if along.size:
             self._turn = int(along[0]) + 1

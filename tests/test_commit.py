@@ -78,6 +78,20 @@ def test_it_waits_for_an_hv_about_to_pass_the_opening():
     assert commitment.turn is None
 
 
+def test_a_far_hv_out_of_its_band_does_not_veto_the_turn():
+    """A far HV drifting across its band's edge: the for-ever certificate no longer holds against
+    it, but the shield's own question (its fan over each manoeuvre) passes, so the EV turns."""
+    states = _rollouts(WAITING_EV)
+    drifting = np.stack([np.array([-24.0, -0.1, 0.3, 0.5]), _hv(-20.0, 0.5)])
+    shield = BackupShield()
+    assert shield.out_of_model(drifting).tolist() == [True, False]
+    assert not shield.certified(WAITING_EV[None], drifting[None], POSTS_XY)[0]
+    assert shield.certified(WAITING_EV[None], drifting[None], POSTS_XY, for_ever=False)[0]
+    commitment = TurnCommitment(shield)
+    commitment.choose(WAITING_EV, drifting, POSTS_XY, None, states, states[0])
+    assert commitment.choose(WAITING_EV, drifting, POSTS_XY, None, states, states[0]) == 1
+
+
 def test_a_refused_turn_before_the_centre_line_is_given_up():
     commitment = TurnCommitment(BackupShield())
     states = _rollouts(WAITING_EV)

@@ -315,7 +315,7 @@ def verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Arra
     for the EV at ``ego (4,)``, manoeuvres ``sequences (C, K, 2)``, HVs ``hvs (H, 4)``,
     ``posts (P, 2)`` and the divider's ``walls (W, 2, 2)`` (segments as thick as a post; none by
     default). ``outside (H,)`` bool: the HVs outside their bands, each covered by its reachable
-    disc over the ``K`` holds instead of its lane's rectangles (``None``: :func:`out_of_band`
+    fan (:func:`_fan_distance`) over the ``K`` holds instead of its lane's rectangles (``None``: :func:`out_of_band`
     of ``hvs``). Beyond its ``K`` holds a manoeuvre that ends at rest stays there (it
     must then be clear of every in-band HV's band, or behind the HV: :func:`_stop_slack`), one
     that ends at top speed runs straight on (:func:`_run_slack`); any other is ``-inf``."""
@@ -363,7 +363,7 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
 def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float = MARGIN,
                     substeps: int = SUBSTEPS, walls: jax.Array | None = None) -> jax.Array:
     """``(B,)``: the best slack over ``sequences (C, K, 2)`` from each of ``egos (B, 4)`` among
-    ``hvs (B, H, 4)`` (those out of their bands by their discs: :func:`verify`), ``posts (P, 2)``
+    ``hvs (B, H, 4)`` (those out of their bands by their fans: :func:`verify`), ``posts (P, 2)``
     and ``walls (W, 2, 2)``."""
     per_state = jax.vmap(lambda e, h: jnp.max(verify(e, sequences, h, posts, margin, substeps, DEFAULT_BAND, walls)))
     return per_state(egos, hvs)
@@ -430,17 +430,21 @@ class BackupShield:
                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), _walls(divider), jnp.asarray(outside))
 
     def certified(self, egos: Any, hvs: Any, posts: Any, divider: Any = None,
-                  library: BackupLibrary | None = None) -> np.ndarray:
+                  library: BackupLibrary | None = None, for_ever: bool = True) -> np.ndarray:
         """``(B,)``: whether some manoeuvre of ``library`` (default: the shield's) is verified
         from each of ``egos (B, 4)`` among ``hvs (B, H, 4)``, ``posts (P, 2)`` and the
-        ``divider``'s walls, every HV in its band (the certificate's set)."""
+        ``divider``'s walls. ``for_ever`` (the certificate's set): every HV must also be in its
+        band, since the stop and run tails beyond the horizon hold only against in-band HVs;
+        ``False`` asks what :meth:`accepts` asks of one control, a manoeuvre verified against
+        every HV, those out of their bands by their fans over its horizon."""
         library = self.library if library is None else library
         hvs = np.asarray(hvs, np.float32).reshape(len(egos), -1, 4)
         slack = certified_slack(jnp.asarray(np.asarray(egos, np.float32).reshape(-1, 4)),
                                 jnp.asarray(library.controls), jnp.asarray(hvs),
                                 jnp.asarray(np.asarray(posts, np.float32).reshape(-1, 2)), self.margin, self.substeps,
                                 _walls(divider))
-        return (np.asarray(slack) >= 0) & ~out_of_band(hvs, DEFAULT_BAND, np).any(axis=-1)
+        verified = np.asarray(slack) >= 0
+        return verified & ~out_of_band(hvs, DEFAULT_BAND, np).any(axis=-1) if for_ever else verified
 
     def accepts(self, ego: Any, hvs: Any, posts: Any, control: Any, hint: int | None = None,
                 divider: Any = None) -> tuple[int | None, float]:
