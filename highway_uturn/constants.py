@@ -90,15 +90,24 @@ SUCCESS_MIN_SPEED = 0.2
 SUCCESS_HOLD_STEPS = 5
 
 # HV scenario draws (spec §2, ours for the positions): speeds U[0.5, 2.0] m/s.
-HV_COUNT = 2
+HV_COUNT = 2  # the paper's scene: HVs in the target lane (config "hv_count", 0..MAX_HV_COUNT)
+ONCOMING_COUNT = 0  # ours: HVs in the EV's start lane (config "oncoming_count", 0..MAX_ONCOMING_COUNT)
 HV_SPEED_RANGE = (0.5, 2.0)
 
 # --- HV scenario and behaviour (ours; the environment's part, see docs/environment.md) ---
 # Initial x positions (m) of the HVs in the lower lane centre (theta = 0), front HV first.
 # Drawn uniformly from these ranges so that the HVs reach the opening (x in [0, 3]) while
-# the EV turns: at U[0.5, 2] m/s the front HV arrives after 0.75-8 s. The ranges are 2 m
-# apart, so the HVs never start with overlapping footprints (centre gap >= 2 m).
-HV_X_RANGES = ((-4.0, -1.5), (-9.0, -6.0))
+# the EV turns: at U[0.5, 2] m/s the front HV arrives after 0.75-8 s. The paper's two
+# ranges are 2 m apart; the six more of a dense scene fill the lane to its west end 1.5 m
+# apart, so no two HVs ever start with overlapping footprints (bodies 1 m long).
+HV_X_RANGES = ((-4.0, -1.5), (-9.0, -6.0), (-11.5, -10.5), (-14.0, -13.0), (-16.5, -15.5), (-19.0, -18.0),
+               (-21.5, -20.5), (-24.0, -23.0))
+MAX_HV_COUNT = len(HV_X_RANGES)
+# Oncoming HVs: in the EV's start lane (upper, theta = pi), east of the EV (which starts at
+# x = 2), driving west; they reach the opening after the EV could have turned (>= 2.5 s at
+# 2 m/s) and then queue behind a waiting EV or pass the opening once it has left their lane.
+ONCOMING_X_RANGES = ((8.0, 9.5), (11.0, 12.5), (14.0, 15.5), (17.0, 18.5))
+MAX_ONCOMING_COUNT = len(ONCOMING_X_RANGES)
 # The paper's three behaviours, drawn uniformly per HV and trial; "random" (bounded uniform
 # random controls) is ours and only used when asked for.
 HV_MODES_PAPER = ("cooperative", "oblivious", "adversarial")

@@ -1,19 +1,22 @@
 """``uturn-v0``: the unprotected U-turn of the DualShield paper as a highway-env environment.
 
 The EV starts in the upper (westbound) lane at ``EV_INITIAL_STATE`` and must U-turn through
-the opening between the posts into the lower (eastbound) lane, where ``HV_COUNT`` HVs
-approach from the west. See ``docs/environment.md`` for the full description; in short:
+the opening between the posts into the lower (eastbound) lane, where ``config["hv_count"]``
+HVs (the paper's 2 by default, up to 8) approach from the west; ``config["oncoming_count"]``
+more (none by default, up to 4) drive west in the EV's start lane from behind it. See ``docs/environment.md`` for the full description; in short:
 
 - action ``[w, a]`` (rad/s, m/s²) in ``EV_CONTROL_BOX``, clipped to it; NaN, inf or a wrong
   shape raise ``ValueError`` (``config["action"]["normalized"]`` maps ``[-1, 1]²`` onto it);
-- observation ``{"ego": (4,), "hvs": (M, 4), "posts": (20, 2)}`` float64, headings in ``[-π, π)``;
+- observation ``{"ego": (4,), "hvs": (M, 4), "posts": (20, 2), "divider": (W, 2, 2)}`` float64,
+  headings in ``[-π, π)``; ``M = hv_count + oncoming_count``, the target lane's HVs first;
 - one ``step`` is one control period ``DT``: every vehicle moves by the exact unicycle
   ``unicycle_step`` (EV box for the EV, HV box for the HVs); collisions are checked on
   ``simulation_frequency / policy_frequency`` intermediate states of the same exact flow;
 - the episode terminates on an EV collision and is truncated after ``EPISODE_STEPS`` steps;
 - config: only the keys of ``default_config()`` (an unknown key is a ``ValueError``, stricter
   than highway-env, which ignores them); ``render_mode`` is ``"rgb_array"`` or ``None``;
-- ``reset(seed=..., options=...)`` options: ``"hv_speeds"`` (M,), ``"hv_x"`` (M,),
+- ``reset(seed=..., options=...)`` options: ``"hv_count"``, ``"oncoming_count"`` (this
+  episode's counts), ``"hv_speeds"`` (M,), ``"hv_x"`` (M,),
   ``"hv_modes"`` (M,) strings, ``"hv_policies"`` (M,) of ``None`` or
   ``policy(hv_state, ev_state) -> (w_h, a_h)``, ``"ev_state"`` (4,), ``"config"`` (dict);
   what is not fixed is drawn from the env's seeded RNG.
@@ -38,25 +41,32 @@ from highway_uturn.constants import (
     DIVIDER_MODES,
     EV_INITIAL_STATE,
     GOAL_STATE,
+    HV_CONTROL_BOX,
     HV_COUNT,
     HV_MODES,
     HV_MODES_PAPER,
     HV_SPEED_RANGE,
     HV_X_RANGES,
     LOWER_LANE_Y,
+    MAX_HV_COUNT,
+    MAX_ONCOMING_COUNT,
+    ONCOMING_COUNT,
+    ONCOMING_X_RANGES,
     POSTS_XY,
     SPEED_MAX,
     SPEED_MIN,
+    UPPER_LANE_Y,
     VEHICLE_LENGTH,
 )
 from highway_uturn.kinematics import wrap_angle
 from highway_uturn.rendering import Polyline, ScalarField, UTurnRenderer
-from highway_uturn.road import LOWER_LANE_INDEX, UTurnRoad, make_divider, make_network, make_posts
+from highway_uturn.road import LOWER_LANE_INDEX, UPPER_LANE_INDEX, UTurnRoad, make_divider, make_network, make_posts
 from highway_uturn.spaces import UnicycleAction, UTurnObservation
 from highway_uturn.task import completion_time, in_target_state, off_road, success_onset
 from highway_uturn.vehicles import EgoVehicle, HumanVehicle, HVPolicy, make_hv, plan_period
 
-OPTION_KEYS = ("hv_speeds", "hv_x", "hv_modes", "hv_policies", "ev_state", "config")
+COUNT_KEYS = ("hv_count", "oncoming_count")
+OPTION_KEYS = (*COUNT_KEYS, "hv_speeds", "hv_x", "hv_modes", "hv_policies", "ev_state", "config")
 REWARD_KEYS = ("progress_reward", "target_reward", "collision_reward", "off_road_reward")
 
 _KEEP = object()  # set_overlays: "leave this overlay as it is"
@@ -94,6 +104,9 @@ class UTurnEnv(AbstractEnv):
                 # "solid": adjacent posts of each row joined by a wall (the opening the only way
                 # across); "posts": the posts alone, 1 m apart (the permissive world).
                 "divider": "solid",
+                # HVs in the target lane (the paper's 2) and oncoming in the start lane (ours).
+                "hv_count": HV_COUNT,
+                "oncoming_count": ONCOMING_COUNT,
                 # Defaults for the HVs, overridden by reset options; None = drawn per reset.
                 "hv_modes": None,
                 "hv_policies": None,
@@ -122,8 +135,15 @@ class UTurnEnv(AbstractEnv):
         super().configure(dict(config) if config else None)
 
     @property
+    def hv_counts(self) -> tuple[int, int]:
+        """This episode's ``(target-lane HVs, oncoming HVs)``: the reset options', else the config's."""
+        return (int(self._options.get("hv_count", self.config["hv_count"])),
+                int(self._options.get("oncoming_count", self.config["oncoming_count"])))
+
+    @property
     def hv_count(self) -> int:
-        return HV_COUNT
+        """HVs in the observation: ``sum(hv_counts)``, the target lane's first."""
+        return sum(self.hv_counts)
 
     @property
     def divider(self) -> np.ndarray:
@@ -156,8 +176,13 @@ class UTurnEnv(AbstractEnv):
         unknown = set(options) - set(OPTION_KEYS)
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; known: {', '.join(OPTION_KEYS)}")
-        m = self.hv_count
         out: dict[str, Any] = {}
+        config = {**self.config, **(options.get("config") or {})}  # the counts this reset will read
+        for key in COUNT_KEYS:
+            if options.get(key) is not None:
+                _check_count(key, options[key], f"reset option {key}")
+                out[key] = int(options[key])
+        m = sum(out.get(key, config[key]) for key in COUNT_KEYS)
         if options.get("hv_speeds") is not None:
             speeds = _float_vector(options["hv_speeds"], m, "hv_speeds")
             if np.any(speeds < SPEED_MIN) or np.any(speeds > SPEED_MAX):
@@ -182,21 +207,28 @@ class UTurnEnv(AbstractEnv):
         All random values are always drawn, in a fixed order, so fixing some of them does
         not change the others (nor the random HVs' later draws).
         """
-        m, rng = self.hv_count, self.np_random
-        speeds = rng.uniform(HV_SPEED_RANGE[0], HV_SPEED_RANGE[1], size=m)
-        xs = np.array([rng.uniform(low, high) for low, high in HV_X_RANGES[:m]])
-        modes = tuple(HV_MODES_PAPER[i] for i in rng.integers(len(HV_MODES_PAPER), size=m))
-        speeds = self._options.get("hv_speeds", speeds)
+        (n, k), rng = self.hv_counts, self.np_random
+        m = n + k
+        speeds = rng.uniform(HV_SPEED_RANGE[0], HV_SPEED_RANGE[1], size=n)
+        xs = np.array([rng.uniform(low, high) for low, high in HV_X_RANGES[:n]])
+        modes = tuple(HV_MODES_PAPER[i] for i in rng.integers(len(HV_MODES_PAPER), size=n))
+        if k:  # drawn after the target lane's, so the paper's scene draws what it always drew
+            speeds = np.concatenate([speeds, rng.uniform(HV_SPEED_RANGE[0], HV_SPEED_RANGE[1], size=k)])
+            xs = np.concatenate([xs, [rng.uniform(low, high) for low, high in ONCOMING_X_RANGES[:k]]])
+            modes += tuple(HV_MODES_PAPER[i] for i in rng.integers(len(HV_MODES_PAPER), size=k))
         xs = self._options.get("hv_x", xs)
+        speeds = self._options.get("hv_speeds", _stoppable_behind(speeds, xs, n))
         config_modes = self.config.get("hv_modes")
         modes = self._options.get("hv_modes", _modes(config_modes, m, "config hv_modes") if config_modes else modes)
         config_policies = self.config.get("hv_policies")
         policies = self._options.get(
             "hv_policies", _policies(config_policies, m, "config hv_policies") if config_policies else (None,) * m
         )
-        order = np.argsort(xs)
-        if np.any(np.diff(xs[order]) < VEHICLE_LENGTH):
-            raise ValueError(f"hv_x {xs.tolist()}: HVs must start at least {VEHICLE_LENGTH} m apart (centres)")
+        for lane, name in ((slice(0, n), "target-lane"), (slice(n, m), "oncoming")):
+            lane_xs = np.sort(np.asarray(xs, dtype=float)[lane])
+            if np.any(np.diff(lane_xs) < VEHICLE_LENGTH):
+                raise ValueError(f"hv_x {np.asarray(xs).tolist()}: {name} HVs must start at least "
+                                 f"{VEHICLE_LENGTH} m apart (centres)")
         return np.array(speeds, dtype=float), np.array(xs, dtype=float), modes, policies
 
     def _reset(self) -> None:
@@ -208,9 +240,13 @@ class UTurnEnv(AbstractEnv):
         ev = EgoVehicle(road, ev_state)
         road.vehicles.append(ev)
         self.hvs = []
+        n = self.hv_counts[0]
         for index in range(self.hv_count):
-            state = np.array([xs[index], LOWER_LANE_Y, 0.0, speeds[index]])
-            hv = make_hv(road, state, LOWER_LANE_INDEX, index, modes[index], policies[index])
+            oncoming = index >= n
+            state = np.array([xs[index], UPPER_LANE_Y if oncoming else LOWER_LANE_Y, -math.pi if oncoming else 0.0,
+                              speeds[index]])
+            lane = UPPER_LANE_INDEX if oncoming else LOWER_LANE_INDEX
+            hv = make_hv(road, state, lane, index, modes[index], policies[index])
             hv.ego = ev
             road.vehicles.append(hv)
             self.hvs.append(hv)
@@ -421,7 +457,7 @@ def _divider_walls(divider: str) -> np.ndarray:
 def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
     """``ValueError`` for a key of ``config`` not in ``known`` or a value out of its domain.
 
-    Checked: ``episode_steps`` (an integer >= 1), the frequencies (``policy_frequency`` is
+    Checked: ``episode_steps`` (an integer >= 1), the HV counts (integers in range), the frequencies (``policy_frequency`` is
     ``1 / DT``, ``simulation_frequency`` a multiple of it), the reward weights (finite), the
     frame size (integers >= 1) and ``scaling`` (> 0). Nested dicts (``action``,
     ``observation``) are not looked into.
@@ -432,6 +468,8 @@ def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
             f"unknown config key(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(known))}"
         )
     _integer_at_least(config, "episode_steps", 1)
+    for key in COUNT_KEYS:
+        _check_count(key, config[key], f"config {key}")
     if config["divider"] not in DIVIDER_MODES:
         raise ValueError(f"config divider must be one of {DIVIDER_MODES}, got {config['divider']!r}")
     _substeps(config)
@@ -444,6 +482,28 @@ def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
     scaling = config["scaling"]
     if not _is_real(scaling) or not (math.isfinite(scaling) and scaling > 0):
         raise ValueError(f"config scaling must be a finite number > 0 (px per m), got {scaling!r}")
+
+
+def _stoppable_behind(speeds: np.ndarray, xs: np.ndarray, n: int) -> np.ndarray:
+    """Drawn ``speeds`` (m/s) with each HV beyond the paper's two no faster than its lane's
+    leader plus what braking at the HV box's limit takes back over their bumper gap (less a
+    quarter metre), so that no follower of a dense scene starts unable to stop behind its
+    leader. ``xs`` (m): the HVs' x, the first ``n`` in the eastbound lane (the paper's two
+    first, then westwards), the rest westbound (eastwards)."""
+    speeds = np.array(speeds, dtype=float)
+    lanes = [range(2, n), range(n + 1, len(speeds))]  # followers; each one's leader is the previous HV
+    for lane in lanes:
+        for i in lane:
+            gap = abs(xs[i] - xs[i - 1]) - VEHICLE_LENGTH - 0.25
+            speeds[i] = min(speeds[i], speeds[i - 1] + math.sqrt(2 * -HV_CONTROL_BOX.a_min * max(gap, 0.0)))
+    return speeds
+
+
+def _check_count(key: str, value: Any, name: str) -> None:
+    """``ValueError`` unless ``value`` is an integer in the range of count ``key``."""
+    top = {"hv_count": MAX_HV_COUNT, "oncoming_count": MAX_ONCOMING_COUNT}[key]
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or not 0 <= value <= top:
+        raise ValueError(f"{name} must be an integer in 0..{top}, got {value!r}")
 
 
 def _is_real(value: Any) -> bool:
