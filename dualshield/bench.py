@@ -31,7 +31,9 @@ from dualshield.results import (
 )
 from dualshield.trials import (
     PAPER_SUITE,
+    PAPER_TRAFFIC,
     SUITES,
+    TRAFFIC,
     TABLE_I_CONFIGS,
     TABLE_I_SEED,
     TABLE_I_TRIALS,
@@ -66,6 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_worker_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
+    parser.add_argument("--traffic", choices=tuple(TRAFFIC), default=PAPER_TRAFFIC,
+                        help="HVs per trial: the paper's 2 in the target lane, or dense: "
+                        + ", ".join(f"{name} = {n} + {k} oncoming" for name, (n, k) in TRAFFIC.items()
+                                    if name != PAPER_TRAFFIC))
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")
     parser.add_argument("--divider", choices=("solid", "posts"), default=None,
@@ -103,6 +109,7 @@ def main(args: argparse.Namespace) -> int:
         workers=args.workers,
         out=args.out,
         suite=parse_suite(args.hv_modes),
+        traffic=args.traffic,
         master_seed=args.seed,
         planner_options=planner_options,
         fast_noise=True,  # the command line opts in (dualshield.cli)
@@ -132,9 +139,10 @@ def run_benchmark(
     divider: str | None = None,
     backend: str = "process",
     address: str | None = None,
+    traffic: str = PAPER_TRAFFIC,
 ) -> Path:
     """Run (or resume) the benchmark into ``out`` and return the results file's path;
-    ``divider``: the world's (``uturn-v0``'s ``config["divider"]``; ``None``: its default);
+    ``traffic``: the HVs of every trial (:data:`dualshield.trials.TRAFFIC`); ``divider``: the world's (``uturn-v0``'s ``config["divider"]``; ``None``: its default);
     ``backend``, ``address``: where the trials run (:func:`dualshield.jobs.run_jobs`).
 
     Every argument is checked before anything is written. ``out`` is locked for the run
@@ -166,8 +174,10 @@ def run_benchmark(
     if divider not in DIVIDER_MODES:
         raise ValueError(f"divider must be one of {DIVIDER_MODES}, got {divider!r}")
     settings["divider"] = divider  # recorded, so that explain replays the same world
+    if traffic != PAPER_TRAFFIC:  # recorded only off the paper's scene: earlier results resume as they are
+        settings["traffic"] = traffic
     world: tuple[tuple[str, Any], ...] = (("divider", divider),)
-    plan = trial_plan(planners, configs, trials, master_seed, suite)
+    plan = trial_plan(planners, configs, trials, master_seed, suite, traffic)
     return run_jobs(
         [Job(trial, world=world) for trial in plan], out, settings, planner_options, workers=workers,
         progress=progress, fast_noise=fast_noise, table=redraw_table, backend=backend, address=address,
@@ -186,7 +196,8 @@ def redraw_table(out: Path, clearance: str = "paper") -> str:
     order = [name for name in settings["planners"] if any(row["planner"] == name for row in rows)]
     by_planner = _rows_by_planner(rows)
     table = format_table([table_row(name, by_planner[name], clearance) for name in order])
-    header = f"Table I — suite {settings['suite']!r}, clearance by the {clearance} definition"
+    traffic = "" if settings.get("traffic", PAPER_TRAFFIC) == PAPER_TRAFFIC else f", traffic {settings['traffic']!r}"
+    header = f"Table I — suite {settings['suite']!r}{traffic}, clearance by the {clearance} definition"
     explained = read_explanations(out)
     footer = f"\n\n{explanation_summary(count_classes(explained))}" if explained else ""
     return f"{header}\n\n{table}{footer}"

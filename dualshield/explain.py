@@ -129,7 +129,7 @@ def explain_results(out: Path, grid: str = "default", wait_points: Sequence[floa
     """Classify every non-success of the results in ``out`` into ``out/explain.csv`` (resuming
     one left unfinished) and return the counts per class."""
     from dualshield.results import ResultsFile, read_sidecar
-    from dualshield.trials import trial_plan, with_env_config
+    from dualshield.trials import PAPER_TRAFFIC, trial_plan, with_env_config
 
     out = Path(out)
     rows = ResultsFile(out).read()
@@ -138,7 +138,8 @@ def explain_results(out: Path, grid: str = "default", wait_points: Sequence[floa
     settings = read_sidecar(out)["settings"]
     failures = [row for row in rows if not row["success"]]
     plan = {(t.config, t.trial): t for t in trial_plan(["replay"], settings["configs"], settings["trials"],
-                                                       settings["master_seed"], settings["suite"])}
+                                                       settings["master_seed"], settings["suite"],
+                                                       settings.get("traffic", PAPER_TRAFFIC))}
     done = {_key(row): row for row in read_explanations(out)}
     from tqdm.auto import tqdm
 

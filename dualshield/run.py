@@ -19,23 +19,29 @@ import math
 from pathlib import Path
 
 from dualshield.cli import integer_at_least, positive_number, seed_int
-from dualshield.trials import HV_MODE_CHOICES
-from highway_uturn.constants import HV_COUNT
+from dualshield.trials import HV_MODE_CHOICES, PAPER_TRAFFIC, TRAFFIC
 
 
 def parse_hv_modes(text: str | None) -> list[str] | None:
-    """``"cooperative,adversarial"`` -> one mode per HV; a single mode applies to every HV."""
+    """``"cooperative,adversarial"`` -> one mode per HV; a single mode applies to every HV
+    (:func:`modes_for`)."""
     if text is None or text == "":
         return None
     modes = [mode.strip() for mode in text.split(",")]
-    if len(modes) == 1:
-        modes = modes * HV_COUNT
-    if len(modes) != HV_COUNT:
-        raise argparse.ArgumentTypeError(f"--hv-modes needs 1 or {HV_COUNT} modes, got {len(modes)}")
     for mode in modes:
         if mode not in HV_MODE_CHOICES:
             raise argparse.ArgumentTypeError(f"unknown HV mode {mode!r}; choose from {', '.join(HV_MODE_CHOICES)}")
     return modes
+
+
+def modes_for(modes: list[str] | None, traffic: str) -> list[str] | None:
+    """``--hv-modes`` for the HVs of ``traffic``: one mode for all, or one per HV."""
+    count = sum(TRAFFIC[traffic])
+    if modes is None or len(modes) == count:
+        return modes
+    if len(modes) == 1:
+        return modes * count
+    raise ValueError(f"--hv-modes needs 1 or {count} modes for --traffic {traffic}, got {len(modes)}")
 
 
 def parse_trial(text: str) -> tuple[int, int]:
@@ -60,9 +66,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--hv-modes",
         type=parse_hv_modes,
         default=None,
-        help=f"comma list of {HV_COUNT} HV modes (or one for all) from {', '.join(HV_MODE_CHOICES)}; "
+        help=f"comma list of one HV mode per HV (or one for all) from {', '.join(HV_MODE_CHOICES)}; "
         "default: drawn from the paper's three",
     )
+    parser.add_argument("--traffic", choices=tuple(TRAFFIC), default=PAPER_TRAFFIC,
+                        help="HVs: the paper's 2 (default) or a dense scene (as dualshield bench --traffic)")
     parser.add_argument("--trial", type=parse_trial, default=None,
                         help="replay benchmark trial CONFIG,TRIAL (its seed and scenario; not with --seed/--hv-modes)")
     parser.add_argument("--bench-seed", type=seed_int, default=0,
@@ -98,14 +106,15 @@ def main(args: argparse.Namespace) -> int:
 
     import highway_uturn  # noqa: F401  (registers uturn-v0)
     from dualshield.episode import run_episode
-    from dualshield.trials import scenario_options, with_env_config
+    from dualshield.trials import scenario_options, traffic_options, with_env_config
     from dualshield.video import FrameRecorder, write_video
     from planners.registry import make_planner
 
     if args.trial is not None:
-        seed, options = _trial_scenario(*args.trial, args.bench_seed, args.grid)
+        seed, options = _trial_scenario(*args.trial, args.bench_seed, args.grid, args.traffic)
     else:
-        seed, options = (0 if args.seed is None else args.seed), scenario_options(args.hv_modes, args.grid)
+        seed = 0 if args.seed is None else args.seed
+        options = {**traffic_options(args.traffic), **scenario_options(modes_for(args.hv_modes, args.traffic), args.grid)}
     if args.divider is not None:
         options = with_env_config(options, divider=args.divider)
     planner = make_planner(args.planner, grid=args.grid, game=args.game, t_hj=args.t_hj, n_samples=args.samples)
@@ -144,10 +153,10 @@ def _contours(env, args: argparse.Namespace):
     return value_field(vfs, (x_min, x_max), (y_min, y_max))
 
 
-def _trial_scenario(config: int, trial: int, master_seed: int, grid: str) -> tuple[int, dict]:
+def _trial_scenario(config: int, trial: int, master_seed: int, grid: str, traffic: str) -> tuple[int, dict]:
     """Seed and ``env.reset`` options of one trial of the benchmark's plan."""
     from dualshield.trials import trial_plan
 
-    plan = trial_plan(["replay"], config + 1, trial + 1, master_seed)
+    plan = trial_plan(["replay"], config + 1, trial + 1, master_seed, traffic=traffic)
     chosen = next(t for t in plan if (t.config, t.trial) == (config, trial))
     return chosen.seed, chosen.reset_options(grid)

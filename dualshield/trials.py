@@ -17,7 +17,7 @@ import gymnasium
 import numpy as np
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
-from highway_uturn.constants import HV_COUNT, HV_MODES
+from highway_uturn.constants import HV_COUNT, HV_MODES, ONCOMING_COUNT
 
 PAPER_SUITE = "paper"
 # Table I as reported (docs/results.md): 10 configurations × 10 trials from master seed 0.
@@ -32,6 +32,9 @@ WORST_CASE_LANE = "worst_case_lane"  # the lane game's adversary: brakes or acce
 ADVERSARIES = {WORST_CASE: "paper", WORST_CASE_LANE: "lane"}  # mode -> the game it plays
 HV_MODE_CHOICES = (*ENV_MODES, *ADVERSARIES)
 SUITES = (PAPER_SUITE, *HV_MODE_CHOICES)
+# Traffic: (HVs in the target lane, oncoming HVs in the start lane) of every trial.
+PAPER_TRAFFIC = "paper"
+TRAFFIC = {PAPER_TRAFFIC: (HV_COUNT, ONCOMING_COUNT), "dense": (6, 2)}
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,7 @@ class Trial:
     hv_speeds: tuple[float, ...]
     hv_x: tuple[float, ...]
     suite: str
+    traffic: str = PAPER_TRAFFIC
 
     @property
     def key(self) -> tuple[str, int, int]:
@@ -52,8 +56,20 @@ class Trial:
 
     def reset_options(self, grid: str = "default") -> dict[str, Any]:
         """``env.reset`` options of this trial (the worst-case adversary plays on ``grid``)."""
-        modes = None if self.suite == PAPER_SUITE else [self.suite] * HV_COUNT
-        return {"hv_speeds": list(self.hv_speeds), "hv_x": list(self.hv_x), **scenario_options(modes, grid)}
+        modes = None if self.suite == PAPER_SUITE else [self.suite] * len(self.hv_speeds)
+        return {**traffic_options(self.traffic), "hv_speeds": list(self.hv_speeds), "hv_x": list(self.hv_x),
+                **scenario_options(modes, grid)}
+
+
+def traffic_options(traffic: str) -> dict[str, int]:
+    """``env.reset`` options of ``traffic`` (:data:`TRAFFIC`): its counts, none for the paper's
+    scene (the environment's defaults)."""
+    if traffic not in TRAFFIC:
+        raise ValueError(f"unknown traffic {traffic!r}; choose one of {', '.join(TRAFFIC)}")
+    if traffic == PAPER_TRAFFIC:
+        return {}
+    hv_count, oncoming_count = TRAFFIC[traffic]
+    return {"hv_count": hv_count, "oncoming_count": oncoming_count}
 
 
 def with_env_config(options: Mapping[str, Any], **config: Any) -> dict[str, Any]:
@@ -71,8 +87,6 @@ def scenario_options(hv_modes: list[str] | None, grid: str = "default") -> dict[
     """
     if hv_modes is None:
         return {}
-    if len(hv_modes) != HV_COUNT:
-        raise ValueError(f"need {HV_COUNT} HV modes, got {list(hv_modes)}")
     unknown = [mode for mode in hv_modes if mode not in HV_MODE_CHOICES]
     if unknown:
         raise ValueError(f"unknown HV mode(s) {unknown}; choose from {', '.join(HV_MODE_CHOICES)}")
@@ -105,11 +119,11 @@ def parse_suite(text: str) -> str:
     return text
 
 
-def configuration(seed: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """HV initial speeds and x positions that the environment draws for ``seed``."""
+def configuration(seed: int, traffic: str = PAPER_TRAFFIC) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """HV initial speeds and x positions that the environment draws for ``seed`` in ``traffic``."""
     env = gymnasium.make("uturn-v0")
     try:
-        observation, _ = env.reset(seed=seed)
+        observation, _ = env.reset(seed=seed, options=traffic_options(traffic))
     finally:
         env.close()
     hvs = observation["hvs"]
@@ -117,7 +131,8 @@ def configuration(seed: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
 
 
 def trial_plan(
-    planners: list[str], configs: int, trials: int, master_seed: int, suite: str = PAPER_SUITE
+    planners: list[str], configs: int, trials: int, master_seed: int, suite: str = PAPER_SUITE,
+    traffic: str = PAPER_TRAFFIC,
 ) -> list[Trial]:
     """All trials, ordered trial-major so that an early stop leaves every planner comparable."""
     if configs < 1 or trials < 1:
@@ -125,11 +140,12 @@ def trial_plan(
     if not planners:
         raise ValueError("no planners given")
     suite = parse_suite(suite)
+    traffic_options(traffic)  # checked before the first environment is made
     plan = []
     for c, (config_seed, trial_seeds) in enumerate(plan_seeds(master_seed, configs, trials)):
-        speeds, xs = configuration(config_seed)
+        speeds, xs = configuration(config_seed, traffic)
         for t, seed in enumerate(trial_seeds):
-            plan.extend(Trial(p, c, t, seed, speeds, xs, suite) for p in planners)
+            plan.extend(Trial(p, c, t, seed, speeds, xs, suite, traffic) for p in planners)
     return plan
 
 

@@ -16,7 +16,7 @@ import pytest
 from dualshield import jobs
 from dualshield.bench import redraw_table, run_benchmark
 from dualshield.cli import main
-from dualshield.results import LOCK_FILE, RESULTS_FILE, ResultsFile
+from dualshield.results import LOCK_FILE, RESULTS_FILE, ResultsFile, read_sidecar
 from dualshield.trials import trial_plan
 
 # The command line as a process of its own (what `dualshield` runs), and a small benchmark
@@ -39,6 +39,24 @@ def test_the_plan_is_deterministic_and_shared_by_planners():
     assert trial_plan(["mbd"], 2, 3, master_seed=8)[0].seed != plan[0].seed
     with pytest.raises(ValueError, match="suite"):
         trial_plan(["mbd"], 1, 1, 0, suite="polite")
+
+
+def test_dense_traffic_trials_hold_its_hvs_and_the_sidecar_says_so(tmp_path, capsys):
+    plan = trial_plan(["scripted"], configs=2, trials=1, master_seed=0, traffic="dense")
+    assert all(len(t.hv_speeds) == len(t.hv_x) == 8 for t in plan)
+    assert plan[0].reset_options()["hv_count"] == 6 and plan[0].reset_options()["oncoming_count"] == 2
+    paper = trial_plan(["scripted"], configs=2, trials=1, master_seed=0)
+    assert [t.seed for t in plan] == [t.seed for t in paper] and "hv_count" not in paper[0].reset_options()
+    with pytest.raises(ValueError, match="unknown traffic 'rush'"):
+        trial_plan(["scripted"], 1, 1, 0, traffic="rush")
+    out = tmp_path / "dense"
+    argv = ["bench", "--planners", "scripted", "--configs", "1", "--trials", "2", "--workers", "1",
+            "--traffic", "dense", "--hv-modes", "oblivious", "--out", str(out)]
+    assert main(argv) == 0
+    assert "traffic 'dense'" in capsys.readouterr().out
+    rows = ResultsFile(out).read()
+    assert len(rows) == 2 and all(r["hv_modes"] == "|".join(["oblivious"] * 8) for r in rows)
+    assert read_sidecar(out)["settings"]["traffic"] == "dense"
 
 
 def test_two_trial_bench_end_to_end_in_worker_processes(tmp_path, capsys):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dualshield.cli import main
-from dualshield.run import parse_hv_modes, parse_trial
+from dualshield.run import modes_for, parse_hv_modes, parse_trial
 from dualshield.video import check_video_path, mp4_encoder, write_gif, write_video
 
 
@@ -22,14 +22,16 @@ def test_run_writes_a_gif_of_the_episode(tmp_path, capsys):
     assert not np.array_equal(frames[0], frames[-1])  # things moved
 
 
-def test_hv_modes_flag_is_validated():
-    assert parse_hv_modes("adversarial") == ["adversarial", "adversarial"]
-    assert parse_hv_modes("random,oblivious") == ["random", "oblivious"]
-    assert parse_hv_modes("worst_case,random") == ["worst_case", "random"]
+def test_hv_modes_flag_is_validated_for_the_traffic():
+    assert modes_for(parse_hv_modes("adversarial"), "paper") == ["adversarial", "adversarial"]
+    assert modes_for(parse_hv_modes("random,oblivious"), "paper") == ["random", "oblivious"]
+    assert modes_for(parse_hv_modes("worst_case,random"), "paper") == ["worst_case", "random"]
+    assert modes_for(parse_hv_modes("cooperative"), "dense") == ["cooperative"] * 8
+    assert modes_for(None, "dense") is None
     with pytest.raises(Exception, match="unknown HV mode"):
         parse_hv_modes("polite")
-    with pytest.raises(Exception, match="modes"):
-        parse_hv_modes("random,random,random")
+    with pytest.raises(ValueError, match="--hv-modes needs 1 or 2 modes for --traffic paper, got 3"):
+        modes_for(parse_hv_modes("random,random,random"), "paper")
 
 
 def test_write_gif_rejects_bad_frames(tmp_path):
