@@ -450,3 +450,32 @@ def test_an_hv_out_of_its_band_is_flagged_and_verified_against_by_its_fan():
     flagged = shield(ego, crossing, NO_POSTS, [0.0, 0.0])
     assert flagged.out_of_model == (0,) and not flagged.certified
     assert not shield.certified(ego[None], crossing[None], NO_POSTS)[0]
+
+
+def test_the_slack_among_many_hvs_is_the_least_of_their_slacks_alone():
+    """A dozen HVs over both lanes (8 eastbound below, 4 westbound above, two of them out of
+    their bands): the slack among them all is, manoeuvre by manoeuvre, the minimum of the slacks
+    with each HV alone (the HVs are reduced by a minimum, none dropped: each of them sets that
+    minimum somewhere); no HV raises the slack against the posts and walls alone."""
+    from highway_uturn.geometry import divider_segments
+
+    rng = np.random.default_rng(7)
+    lower = np.stack([np.linspace(-24.0, 18.0, 8), np.full(8, LOWER_LANE_Y), np.zeros(8), rng.uniform(0, 4, 8)], 1)
+    upper = np.stack([np.array([-21.0, -9.0, 3.0, 15.0]), np.full(4, -LOWER_LANE_Y), np.full(4, math.pi),
+                      rng.uniform(0, 4, 4)], 1)
+    hvs = np.concatenate([lower, upper])
+    hvs[2, 1], hvs[9, 2] = -0.05, math.pi - 0.6  # one across the centre line, one turned out of its band
+    shield, walls = BackupShield(), divider_segments(POSTS_XY)
+    assert shield.out_of_model(hvs).tolist() == [i in (2, 9) for i in range(12)]
+    library = shield.library.controls
+    binding = np.zeros(len(hvs), bool)
+    for ego in (np.array([-6.0, LOWER_LANE_Y, 0.0, 2.5]), np.array([-16.0, -1.0, 0.0, 1.0]),
+                np.array([13.0, LOWER_LANE_Y, math.pi, 0.5])):
+        together = shield.slack(ego, hvs, POSTS_XY, library, walls)
+        alone = np.stack([shield.slack(ego, hv[None], POSTS_XY, library, walls) for hv in hvs])  # (H, M)
+        least = alone.min(axis=0)
+        assert np.isfinite(least).all()
+        np.testing.assert_allclose(together, least, atol=1e-5)
+        binding |= [(np.delete(alone, i, axis=0).min(axis=0) > least + 1e-3).any() for i in range(len(hvs))]
+        assert np.all(together <= shield.slack(ego, np.zeros((0, 4)), POSTS_XY, library, walls) + 1e-5)
+    assert binding.all()  # so the check would see any one HV dropped

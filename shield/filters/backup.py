@@ -182,10 +182,12 @@ def _ev_segments(ego: jax.Array, sequences: jax.Array, substeps: int) -> tuple[j
     return tuple(flat(m) for m in mids), flat(stray), (t0, t0 + tau), end
 
 
-def _box_distance(px, py, x_lo, x_hi, y_lo, y_hi):
+def _box_distance_squared(px, py, x_lo, x_hi, y_lo, y_hi):
+    """Squared distance (m²) from the points ``(px, py)`` to the boxes ``[x_lo, x_hi] × [y_lo,
+    y_hi]``, all broadcast together (the root is taken after the minimum over HVs, once)."""
     dx = jnp.maximum(jnp.maximum(x_lo - px, px - x_hi), 0.0)
     dy = jnp.maximum(jnp.maximum(y_lo - py, py - y_hi), 0.0)
-    return jnp.sqrt(dx * dx + dy * dy)
+    return dx * dx + dy * dy
 
 
 RUN_HORIZON = 1e4  # s: how long a straight run at top speed is followed (for ever, in effect)
@@ -219,23 +221,23 @@ def _ray_wall_distance(px: jax.Array, py: jax.Array, cos: jax.Array, sin: jax.Ar
 
 
 def _hv_interval(hv: jax.Array, t: jax.Array, band: LaneBand) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The HV's lane sign and the bounds of its centre's reachable progress, in its lane's frame,
-    at times ``t``."""
+    """The lane signs of the HVs ``hv (..., 4)`` and the bounds (m) of their centres' reachable
+    progress, in their lanes' frames, at times ``t`` (s): ``hv[..., 0]`` broadcast with ``t``."""
     sign = lane_sign(hv)
-    x0 = sign * hv[0]
-    return sign, x0 + math.cos(band.heading) * braking_travel(hv[3], t), x0 + throttle_travel(hv[3], t)
+    x0 = sign * hv[..., 0]
+    return sign, x0 + math.cos(band.heading) * braking_travel(hv[..., 3], t), x0 + throttle_travel(hv[..., 3], t)
 
 
 def _fan_distance(cx: jax.Array, cy: jax.Array, hv: jax.Array, t: jax.Array) -> jax.Array:
-    """Distance (m) from the points ``(cx, cy)`` to every place the centre of the HV ``hv (4,)``
+    """Distance (m) from the points ``(cx, cy)`` to every place the centre of the HV ``hv (..., 4)``
     can reach by ``t`` (s) under its control box alone, in no lane: a fan about its heading,
     half-angle ``ω_max t`` (a displacement whose direction turned by at most that lies inside
     it, while the fan is convex), radius its full-throttle travel; a disc once the fan would
-    open past a half-plane."""
-    dx, dy = cx - hv[0], cy - hv[1]
-    cos, sin = jnp.cos(hv[2]), jnp.sin(hv[2])
+    open past a half-plane. The points, ``hv[..., 0]`` and ``t`` broadcast together."""
+    dx, dy = cx - hv[..., 0], cy - hv[..., 1]
+    cos, sin = jnp.cos(hv[..., 2]), jnp.sin(hv[..., 2])
     along, across = dx * cos + dy * sin, jnp.abs(dy * cos - dx * sin)
-    radius = throttle_travel(hv[3], t)
+    radius = throttle_travel(hv[..., 3], t)
     half_angle = HV_CONTROL_BOX.w_max * t
     centre = jnp.hypot(along, across)
     inside = jnp.maximum(centre - radius, 0.0)
@@ -253,12 +255,14 @@ def _stop_slack(rest: tuple, end_time: float, hvs: jax.Array, outside: jax.Array
     condition from the HVs ``outside (H,)`` their bands (verified over the horizon only)."""
     reach, far, gap = band.circle_reach, CIRCLE_OFFSET, FOOTPRINT_HV_RADIUS + margin
     slack = jnp.full(rest[0][0].shape, jnp.inf, jnp.float32)
-    for i in range(hvs.shape[0]):
-        sign, low, _ = _hv_interval(hvs[i], jnp.float32(end_time), band)
-        for cx, cy in rest:
-            across = jnp.maximum(LOWER_LANE_Y - reach - sign * cy, sign * cy - LOWER_LANE_Y - reach) - gap
-            behind = low - far - gap - sign * cx
-            slack = jnp.minimum(slack, jnp.where(outside[i], jnp.inf, jnp.maximum(across, behind)))
+    sign, low, _ = _hv_interval(hvs, jnp.float32(end_time), band)  # (H,)
+    for cx, cy in rest:
+        cx, cy = cx[:, None], cy[:, None]  # (C, 1): the HVs along the last axis
+        across = jnp.maximum(LOWER_LANE_Y - reach - sign * cy, sign * cy - LOWER_LANE_Y - reach) - gap
+        behind = low - far - gap - sign * cx
+        per_hv = jnp.where(outside, jnp.inf, jnp.maximum(across, behind))  # (C, H)
+        # The initial value makes the minimum over no HVs +inf (no condition), as before any HV.
+        slack = jnp.minimum(slack, jnp.min(per_hv, axis=-1, initial=jnp.inf))
     return slack
 
 
@@ -272,29 +276,31 @@ def _run_slack(end: jax.Array, rest: tuple, end_time: float, hvs: jax.Array, out
     reach, far, gap = band.circle_reach, CIRCLE_OFFSET, FOOTPRINT_HV_RADIUS + margin
     cos, sin = jnp.cos(end[:, 2]), jnp.sin(end[:, 2])
     slack = jnp.full(end.shape[:1], jnp.inf, jnp.float32)
-    for i in range(hvs.shape[0]):
-        sign, low, high = _hv_interval(hvs[i], jnp.float32(end_time), band)
-        along, across = sign * cos * SPEED_MAX, sign * sin * SPEED_MAX  # the circles' lane-frame velocity
-        for cx, cy in rest:
-            x, y = sign * cx, sign * cy
-            edge_a, edge_b = LOWER_LANE_Y - reach - gap, LOWER_LANE_Y + reach + gap
-            moving = jnp.abs(across) > 1e-9
-            rate = jnp.where(moving, across, 1.0)
-            t_a, t_b = (edge_a - y) / rate, (edge_b - y) / rate
-            inside_now = (y > edge_a) & (y < edge_b)
-            t_in = jnp.where(moving, jnp.maximum(jnp.minimum(t_a, t_b), 0.0), 0.0)
-            t_out = jnp.where(moving, jnp.minimum(jnp.maximum(t_a, t_b), RUN_HORIZON),
-                              jnp.where(inside_now, RUN_HORIZON, -1.0))
-            meets = t_out > t_in
+    sign, low, high = _hv_interval(hvs, jnp.float32(end_time), band)  # (H,)
+    # (C, H), the HVs along the last axis: the circles' lane-frame velocity.
+    along, across = sign * cos[:, None] * SPEED_MAX, sign * sin[:, None] * SPEED_MAX
+    for cx, cy in rest:
+        x, y = sign * cx[:, None], sign * cy[:, None]
+        edge_a, edge_b = LOWER_LANE_Y - reach - gap, LOWER_LANE_Y + reach + gap
+        moving = jnp.abs(across) > 1e-9
+        rate = jnp.where(moving, across, 1.0)
+        t_a, t_b = (edge_a - y) / rate, (edge_b - y) / rate
+        inside_now = (y > edge_a) & (y < edge_b)
+        t_in = jnp.where(moving, jnp.maximum(jnp.minimum(t_a, t_b), 0.0), 0.0)
+        t_out = jnp.where(moving, jnp.minimum(jnp.maximum(t_a, t_b), RUN_HORIZON),
+                          jnp.where(inside_now, RUN_HORIZON, -1.0))
+        meets = t_out > t_in
 
-            def ahead(t):
-                return x + along * t - (high + SPEED_MAX * t) - far - gap
+        def ahead(t):
+            return x + along * t - (high + SPEED_MAX * t) - far - gap
 
-            def behind(t):
-                return low - far - gap - (x + along * t)
+        def behind(t):
+            return low - far - gap - (x + along * t)
 
-            clear = jnp.maximum(jnp.minimum(ahead(t_in), ahead(t_out)), jnp.minimum(behind(t_in), behind(t_out)))
-            slack = jnp.minimum(slack, jnp.where(meets & ~outside[i], clear, jnp.inf))
+        clear = jnp.maximum(jnp.minimum(ahead(t_in), ahead(t_out)), jnp.minimum(behind(t_in), behind(t_out)))
+        per_hv = jnp.where(meets & ~outside, clear, jnp.inf)  # (C, H)
+        # The initial value makes the minimum over no HVs +inf (no condition), as before any HV.
+        slack = jnp.minimum(slack, jnp.min(per_hv, axis=-1, initial=jnp.inf))
     if posts.shape[0]:
         for cx, cy in rest:
             dx, dy = posts[None, :, 0] - cx[:, None], posts[None, :, 1] - cy[:, None]  # (C, P)
@@ -337,14 +343,25 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
     slack = jnp.full(stray.shape, jnp.inf, jnp.float32)
     far = CIRCLE_OFFSET
     y_lo, y_hi = LOWER_LANE_Y - band.circle_reach, LOWER_LANE_Y + band.circle_reach
-    for i in range(hvs.shape[0]):  # a handful of HVs: unrolled
-        sign, low, _ = _hv_interval(hvs[i], t0, band)
-        _, _, high = _hv_interval(hvs[i], t1, band)
-        for cx, cy in ((fx, fy), (rx, ry)):
-            in_lane = _box_distance(sign * cx, sign * cy, low - far, high + far, y_lo, y_hi)
-            anywhere = _fan_distance(cx, cy, hvs[i], t1) - far
-            gap = jnp.where(outside[i], anywhere, in_lane)
-            slack = jnp.minimum(slack, gap - FOOTPRINT_HV_RADIUS - stray - margin)
+    # The HVs along a last axis after the circles' (C, S), reduced by a minimum as the posts
+    # are: one compiled graph serves any count, and XLA fuses the reduction over it.
+    sign, low, _ = _hv_interval(hvs, t0[:, None], band)  # (S, H)
+    _, _, high = _hv_interval(hvs, t1[:, None], band)
+    for cx, cy in ((fx, fy), (rx, ry)):
+        cx, cy = cx[..., None], cy[..., None]  # (C, S, 1)
+        d2 = _box_distance_squared(sign * cx, sign * cy, low - far, high + far, y_lo, y_hi)  # (C, S, H)
+        # The initial value makes the nearest of no HVs +inf away; the root and the
+        # subtractions below are monotone, so they commute with the minimum.
+        in_lane = jnp.sqrt(jnp.min(jnp.where(outside, jnp.inf, d2), axis=-1, initial=jnp.inf))
+
+        def fans(cx=cx, cy=cy):  # (C, S): the nearest fan of the HVs out of their bands
+            return jnp.min(jnp.where(outside, _fan_distance(cx, cy, hvs, t1[:, None]) - far, jnp.inf), axis=-1,
+                           initial=jnp.inf)
+
+        # The fans cost most of the HV terms and serve only HVs out of their bands (rare): skipped
+        # when there are none (under vmap the cond becomes a select, computing both).
+        anywhere = jax.lax.cond(jnp.any(outside), fans, lambda: jnp.full(stray.shape, jnp.inf, jnp.float32))
+        slack = jnp.minimum(slack, jnp.minimum(in_lane, anywhere) - FOOTPRINT_HV_RADIUS - stray - margin)
     if posts.shape[0]:
         for cx, cy in ((fx, fy), (rx, ry)):
             d2 = (cx[..., None] - posts[:, 0]) ** 2 + (cy[..., None] - posts[:, 1]) ** 2  # (C, S, P)
