@@ -137,7 +137,8 @@ LANE = DualShieldSettings(
     "lane",
     weights=CostWeights(gamma=100.0, safety_threshold=games.GAMES["lane"].value_margin, gamma_opening=50.0,
                         gamma_edge=50.0),
-    guidance=Guidance(proposal_speeds=(0.5, 1.0, 2.0, 3.0), commit_lookahead=20, commit_stride=2),
+    # The slow, tight turn last: taken only where the others are refused (an EV stopped too far west for them).
+    guidance=Guidance(proposal_speeds=(0.5, 1.0, 2.0, 3.0, 0.4), commit_lookahead=20, commit_stride=2),
     shield=BackupSettings(),
 )
 

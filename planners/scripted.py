@@ -18,6 +18,9 @@ from highway_uturn.kinematics import clip_control, unicycle_step, wrap_angle
 from planners.base import PlanRecord
 
 TURN_RADIUS = 0.7  # m: the U-turn radius spec §2 assumes (crosses y = 0 near x = 1.3)
+# rad/s at cruise speed: a slow turn tightens to cruise / TURN_RATE (a third of the EV's yaw-rate
+# bound left for the feedback), so an EV stopped down to x = 1.1 can still clear the opening's west post.
+TURN_RATE = 0.7
 CRUISE_SPEED = GOAL_STATE[3]  # m/s
 LATERAL_GAIN = 1.0  # 1/m: heading reference −atan(gain · lateral error)
 HEADING_GAIN = 2.0  # 1/s
@@ -99,14 +102,21 @@ def brake_control(ev: Any, xp: Any = np) -> Any:
 def track_control(ev: Any, cruise_speed: Any, xp: Any = np) -> Any:
     """:meth:`UTurnFeedbackController.track` at EV states ``ev (..., 4)`` toward cruise speeds
     ``cruise_speed`` (m/s, broadcast against ``ev[..., 0]``): controls ``(..., 2)``; ``xp`` the
-    array namespace."""
+    array namespace. The turn's radius is :data:`TURN_RADIUS`, tighter for a cruise speed below
+    ``TURN_RATE · TURN_RADIUS`` (:func:`turn_radius`)."""
     py, theta, v = ev[..., 1], ev[..., 2], ev[..., 3]
     reference = -xp.arctan(LATERAL_GAIN * (py - GOAL_STATE[1]))
     error = wrap_angle(reference - theta, xp)  # facing west it is > 0: turn left
-    max_rate = xp.maximum(v, 0.05) / TURN_RADIUS
+    max_rate = xp.maximum(v, 0.05) / turn_radius(xp.asarray(cruise_speed, dtype=ev.dtype), xp)
     w = xp.clip(HEADING_GAIN * error, -max_rate, max_rate)
     a = SPEED_GAIN * (xp.asarray(cruise_speed, dtype=ev.dtype) - v)
     return clip_control(xp.stack(xp.broadcast_arrays(w, a), axis=-1), EV_CONTROL_BOX, xp)
+
+
+def turn_radius(cruise_speed: Any, xp: Any = np) -> Any:
+    """The U-turn's radius (m) at ``cruise_speed`` (m/s): :data:`TURN_RADIUS`, or the radius of
+    :data:`TURN_RATE` at that speed where that is tighter."""
+    return xp.minimum(TURN_RADIUS, cruise_speed / TURN_RATE)
 
 
 def law_rollout(law: Callable[[Any], Any], state: Any, steps: int, xp: Any = np) -> tuple[Any, Any]:

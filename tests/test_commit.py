@@ -92,6 +92,27 @@ def test_a_far_hv_out_of_its_band_does_not_veto_the_turn():
     assert commitment.choose(WAITING_EV, drifting, POSTS_XY, None, states, states[0]) == 1
 
 
+def test_an_ev_stopped_west_of_the_wide_turn_still_has_the_slow_tight_one():
+    """Stopped at x = 1.14 m (where a refused turn left an EV of the random suite), the 0.7 m
+    turn passes too close to the opening's west post; the preset's last, slow proposal turns
+    tighter (:func:`planners.scripted.turn_radius`) and is taken."""
+    from planners.dualshield import LANE
+    from planners.scripted import TURN_RADIUS, turn_radius
+
+    speeds = LANE.guidance.proposal_speeds
+    assert turn_radius(speeds[-1]) < TURN_RADIUS and all(turn_radius(v) == TURN_RADIUS for v in speeds[:-1])
+    from planners.commit import rollouts
+    from planners.diffusion_planner import unicycle_rollout
+
+    stopped = np.array([1.14, 0.46, 3.11, 0.0])
+    proposals = jitted_uturn_proposals(HORIZON, speeds)(np.asarray(stopped, np.float32))
+    states = np.asarray(rollouts(unicycle_rollout)(np.asarray(stopped, np.float32), proposals), dtype=float)
+    far = np.stack([_hv(-20.0, 0.5), _hv(-24.0, 0.5)])
+    commitment = TurnCommitment(BackupShield())
+    commitment.choose(stopped, far, POSTS_XY, None, states, states[0])
+    assert commitment.choose(stopped, far, POSTS_XY, None, states, states[0]) == len(speeds)
+
+
 def test_a_refused_turn_before_the_centre_line_is_given_up():
     commitment = TurnCommitment(BackupShield())
     states = _rollouts(WAITING_EV)
