@@ -118,9 +118,11 @@ class TurnCommitment:
                           self.settings.stride)
         turns = np.asarray(proposal_states)[1:, steps]  # (S, L, 4)
         future = predicted_hvs(hvs, (hvs[:, 3] - previous[:, 3]) / DT, DT * steps)  # (L, M, 4)
-        others = np.broadcast_to(future[None], turns.shape[:2] + future.shape[1:])
-        certified = self.shield.certified(turns.reshape(-1, 4), others.reshape(-1, *future.shape[1:]), posts, divider,
-                                          library=self.library, for_ever=False).reshape(turns.shape[:2])
+        others = np.broadcast_to(future[None], turns.shape[:2] + future.shape[1:])  # (S, L, M, 4)
+        # Shapes spelled out, not inferred: with no HV (M = 0) a -1 is ambiguous.
+        states = turns.shape[0] * turns.shape[1]
+        certified = self.shield.certified(turns.reshape(states, 4), others.reshape(states, *future.shape[1:]), posts,
+                                          divider, library=self.library, for_ever=False).reshape(turns.shape[:2])
         along = np.flatnonzero(certified.all(axis=1) & drivable(np.asarray(proposal_states)[1:]))
         if along.size:
             self._turn = int(along[0]) + 1
