@@ -450,6 +450,10 @@ def test_an_hv_out_of_its_band_is_flagged_and_verified_against_by_its_fan():
     flagged = shield(ego, crossing, NO_POSTS, [0.0, 0.0])
     assert flagged.out_of_model == (0,) and not flagged.certified
     assert not shield.certified(ego[None], crossing[None], NO_POSTS)[0]
+    # Over the horizon alone the fan still refuses it, also batched beside a state without such an HV.
+    assert not shield.certified(ego[None], crossing[None], NO_POSTS, for_ever=False)[0]
+    batch = shield.certified(np.stack([ego, ego]), np.stack([in_lane, crossing]), NO_POSTS, for_ever=False)
+    assert batch.tolist() == [True, False]
 
 
 def test_the_slack_among_many_hvs_is_the_least_of_their_slacks_alone():

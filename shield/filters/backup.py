@@ -334,6 +334,15 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
                      outside: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """:func:`verify`'s slack ``(C,)`` and the states ``(C, 4)`` the manoeuvres leave the EV in
     (the simulator's held-control flow, the motion the slack was computed on)."""
+    return _verify(ego, sequences, hvs, posts, margin, substeps, band, walls, outside, fans=True)
+
+
+def _verify(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts: jax.Array, margin: float, substeps: int,
+            band: LaneBand, walls: jax.Array | None, outside: jax.Array | None, fans: bool
+            ) -> tuple[jax.Array, jax.Array]:
+    """:func:`verify_with_ends`, traced; ``fans=False`` leaves the fans out, for a caller that
+    has checked that no HV is out of its band (a batch under ``vmap``, where the check inside
+    would compute them anyway)."""
     walls = jnp.zeros((0, 2, 2), jnp.float32) if walls is None else walls
     # A mask, not a Python branch: one compiled function serves every pattern of HVs out of band.
     outside = out_of_band(hvs, band) if outside is None else jnp.asarray(outside, bool).reshape(hvs.shape[:1])
@@ -354,13 +363,14 @@ def verify_with_ends(ego: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
         # subtractions below are monotone, so they commute with the minimum.
         in_lane = jnp.sqrt(jnp.min(jnp.where(outside, jnp.inf, d2), axis=-1, initial=jnp.inf))
 
-        def fans(cx=cx, cy=cy):  # (C, S): the nearest fan of the HVs out of their bands
+        def nearest_fan(cx=cx, cy=cy):  # (C, S): the nearest fan of the HVs out of their bands
             return jnp.min(jnp.where(outside, _fan_distance(cx, cy, hvs, t1[:, None]) - far, jnp.inf), axis=-1,
                            initial=jnp.inf)
 
         # The fans cost most of the HV terms and serve only HVs out of their bands (rare): skipped
         # when there are none (under vmap the cond becomes a select, computing both).
-        anywhere = jax.lax.cond(jnp.any(outside), fans, lambda: jnp.full(stray.shape, jnp.inf, jnp.float32))
+        nowhere = jnp.full(stray.shape, jnp.inf, jnp.float32)
+        anywhere = jax.lax.cond(jnp.any(outside), nearest_fan, lambda: nowhere) if fans else nowhere
         slack = jnp.minimum(slack, jnp.minimum(in_lane, anywhere) - FOOTPRINT_HV_RADIUS - stray - margin)
     if posts.shape[0]:
         for cx, cy in ((fx, fy), (rx, ry)):
@@ -382,8 +392,14 @@ def certified_slack(egos: jax.Array, sequences: jax.Array, hvs: jax.Array, posts
     """``(B,)``: the best slack over ``sequences (C, K, 2)`` from each of ``egos (B, 4)`` among
     ``hvs (B, H, 4)`` (those out of their bands by their fans: :func:`verify`), ``posts (P, 2)``
     and ``walls (W, 2, 2)``."""
-    per_state = jax.vmap(lambda e, h: jnp.max(verify(e, sequences, h, posts, margin, substeps, DEFAULT_BAND, walls)))
-    return per_state(egos, hvs)
+    outside = out_of_band(hvs, DEFAULT_BAND)  # (B, H)
+
+    def batch(fans: bool) -> jax.Array:
+        return jax.vmap(lambda e, h, o: jnp.max(_verify(e, sequences, h, posts, margin, substeps, DEFAULT_BAND, walls,
+                                                        o, fans)[0]))(egos, hvs, outside)
+
+    # Decided for the whole batch, outside the vmap: under it the fans would be computed for every state.
+    return jax.lax.cond(jnp.any(outside), lambda: batch(True), lambda: batch(False))
 
 
 @dataclass
