@@ -1,7 +1,7 @@
 """The shield on its own behind a reckless nominal controller, in ``uturn-v0``.
 
 Usage: ``python benchmarks/reckless_shield.py [--shield backup|cbvf] [--policy reckless|random]
-[--hvs modes|lane_leaving] [--game lane] [--delta D] [--post-delta D] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
+[--hvs modes|lane_leaving] [--traffic paper|dense|full] [--game lane] [--delta D] [--post-delta D] [--configs 5] [--trials 5] [--suites paper,worst_case_lane]
 [--grid default]``.
 
 The nominal turns left at once at the full yaw rate and, once it points east, drives at full
@@ -41,6 +41,8 @@ def main() -> None:
     parser.add_argument("--policy", default="reckless", choices=("reckless", "random"), help="the nominal controller")
     parser.add_argument("--hvs", default="modes", choices=("modes", "lane_leaving"),
                         help="the suites' HV behaviours, or every HV leaving its lane band")
+    parser.add_argument("--traffic", default="paper", choices=("paper", "dense", "full"),
+                        help="the HVs of every trial (dualshield.trials.TRAFFIC): the paper's 2, 6 + 2 or 8 + 4")
     parser.add_argument("--configs", type=int, default=5)
     parser.add_argument("--trials", type=int, default=5)
     parser.add_argument("--suites", default="paper,worst_case_lane")
@@ -72,7 +74,7 @@ def main() -> None:
         for suite in args.suites.split(","):
             counts = {"episodes": 0, "collisions": 0, "unshielded": 0, "in_model": 0}
             worst = math.inf
-            for trial in trial_plan(["reckless"], args.configs, args.trials, args.seed, suite):
+            for trial in trial_plan(["reckless"], args.configs, args.trials, args.seed, suite, args.traffic):
                 options = trial.reset_options(args.grid)
                 if args.hvs == "lane_leaving":
                     options["hv_policies"] = [lane_leaving_hv] * len(options["hv_speeds"])
@@ -115,7 +117,7 @@ def main() -> None:
                   f"min footprint clearance {worst:.3f} m")
     finally:
         plain.close()
-    print(f"{described}: {crashes} collisions in {total} shielded episodes ({time.perf_counter() - started:.0f} s)")
+    print(f"{described}, {args.traffic} traffic: {crashes} collisions in {total} shielded episodes ({time.perf_counter() - started:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -69,8 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("results"), help="results directory")
     parser.add_argument("--hv-modes", default=PAPER_SUITE, choices=SUITES, help="HV behaviour suite")
     parser.add_argument("--traffic", choices=tuple(TRAFFIC), default=PAPER_TRAFFIC,
-                        help="HVs per trial: the paper's 2 in the target lane, or dense: "
-                        + ", ".join(f"{name} = {n} + {k} oncoming" for name, (n, k) in TRAFFIC.items()
+                        help="HVs per trial: the paper's 2 in the target lane (default), "
+                        + ", ".join(f"{name}: {n} + {k} oncoming" for name, (n, k) in TRAFFIC.items()
                                     if name != PAPER_TRAFFIC))
     parser.add_argument("--seed", type=seed_int, default=TABLE_I_SEED, help="master seed of configurations and trials")
     parser.add_argument("--grid", choices=PRESET_NAMES, default="default", help="HJ grid preset")

@@ -17,7 +17,7 @@ import gymnasium
 import numpy as np
 
 import highway_uturn  # noqa: F401  (registers uturn-v0)
-from highway_uturn.constants import HV_COUNT, HV_MODES, ONCOMING_COUNT
+from highway_uturn.constants import HV_COUNT, HV_MODES, MAX_HV_COUNT, MAX_ONCOMING_COUNT, ONCOMING_COUNT
 
 PAPER_SUITE = "paper"
 # Table I as reported (docs/results.md): 10 configurations × 10 trials from master seed 0.
@@ -34,7 +34,7 @@ HV_MODE_CHOICES = (*ENV_MODES, *ADVERSARIES)
 SUITES = (PAPER_SUITE, *HV_MODE_CHOICES)
 # Traffic: (HVs in the target lane, oncoming HVs in the start lane) of every trial.
 PAPER_TRAFFIC = "paper"
-TRAFFIC = {PAPER_TRAFFIC: (HV_COUNT, ONCOMING_COUNT), "dense": (6, 2)}
+TRAFFIC = {PAPER_TRAFFIC: (HV_COUNT, ONCOMING_COUNT), "dense": (6, 2), "full": (MAX_HV_COUNT, MAX_ONCOMING_COUNT)}
 
 
 @dataclass(frozen=True)
