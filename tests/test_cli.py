@@ -55,7 +55,7 @@ def test_bench_refuses_an_out_below_a_file(tmp_path, capsys):
         (["--fps", "0"], "--fps: must be a finite number > 0, got 0"),
         (["--seed", "-2"], "--seed: must be >= 0, got -2"),
         (["--hv-modes", "polite"], "unknown HV mode 'polite'; choose from cooperative, oblivious, adversarial, random, worst_case"),
-        (["--hv-modes", "random,random,random"], "needs 1 or 2 modes, got 3"),
+        (["--hv-modes", "random,random,random"], "needs 1 or 2 modes for --traffic paper, got 3"),
         (["--trial", "1"], "--trial wants CONFIG,TRIAL"),
         (["--grid", "huge"], "invalid choice: 'huge'"),
         (["--trial", "1,2", "--seed", "3"], "--trial fixes the seed and the HV behaviours"),  # the subcommand's own check
