@@ -3,7 +3,8 @@
 The EV starts in the upper (westbound) lane at ``EV_INITIAL_STATE`` and must U-turn through
 the opening between the posts into the lower (eastbound) lane, where ``config["hv_count"]``
 HVs (the paper's 2 by default, up to 8) approach from the west; ``config["oncoming_count"]``
-more (none by default, up to 4) drive west in the EV's start lane from behind it. See ``docs/environment.md`` for the full description; in short:
+more (none by default, up to 4) drive west in the EV's start lane from behind it. See
+``docs/environment.md`` for the full description; in short:
 
 - action ``[w, a]`` (rad/s, m/s²) in ``EV_CONTROL_BOX``, clipped to it; NaN, inf or a wrong
   shape raise ``ValueError`` (``config["action"]["normalized"]`` maps ``[-1, 1]²`` onto it);
@@ -457,10 +458,10 @@ def _divider_walls(divider: str) -> np.ndarray:
 def check_config(config: Mapping[str, Any], known: Mapping[str, Any]) -> None:
     """``ValueError`` for a key of ``config`` not in ``known`` or a value out of its domain.
 
-    Checked: ``episode_steps`` (an integer >= 1), the HV counts (integers in range), the frequencies (``policy_frequency`` is
-    ``1 / DT``, ``simulation_frequency`` a multiple of it), the reward weights (finite), the
-    frame size (integers >= 1) and ``scaling`` (> 0). Nested dicts (``action``,
-    ``observation``) are not looked into.
+    Checked: ``episode_steps`` (an integer >= 1), the HV counts (integers in range), the
+    frequencies (``policy_frequency`` is ``1 / DT``, ``simulation_frequency`` a multiple of it),
+    the reward weights (finite), the frame size (integers >= 1) and ``scaling`` (> 0). Nested
+    dicts (``action``, ``observation``) are not looked into.
     """
     unknown = sorted(set(config) - set(known), key=str)
     if unknown:
